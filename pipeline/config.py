@@ -1,0 +1,259 @@
+"""One configuration object per run.
+
+Every hyperparameter of the RWLA paper is a named field whose default is the paper's value
+(Yang et al., Tables 3 and 5 and the appendix).  Sections are plain dataclasses so that a config
+round-trips through JSON (``RunConfig.to_dict`` / ``RunConfig.from_dict``) and is recorded next to
+every result a run writes (see ``pipeline.provenance``).
+
+Protocols (``paper`` / ``cpu`` / ``smoke``) are functions in ``pipeline.protocols`` that return a
+``RunConfig`` with the reduced counts filled in; they never change a default here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+# --------------------------------------------------------------------------------------------
+# Simulation
+# --------------------------------------------------------------------------------------------
+
+#: Episode step caps per suite (LeRobot's LIBERO caps; different_scenes has long-horizon tasks).
+DEFAULT_STEP_CAPS: dict[str, int] = {
+    "libero_spatial": 280,
+    "libero_object": 280,
+    "libero_goal": 300,
+    "libero_different_scenes": 400,
+}
+
+
+@dataclass
+class EnvConfig:
+    camera_size: int = 128
+    #: Multisample anti-aliasing samples of the offscreen renderer.  0 renders ~25% faster on the
+    #: CPU (benchmarks/render_settings.py); images stay faithful at 128x128.
+    render_msaa_samples: int = 0
+    #: Zero-action steps after ``set_init_state``: LIBERO's init states are off equilibrium and
+    #: objects settle within ~4 steps.  Used identically for demos and rollouts.
+    settle_steps: int = 10
+    step_caps: dict[str, int] = field(default_factory=lambda: dict(DEFAULT_STEP_CAPS))
+    #: Init-state indices (of the package's 50 per task) reserved for deployment scenarios.  Demos
+    #: for training never use them; review rollouts and test episodes only use them.
+    deploy_init_states: list[int] = field(default_factory=lambda: list(range(30, 50)))
+
+    def step_cap(self, suite: str) -> int:
+        if suite not in self.step_caps:
+            raise KeyError(f"no step cap configured for suite {suite!r}; known: {sorted(self.step_caps)}")
+        return self.step_caps[suite]
+
+    def train_init_states(self, n_init_states: int = 50) -> list[int]:
+        reserved = set(self.deploy_init_states)
+        return [i for i in range(n_init_states) if i not in reserved]
+
+
+# --------------------------------------------------------------------------------------------
+# Demonstrations
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class DemoConfig:
+    n_demos_per_task: int = 30
+    #: Expert steps recorded after the goal predicate first holds (release, retreat, hold).
+    post_success_steps: int = 15
+    #: DART-style noise: std of Gaussian noise added to the executed action (the recorded label is
+    #: the expert's clean action, so the data shows corrections).  0 disables.
+    dart_noise_std: float = 0.0
+    #: Randomisation of the expert's timing and waypoints per demo (fraction of nominal values).
+    timing_jitter: float = 0.15
+    waypoint_jitter_m: float = 0.005
+    #: Worker processes for generation; 0 means one per core.
+    n_workers: int = 0
+    out_dir: str = "data/demos"
+
+
+# --------------------------------------------------------------------------------------------
+# Encoders and the embedding memory
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class EncoderConfig:
+    image_encoder: str = "efficientnet-lite0"
+    #: Only for the r3m-* encoders: path to R3M's model.pt.
+    image_checkpoint: str | None = None
+    language_encoder: str = "all-MiniLM-L6-v2"
+    batch_size: int = 64
+    num_threads: int = 2
+
+
+@dataclass
+class StoreConfig:
+    #: LanceDB URI: a local directory or an object-store URI (s3://..., gs://...).
+    uri: str = "data/memory"
+    dtype: str = "float32"  # or "float16"
+    #: Extra augmented embedding variants per frame (translation, colour jitter); 0 = none.
+    n_aug: int = 0
+    #: Demos added to the memory M per arrival stage (the paper: 8 per task).
+    n_memory_per_stage: int = 8
+    #: Memory size (demos) above which retrieval builds an ANN index instead of brute force.
+    index_threshold: int = 100_000
+
+
+# --------------------------------------------------------------------------------------------
+# Policy and lifelong training (paper Table 3 / Table 5)
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class PolicyConfig:
+    image_embed_dim: int = 64
+    language_embed_dim: int = 64
+    proprio_embed_dim: int = 64
+    #: "modality" = one token per modality per step (LIBERO); "concat" = one token per step.
+    tokenization: str = "modality"
+    history: int = 10
+    n_layers: int = 4
+    n_heads: int = 6
+    head_dim: int = 64
+    mlp_dim: int = 256
+    dropout: float = 0.1
+    gmm_hidden: int = 1024
+    gmm_layers: int = 2
+    gmm_modes: int = 5
+    gmm_min_std: float = 1e-4
+    action_dim: int = 7
+    #: Inference: "mode" takes the mean of the most likely component, "sample" samples.
+    inference: str = "mode"
+
+
+@dataclass
+class TrainConfig:
+    algorithm: str = "er"
+    batch_size: int = 32
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = 1e-4
+    grad_clip: float = 100.0
+    n_epochs: int = 50
+    #: Epochs between success evaluations during a stage (0 disables evaluation).
+    eval_every: int = 10
+    eval_episodes: int = 20
+    #: Memory batch size for ER/AGEM (LIBERO concatenates a batch of the same size).
+    replay_batch_size: int = 32
+    ewc_lambda: float = 5e4
+    ewc_gamma: float = 0.9
+    packnet_prune_ratio: float = 0.75
+    packnet_post_prune_epochs: int = 5
+    num_threads: int = 2
+
+
+# --------------------------------------------------------------------------------------------
+# Review (RWLA) and testing
+# --------------------------------------------------------------------------------------------
+
+#: Retrieval weights (alpha_v, alpha_l) per suite, from the paper.
+DEFAULT_RETRIEVAL_WEIGHTS: dict[str, tuple[float, float]] = {
+    "libero_spatial": (1.0, 0.5),
+    "libero_object": (1.0, 0.5),
+    "libero_goal": (0.5, 1.0),
+    "libero_different_scenes": (1.0, 0.1),
+}
+
+
+@dataclass
+class ReviewConfig:
+    weighting: str = "rwla"  # "rwla" (selective) or "rula" (uniform)
+    n_review_rollouts: int = 10
+    k: int = 8
+    retrieval_weights: dict[str, tuple[float, float]] = field(
+        default_factory=lambda: dict(DEFAULT_RETRIEVAL_WEIGHTS)
+    )
+    max_failed_rollouts: int = 5
+    smooth_window: int = 5
+    low_frac: float = 1 / 8
+    high_frac: float = 1 / 3
+    pad: int = 15
+    seg_bonus: float = 0.3
+    clip_max: float = 2.0
+    adapt_epochs: int = 20
+    n_test_episodes: int = 20
+    #: Also test the unadapted base policy on the same init states.
+    test_base: bool = True
+
+    def alphas(self, suite: str) -> tuple[float, float]:
+        if suite not in self.retrieval_weights:
+            raise KeyError(f"no retrieval weights for suite {suite!r}")
+        a_v, a_l = self.retrieval_weights[suite]
+        return float(a_v), float(a_l)
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RunConfig:
+    suite: str = "libero_object"
+    #: Task indices of the suite to use (None = all); stage order follows this list.
+    tasks: list[int] | None = None
+    seed: int = 1
+    seeds: list[int] = field(default_factory=lambda: [1, 21, 42])
+    protocol: str = "paper"
+    run_dir: str = "runs/default"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    demos: DemoConfig = field(default_factory=DemoConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    store: StoreConfig = field(default_factory=StoreConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    review: ReviewConfig = field(default_factory=ReviewConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "RunConfig":
+        return _from_dict(cls, data)
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> "RunConfig":
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def _from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """Build a (nested) dataclass from a dict, refusing unknown keys so typos fail loudly."""
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(known)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s): {sorted(unknown)}")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        section = _SECTION_TYPES.get(name) if cls is RunConfig else None
+        if section is not None and isinstance(value, dict):
+            kwargs[name] = _from_dict(section, value)
+        elif name == "betas":
+            kwargs[name] = tuple(value)
+        elif name == "retrieval_weights":
+            kwargs[name] = {suite: tuple(w) for suite, w in value.items()}
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+_SECTION_TYPES: dict[str, type] = {
+    "env": EnvConfig,
+    "demos": DemoConfig,
+    "encoder": EncoderConfig,
+    "store": StoreConfig,
+    "policy": PolicyConfig,
+    "train": TrainConfig,
+    "review": ReviewConfig,
+}
