@@ -1,0 +1,284 @@
+"""Named run protocols: the paper's counts, a reduced CPU protocol, a smoke protocol, a quickstart.
+
+``get_protocol(name, suite) -> RunConfig``.  A protocol only sets *counts* (tasks, demos, epochs,
+episodes, seeds) and where a run writes; every hyperparameter stays at the paper's default in
+``pipeline.config``.  Each protocol writes under its own ``data/<protocol>/<suite>`` and
+``runs/<protocol>/<suite>`` so that protocols never share demo files or a memory (a resumable
+generator would otherwise mix a 2-demo smoke file into a 30-demo paper run).
+
+``paper``
+    ``RunConfig()`` unchanged: every task of the suite, 30 scripted demos per task, 50 epochs per
+    stage with a success evaluation every 10 epochs (20 episodes), 8 demos per stage kept in M,
+    10 review rollouts, k = 8, 20 adaptation epochs, 20 test episodes, seeds 1, 21, 42.  Runs as-is
+    on a GPU machine (``MUJOCO_GL=egl`` renders on the GPU there).
+
+``cpu``  (this 2-core box, about 90 minutes for one suite, ER then its RWLA review)
+    Rendering is ~90 % of a rendered step (80-190 ms per step with both 128x128 cameras; a failed
+    280-step episode costs 31-34 s, see /work/shared/notes/libero-on-this-machine.md), so the budget
+    is counted in *episodes*, not epochs.  Training on frozen embeddings is cheap by comparison
+    (a few seconds per epoch), so epochs are only halved.  Counts and the arithmetic behind them
+    (libero_object, 2 rollout processes at ~1.7x the throughput of one):
+
+    ===================================  =============================  ======================
+    step                                 count                          estimate
+    ===================================  =============================  ======================
+    demos (expert + rendering)           3 tasks x 10 demos             30 x ~13 s / 1.7 = 4 min
+    encoding                             ~3,600 frames x 2 cameras      ~50 s
+    lifelong ER, per seed                3 stages x 25 epochs, no eval  ~5 min
+    review per scenario (task), per seed 5 review rollouts              } 25 episodes x ~30 s
+                                         10 base + 10 adapted tests     } / 1.7 = ~7.5 min
+    two seeds (1, 21), 3 scenarios                                      2 x (5 + 22) = ~55 min
+    ===================================  =============================  ======================
+
+    Total ~60-75 minutes, which leaves room for a RULA review of the same scenarios in the
+    90-minute budget.  Why this still measures ER vs ER-RWLA: the base (ER) and the adapted
+    (ER-RWLA) policy are tested on the *same* init states (``review.test_base``), so the
+    comparison is paired (per episode), 3 scenarios x 10 episodes x 2 seeds = 60 paired episodes
+    per arm.  With 60 paired Bernoulli outcomes the 95 % interval of a success-rate difference is
+    about +-0.12 to +-0.18 (depends on the discordant pairs), so a difference of the paper's size
+    (56.5 -> 62.3 on libero_object, +5.8 points) is *not* resolvable, but a difference of
+    +15 points or more is; say so when reporting.  Fewer tasks (3 of 10) keeps the per-scenario
+    episode count up, which is what narrows the interval.  Step caps stay at the paper's values:
+    shorter caps would turn late successes into failures and bias both arms.
+
+``smoke``  (seconds to a few minutes, for CI and the flow tests)
+    One task, 2 demos, 1 epoch of a 1-layer policy, 1 review rollout, 1 test episode, 1 seed, and
+    a short step cap (40) so that an untrained policy's episode ends in a few seconds.  Numbers from
+    it mean nothing; it exercises every code path.
+
+``quickstart``  (the ``lifelong/quickstart`` deployment: minutes on a laptop CPU)
+    Two libero_object tasks, 3 demos each, 3 epochs per stage, then a review of one scenario with
+    2 review rollouts and 2 test episodes, step cap 120 (long enough for a scripted demo of a
+    libero_object task, ~100-130 steps).  Shows the whole pipeline end to end.
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+from pathlib import Path
+from typing import Any, Callable
+
+from pipeline.config import RunConfig
+from pipeline.errors import UnknownNameError
+from pipeline.registry import Registry
+from pipeline.suites import SUITES
+from pipeline.errors import UnknownSuiteError
+
+PROTOCOLS: Registry[Callable[[str], RunConfig]] = Registry("protocol")
+
+
+def _base(name: str, suite: str, root: str | Path) -> RunConfig:
+    """The paper's config for ``suite`` with paths of protocol ``name`` under ``root``."""
+    if suite not in SUITES:
+        raise UnknownSuiteError(f"unknown suite {suite!r}; known suites: {', '.join(SUITES)}")
+    root = Path(root)
+    cfg = RunConfig(suite=suite, protocol=name)
+    cfg.run_dir = str(root / "runs" / name / suite)
+    cfg.demos.out_dir = str(root / "data" / name / "demos")
+    cfg.store.uri = str(root / "data" / name / "memory")
+    return cfg
+
+
+@PROTOCOLS.register("paper")
+def paper(suite: str, root: str | Path = ".") -> RunConfig:
+    return _base("paper", suite, root)
+
+
+@PROTOCOLS.register("cpu")
+def cpu(suite: str, root: str | Path = ".") -> RunConfig:
+    cfg = _base("cpu", suite, root)
+    cfg.tasks = [0, 1, 2]
+    cfg.seeds = [1, 21]
+    cfg.seed = cfg.seeds[0]
+    cfg.demos.n_demos_per_task = 10
+    cfg.demos.n_workers = 2
+    cfg.train.n_epochs = 25
+    cfg.train.eval_every = 0  # evaluation episodes are the expensive part; the review tests instead
+    cfg.review.n_review_rollouts = 5
+    cfg.review.max_failed_rollouts = 5
+    cfg.review.n_test_episodes = 10
+    cfg.review.test_base = True
+    return cfg
+
+
+def _tiny(cfg: RunConfig, *, step_cap: int) -> RunConfig:
+    """Counts shared by smoke and quickstart: a small policy, no evaluation during training."""
+    cfg.seeds = [1]
+    cfg.seed = 1
+    cfg.demos.n_workers = 1
+    cfg.train.eval_every = 0
+    cfg.train.batch_size = 16
+    cfg.train.replay_batch_size = 16
+    cfg.train.num_threads = 1
+    cfg.encoder.num_threads = 1
+    cfg.policy.n_layers = 1
+    cfg.policy.n_heads = 2
+    cfg.policy.head_dim = 32
+    cfg.policy.mlp_dim = 64
+    cfg.policy.gmm_hidden = 64
+    cfg.policy.gmm_layers = 1
+    cfg.store.n_memory_per_stage = 2
+    cfg.review.k = 2
+    cfg.review.max_failed_rollouts = 2
+    cfg.env.step_caps = {s: step_cap for s in cfg.env.step_caps}
+    return cfg
+
+
+@PROTOCOLS.register("smoke")
+def smoke(suite: str, root: str | Path = ".") -> RunConfig:
+    cfg = _tiny(_base("smoke", suite, root), step_cap=40)
+    cfg.tasks = [0]
+    cfg.demos.n_demos_per_task = 2
+    cfg.train.n_epochs = 1
+    cfg.review.n_review_rollouts = 1
+    cfg.review.n_test_episodes = 1
+    cfg.review.adapt_epochs = 1
+    return cfg
+
+
+@PROTOCOLS.register("quickstart")
+def quickstart(suite: str = "libero_object", root: str | Path = ".") -> RunConfig:
+    cfg = _tiny(_base("quickstart", suite, root), step_cap=120)
+    cfg.tasks = [0, 1]
+    cfg.demos.n_demos_per_task = 3
+    cfg.train.n_epochs = 3
+    cfg.review.n_review_rollouts = 2
+    cfg.review.n_test_episodes = 2
+    cfg.review.adapt_epochs = 3
+    return cfg
+
+
+def get_protocol(name: str, suite: str, *, root: str | Path = ".") -> RunConfig:
+    """The ``RunConfig`` of protocol ``name`` for ``suite``; paths are relative to ``root``.
+
+    Raises ``UnknownNameError`` for an unknown protocol and ``UnknownSuiteError`` for an unknown
+    suite, each listing what exists.
+    """
+    factory = PROTOCOLS.get(name)
+    return factory(suite, root=root)
+
+
+def protocol_names() -> list[str]:
+    return PROTOCOLS.names()
+
+
+def apply_overrides(cfg: RunConfig, overrides: dict[str, Any] | None) -> RunConfig:
+    """A copy of ``cfg`` with a nested dict of field values merged in (unknown keys raise).
+
+    ``{"train": {"n_epochs": 3}, "tasks": [0, 1]}`` changes exactly those two fields.
+    """
+    if not overrides:
+        return copy.deepcopy(cfg)
+    merged = _deep_merge(cfg.to_dict(), overrides, path="")
+    return RunConfig.from_dict(merged)
+
+
+def _deep_merge(base: dict[str, Any], extra: dict[str, Any], path: str) -> dict[str, Any]:
+    out = dict(base)
+    for key, value in extra.items():
+        where = f"{path}{key}"
+        if key not in base:
+            known = ", ".join(sorted(base))
+            raise ValueError(f"unknown config field {where!r}; known at this level: {known}")
+        if isinstance(base[key], dict) and isinstance(value, dict) and key not in _LEAF_DICTS:
+            out[key] = _deep_merge(base[key], value, path=f"{where}.")
+        else:
+            out[key] = value
+    return out
+
+
+#: Dict-valued fields that are values, not sections: an override replaces them whole.
+_LEAF_DICTS = frozenset({"step_caps", "retrieval_weights"})
+
+
+def resolve_config(
+    protocol: str,
+    suite: str,
+    overrides: dict[str, Any] | None = None,
+    *,
+    config_file: str | Path | None = None,
+    root: str | Path = ".",
+) -> RunConfig:
+    """The one way flows and the CLI build a run's config.
+
+    ``config_file`` (a ``RunConfig`` JSON, e.g. a run's recorded config) replaces the protocol's
+    config; ``overrides`` are applied last.
+    """
+    cfg = RunConfig.from_json(config_file) if config_file else get_protocol(protocol, suite, root=root)
+    if config_file and suite != cfg.suite:
+        cfg.suite = suite
+    return apply_overrides(cfg, overrides)
+
+
+def add_config_arguments(parser: argparse.ArgumentParser, *, default_suite: str = "libero_object") -> None:
+    """The options every ``lifelong`` subcommand that builds a ``RunConfig`` shares.
+
+    Use ``config_from_args(args)`` on the parsed namespace.
+    """
+    group = parser.add_argument_group("run configuration")
+    group.add_argument("--suite", default=default_suite, choices=list(SUITES), help="benchmark suite (default: %(default)s)")
+    group.add_argument(
+        "--protocol",
+        default="smoke",
+        choices=protocol_names(),
+        help="counts of tasks/demos/epochs/episodes: paper (the paper's), cpu (~90 min on 2 cores), "
+        "smoke (minutes, CI), quickstart (default: %(default)s)",
+    )
+    group.add_argument("--config", dest="config_file", default=None, help="a RunConfig JSON file instead of the protocol")
+    group.add_argument(
+        "--set",
+        dest="overrides",
+        action="append",
+        default=[],
+        metavar="FIELD=JSON",
+        help="override one field, e.g. --set train.n_epochs=3 --set tasks=[0,1] (repeatable)",
+    )
+    group.add_argument("--root", default=".", help="directory the protocol's data/ and runs/ live in (default: .)")
+
+
+def parse_overrides(items: list[str]) -> dict[str, Any]:
+    """``["train.n_epochs=3", "tasks=[0,1]"]`` -> ``{"train": {"n_epochs": 3}, "tasks": [0, 1]}``.
+
+    Values are JSON; a value that is not JSON is taken as a string (``--set run_dir=runs/x``).
+    """
+    import json
+
+    out: dict[str, Any] = {}
+    for item in items:
+        if "=" not in item:
+            raise ValueError(f"--set expects FIELD=VALUE, got {item!r}")
+        key, raw = item.split("=", 1)
+        try:
+            value = json.loads(raw)
+        except json.JSONDecodeError:
+            value = raw
+        node = out
+        parts = key.strip().split(".")
+        for part in parts[:-1]:
+            node = node.setdefault(part, {})
+        node[parts[-1]] = value
+    return out
+
+
+def config_from_args(args: argparse.Namespace) -> RunConfig:
+    return resolve_config(
+        args.protocol,
+        args.suite,
+        parse_overrides(args.overrides),
+        config_file=args.config_file,
+        root=args.root,
+    )
+
+
+__all__ = [
+    "PROTOCOLS",
+    "UnknownNameError",
+    "add_config_arguments",
+    "apply_overrides",
+    "config_from_args",
+    "get_protocol",
+    "parse_overrides",
+    "protocol_names",
+    "resolve_config",
+]
