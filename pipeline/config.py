@@ -113,6 +113,11 @@ class PolicyConfig:
     image_embed_dim: int = 64
     language_embed_dim: int = 64
     proprio_embed_dim: int = 64
+    #: Hidden width of the per-modality input MLPs (image, language, proprio -> *_embed_dim).
+    input_mlp_hidden: int = 256
+    #: FrameArrays fields concatenated into the proprio input (joint 7 + gripper 2 by default;
+    #: add "ee_pos" / "ee_ori" for end-effector pose).
+    proprio_keys: list[str] = field(default_factory=lambda: ["joint_states", "gripper_states"])
     #: "modality" = one token per modality per step (LIBERO); "concat" = one token per step.
     tokenization: str = "modality"
     history: int = 10
@@ -138,6 +143,8 @@ class TrainConfig:
     betas: tuple[float, float] = (0.9, 0.999)
     weight_decay: float = 1e-4
     grad_clip: float = 100.0
+    #: Cosine schedule per stage (LIBERO: T_max = epochs of the stage, eta_min 1e-5).
+    lr_min: float = 1e-5
     n_epochs: int = 50
     #: Epochs between success evaluations during a stage (0 disables evaluation).
     eval_every: int = 10
