@@ -190,6 +190,20 @@ class ReviewConfig:
     n_test_episodes: int = 20
     #: Also test the unadapted base policy on the same init states.
     test_base: bool = True
+    #: Rollout worker processes for review and test episodes (0 = one per core).
+    n_workers: int = 0
+    #: Adaptation-epochs sweep (the paper's Table 2).
+    sweep_adapt_epochs: list[int] = field(default_factory=lambda: [15, 20, 25])
+    #: Selective-weighting sensitivity sweep (the appendix figure): each list is varied on its own
+    #: around the defaults above (one-at-a-time, not a full grid).
+    sweep_low_fracs: list[float] = field(default_factory=lambda: [1 / 16, 1 / 8, 1 / 4])
+    sweep_high_fracs: list[float] = field(default_factory=lambda: [1 / 4, 1 / 3, 1 / 2])
+    sweep_pads: list[int] = field(default_factory=lambda: [5, 15, 25])
+    #: LoRA-FT reference (appendix): adapter rank and scale (scale = alpha / rank), epochs on all of
+    #: the target task's demos after multitask pre-training.
+    lora_rank: int = 8
+    lora_alpha: float = 16.0
+    lora_epochs: int = 20
 
     def alphas(self, suite: str) -> tuple[float, float]:
         if suite not in self.retrieval_weights:
