@@ -1,0 +1,115 @@
+"""The ``lifelong`` console script: the flows' actions without a Prefect server.
+
+Each command is defined next to the code it runs: a module with a command exposes
+``add_cli(subparsers)``, which adds its parser(s) and sets ``func`` (called with the parsed
+namespace; its return value is the exit status, ``None`` meaning 0).  This module only collects
+them, so the CLI and the flows call the same plain functions (no second implementation).
+
+Commands and the modules that define them:
+
+=================  ======================  ==============================================
+command            module                  runs
+=================  ======================  ==============================================
+``generate``       ``pipeline.demos``      scripted-expert demonstrations (resumable)
+``ingest``         ``pipeline.ingest``     demo HDF5 files -> encoders -> the LanceDB memory
+``train``          ``pipeline.lifelong``   the lifelong phase for one suite / algorithm / seed
+``review``         ``pipeline.review``     review + test of deployment scenarios
+``report``         ``pipeline.report``     tables and plots from a run's results
+``memory sql``     ``store.cli``           read-only SQL over the memory's tables
+``memory stats``   ``store.cli``           counts per stage, encoder ids, sizes
+``protocols``      ``pipeline.cli``        print a protocol's RunConfig as JSON
+=================  ======================  ==============================================
+
+Shared options for building a run's config (``--protocol``, ``--suite``, ``--config``,
+``--set FIELD=JSON``) come from ``pipeline.protocols.add_config_arguments``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import sys
+from typing import Sequence
+
+from pipeline.errors import LifelongError
+
+#: Modules that contribute commands, in the order ``--help`` lists them.
+COMMAND_MODULES: tuple[str, ...] = (
+    "pipeline.demos",
+    "pipeline.ingest",
+    "pipeline.lifelong",
+    "pipeline.review",
+    "pipeline.report",
+    "store.cli",
+)
+
+
+def _add_protocols_command(subparsers: argparse._SubParsersAction) -> None:
+    from pipeline.protocols import add_config_arguments, config_from_args
+
+    parser = subparsers.add_parser(
+        "protocols",
+        help="print the RunConfig a protocol gives (JSON)",
+        description="Print the RunConfig of --protocol for --suite with --set overrides applied, as JSON. "
+        "The output can be edited and passed back to any command with --config.",
+    )
+    add_config_arguments(parser)
+
+    def run(args: argparse.Namespace) -> int:
+        print(config_from_args(args).to_json())
+        return 0
+
+    parser.set_defaults(func=run)
+
+
+def build_parser(modules: Sequence[str] = COMMAND_MODULES) -> tuple[argparse.ArgumentParser, list[str]]:
+    """The parser with every available module's commands, and the modules that are not installed.
+
+    A module that does not exist (yet) is reported, not hidden: ``lifelong --help`` lists it as
+    unavailable.  A module that exists but fails to import raises, so a broken import is never
+    mistaken for an absent command.
+    """
+    parser = argparse.ArgumentParser(
+        prog="lifelong",
+        description="Lifelong robot learning with RWLA on LIBERO: generate demos, ingest them into the "
+        "memory, train lifelong, review deployment scenarios, report, inspect the memory.",
+    )
+    subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
+    missing: list[str] = []
+    for name in modules:
+        try:
+            module = importlib.import_module(name)
+        except ModuleNotFoundError as exc:
+            if exc.name == name:
+                missing.append(name)
+                continue
+            raise
+        add_cli = getattr(module, "add_cli", None)
+        if add_cli is None:
+            missing.append(f"{name}.add_cli")
+            continue
+        add_cli(subparsers)
+    _add_protocols_command(subparsers)
+    if missing:
+        parser.epilog = "not available in this checkout: " + ", ".join(missing)
+    return parser, missing
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser, _ = build_parser()
+    args = parser.parse_args(argv)
+    func = getattr(args, "func", None)
+    if func is None:
+        parser.print_help()
+        return 2
+    try:
+        status = func(args)
+    except LifelongError as exc:
+        # Our own errors name the offending thing; a traceback adds nothing for the user.
+        print(f"lifelong {args.command}: error: {exc}", file=sys.stderr)
+        return 1
+    return 0 if status is None else int(status)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
