@@ -1,0 +1,120 @@
+"""Closed-loop rollouts: a real env, the real image encoder and a tiny random policy."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.config import RunConfig
+from pipeline.errors import EncoderMismatchError, ValidationError
+from pipeline.rollout import (
+    EpisodeResult,
+    PolicySource,
+    assert_deploy_init_states,
+    check_encoder_ids,
+    checkpoint_image_encoder_id,
+    cycled,
+    episode_rng,
+    run_episodes,
+    save_policy_module,
+)
+
+
+def tiny_cfg(step_cap: int = 4) -> RunConfig:
+    cfg = RunConfig(suite="libero_object")
+    cfg.policy.n_layers = 1
+    cfg.policy.n_heads = 2
+    cfg.policy.head_dim = 16
+    cfg.policy.mlp_dim = 32
+    cfg.policy.gmm_hidden = 32
+    cfg.policy.gmm_layers = 1
+    cfg.policy.input_mlp_hidden = 32
+    cfg.policy.history = 4
+    cfg.encoder.num_threads = 1
+    cfg.env.step_caps = {s: step_cap for s in cfg.env.step_caps}
+    return cfg
+
+
+def tiny_policy(cfg: RunConfig, dim: int = 1280, seed: int = 0):
+    from models.policy import BCTransformerPolicy
+
+    torch.manual_seed(seed)
+    return BCTransformerPolicy(cfg.policy, agentview_dim=dim, eye_in_hand_dim=dim).eval()
+
+
+def test_deployment_init_states_only():
+    cfg = RunConfig()
+    assert_deploy_init_states([30, 49], cfg, "x")
+    with pytest.raises(ValidationError, match=r"\[0, 29\]"):
+        assert_deploy_init_states([0, 30, 29], cfg, "libero_object/task")
+    with pytest.raises(ValidationError, match="not deployment"):
+        run_episodes("unused.pt", "libero_object", 0, [3], "pick", cfg, n_workers=1)
+
+
+def test_encoder_ids_must_match():
+    check_encoder_ids("enc-a", "enc-a", None, "x")
+    check_encoder_ids("enc-a", None, "enc-a", "x")
+    with pytest.raises(EncoderMismatchError, match="checkpoint"):
+        check_encoder_ids("enc-a", "enc-b", None, "task 0")
+    with pytest.raises(EncoderMismatchError, match="memory store"):
+        check_encoder_ids("enc-a", "enc-a", "enc-c", "task 0")
+    assert checkpoint_image_encoder_id({"image_encoder_id": "e"}) == "e"
+    assert checkpoint_image_encoder_id({"encoders": {"image": "e2"}}) == "e2"
+    assert checkpoint_image_encoder_id({}) is None
+
+
+def test_episode_rng_and_cycling_are_fixed():
+    a = episode_rng(1, "libero_object", 0, 30, 2).integers(1 << 30, size=3)
+    b = episode_rng(1, "libero_object", 0, 30, 2).integers(1 << 30, size=3)
+    c = episode_rng(1, "libero_object", 0, 30, 3).integers(1 << 30, size=3)
+    np.testing.assert_array_equal(a, b)
+    assert not np.array_equal(a, c)
+    assert cycled([30, 31, 32], 5) == [30, 31, 32, 30, 31]
+
+
+def test_policy_module_source_changes_key_with_weights(tmp_path):
+    cfg = tiny_cfg()
+    p = tiny_policy(cfg, dim=8)
+    s1 = save_policy_module(p, {"image_encoder_id": "x"}, tmp_path)
+    s2 = save_policy_module(p, {"image_encoder_id": "x"}, tmp_path)
+    assert s1 == s2
+    with torch.no_grad():
+        next(p.parameters()).add_(1.0)
+    assert save_policy_module(p, {}, tmp_path).key != s1.key
+    with pytest.raises(Exception, match="does not exist"):
+        PolicySource.from_path(tmp_path / "missing.pt")
+
+
+@pytest.mark.sim
+def test_rollout_smoke_real_env_encoder_policy(tmp_path):
+    """A few closed-loop steps on libero_object task 0 with the real EfficientNet-Lite0."""
+    from models.encoders import get_image_encoder
+
+    cfg = tiny_cfg(step_cap=3)
+    encoder = get_image_encoder(cfg.encoder.image_encoder, num_threads=1)
+    policy = tiny_policy(cfg, dim=encoder.dim)
+    source = save_policy_module(policy, {"image_encoder_id": encoder.encoder_id}, tmp_path)
+    lang = np.random.default_rng(0).standard_normal(384).astype(np.float32)
+    results = run_episodes(
+        source, "libero_object", 0, [30], "pick up the thing", cfg, n_workers=1, progress=False,
+        image_encoder_id=encoder.encoder_id, language_emb=lang,
+    )  # fmt: skip
+    assert len(results) == 1
+    r = results[0]
+    assert isinstance(r, EpisodeResult)
+    assert r.init_state_index == 30 and r.length == 3 and r.success is False
+    assert r.agentview_emb.shape == (3, encoder.dim) and r.agentview_emb.dtype == np.float32
+    assert np.isfinite(r.agentview_emb).all()
+    # The same encoder the memory would have used: the first frame equals encoding the reset image.
+    from pipeline.envs import LiberoEnv
+
+    with LiberoEnv("libero_object", 0, msaa_samples=cfg.env.render_msaa_samples) as env:
+        first = encoder.encode(env.reset(30).agentview_rgb[None])[0]
+    np.testing.assert_allclose(r.agentview_emb[0], first, rtol=1e-4, atol=1e-4)
+    # A store made with another encoder is refused.
+    with pytest.raises(EncoderMismatchError):
+        run_episodes(
+            source, "libero_object", 0, [30], "x", cfg, n_workers=1, progress=False,
+            image_encoder_id="some-other-encoder", language_emb=lang,
+        )  # fmt: skip
