@@ -1,0 +1,495 @@
+"""Demonstration storage, the importer, recording and resumable generation.
+
+Storage and scheduling tests use demos made here with real arrays (no sim); the sim tests record
+in the real LIBERO simulator.
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import shutil
+import signal
+import subprocess
+import sys
+import textwrap
+import time
+from pathlib import Path
+
+import h5py
+import numpy as np
+import pytest
+
+from pipeline.config import RunConfig
+from pipeline.demos import (
+    Demo,
+    DemoRecorder,
+    Rollout,
+    demo_file_path,
+    demo_seed,
+    dart_perturb,
+    generate_demos,
+    read_demo_file,
+    read_demo_file_meta,
+    read_demo_index,
+    write_demo_file,
+)
+from pipeline.demos_hdf5 import DemoFileMeta, iter_demo_file, merge_demo_files, open_demo_file
+from pipeline.errors import (
+    DemoFileError,
+    InitStateOutOfRangeError,
+    UnknownSuiteError,
+    UnknownTaskError,
+    ValidationError,
+)
+
+SUITE = "libero_object"
+TASK_NAME = "pick_up_the_alphabet_soup_and_place_it_in_the_basket"
+LANGUAGE = "pick up the alphabet soup and place it in the basket"
+REPO = Path(__file__).resolve().parents[1]
+
+
+def make_demo(rng: np.random.Generator, n_steps: int, init: int | None = 0, size: int = 16, state_dim: int = 11,
+              task_name: str = TASK_NAME, suite: str = SUITE) -> Demo:
+    return Demo(
+        agentview_rgb=rng.integers(0, 256, (n_steps, size, size, 3), dtype=np.uint8),
+        eye_in_hand_rgb=rng.integers(0, 256, (n_steps, size, size, 3), dtype=np.uint8),
+        joint_states=rng.normal(size=(n_steps, 7)),
+        gripper_states=rng.normal(size=(n_steps, 2)),
+        ee_pos=rng.normal(size=(n_steps, 3)),
+        ee_ori=rng.normal(size=(n_steps, 3)),
+        actions=rng.uniform(-1, 1, size=(n_steps, 7)),
+        states=rng.normal(size=(n_steps, state_dim)),
+        executed_actions=rng.uniform(-1, 1, size=(n_steps, 7)),
+        language=LANGUAGE,
+        suite=suite,
+        task_name=task_name,
+        init_state_index=init,
+        expert_seed=1234 + (init or 0),
+        dart_noise_std=0.05,
+    )
+
+
+ARRAY_FIELDS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", "ee_pos", "ee_ori",
+                "actions", "states")
+
+
+def assert_same_demo(a: Demo, b: Demo, executed: bool = True) -> None:
+    for name in ARRAY_FIELDS + (("executed_actions",) if executed else ()):
+        x, y = getattr(a, name), getattr(b, name)
+        assert x.dtype == y.dtype, name
+        np.testing.assert_array_equal(x, y, err_msg=name)
+    assert (a.language, a.suite, a.task_name, a.init_state_index) == (b.language, b.suite, b.task_name, b.init_state_index)
+
+
+# --------------------------------------------------------------------------------------------
+# Demo validation
+# --------------------------------------------------------------------------------------------
+
+
+def test_demo_validation_names_the_field():
+    rng = np.random.default_rng(0)
+    good = make_demo(rng, 4)
+    cases = {
+        "agentview_rgb": dict(agentview_rgb=good.agentview_rgb.astype(np.float32)),
+        "eye_in_hand_rgb": dict(eye_in_hand_rgb=good.eye_in_hand_rgb[..., :2]),
+        "joint_states": dict(joint_states=np.zeros((4, 6))),
+        "actions": dict(actions=np.where(np.eye(4, 7) > 0, np.nan, 0.0)),
+        "states": dict(states=np.full((4, 11), np.inf)),
+        "gripper_states": dict(gripper_states=np.zeros((3, 2))),  # wrong length
+        "language": dict(language="  "),
+        "init_state_index": dict(init_state_index=-2),
+    }
+    fields = {name: getattr(good, name) for name in (*ARRAY_FIELDS, "language", "suite", "task_name", "init_state_index")}
+    for name, bad in cases.items():
+        with pytest.raises(ValidationError, match=name):
+            Demo(**(fields | bad))
+    # float32 low-dim data is accepted and stored as float64
+    demo = Demo(**(fields | {"joint_states": good.joint_states.astype(np.float32)}))
+    assert demo.joint_states.dtype == np.float64
+
+
+def test_dart_perturb_clips_and_keeps_clean_when_off():
+    rng = np.random.default_rng(0)
+    clean = np.array([0.99, -0.99, 0.0, 0.2, 0.0, 0.0, 1.0])
+    np.testing.assert_array_equal(dart_perturb(clean, 0.0, rng), clean)
+    noisy = np.stack([dart_perturb(clean, 0.3, rng) for _ in range(2000)])
+    assert noisy.min() >= -1.0 and noisy.max() <= 1.0
+    assert abs(np.std(noisy[:, 2]) - 0.3) < 0.03  # unclipped dims carry the requested std
+    assert demo_seed(1, SUITE, 0, 3) == demo_seed(1, SUITE, 0, 3) != demo_seed(1, SUITE, 0, 4)
+
+
+# --------------------------------------------------------------------------------------------
+# HDF5 round trip and LIBERO's layout
+# --------------------------------------------------------------------------------------------
+
+
+def test_hdf5_round_trip(tmp_path):
+    rng = np.random.default_rng(1)
+    demos = [make_demo(rng, n, init=i) for i, n in zip((3, 0, 7), (5, 9, 1))]
+    path = write_demo_file(tmp_path / "x" / f"{TASK_NAME}_demo.hdf5", demos)
+    back = read_demo_file(path)
+    assert [d.key for d in back] == ["demo_0", "demo_1", "demo_2"]
+    for a, b in zip(demos, back):
+        assert_same_demo(a, b)
+        assert b.expert_seed == a.expert_seed and b.dart_noise_std == a.dart_noise_std
+        np.testing.assert_array_equal(b.dones, np.eye(len(a))[-1].astype(np.uint8))
+    # LIBERO's keys and attributes are there for LIBERO's own loaders
+    with h5py.File(path) as f:
+        data = f["data"]
+        assert json.loads(data.attrs["problem_info"])["language_instruction"] == LANGUAGE
+        assert data.attrs["total"] == 15 and data.attrs["num_demos"] == 3
+        assert data["demo_1"].attrs["num_samples"] == 9
+        np.testing.assert_array_equal(data["demo_1/obs/ee_states"][()], demos[1].ee_states)
+        np.testing.assert_array_equal(data["demo_1"].attrs["init_state"], demos[1].states[0])
+        assert data["demo_0/obs/agentview_rgb"].dtype == np.uint8
+    assert [(e.key, e.num_samples, e.init_state_index) for e in read_demo_index(path)] == [
+        ("demo_0", 5, 3), ("demo_1", 9, 0), ("demo_2", 1, 7)]
+    with open_demo_file(path) as reader:  # lazy reading, one demo at a time
+        assert len(reader) == 3 and reader.meta.ours and reader.meta.task_name == TASK_NAME
+        assert_same_demo(reader.read("demo_2"), demos[2])
+    assert sum(1 for _ in iter_demo_file(path)) == 3
+
+
+def test_merge_copies_demos_without_decoding(tmp_path):
+    rng = np.random.default_rng(2)
+    a, b = make_demo(rng, 4, init=5), make_demo(rng, 6, init=2)
+    pa, pb = write_demo_file(tmp_path / "a.hdf5", [a]), write_demo_file(tmp_path / "b.hdf5", [b])
+    merged = merge_demo_files([(pb, "demo_0"), (pa, "demo_0")], tmp_path / "m.hdf5", read_demo_file_meta(pa))
+    back = read_demo_file(merged)
+    assert_same_demo(back[0], b)
+    assert_same_demo(back[1], a)
+    with h5py.File(merged) as f:
+        assert f["data"].attrs["total"] == 10
+
+
+def write_official_libero_file(path: Path, rng: np.random.Generator, n_demos: int, with_ee_split: bool) -> list[dict]:
+    """A file built the way LIBERO's scripts/create_dataset.py builds its datasets."""
+    bddl = f"/somewhere/libero/libero/bddl_files/libero_object/{TASK_NAME}.bddl"
+    episodes = []
+    with h5py.File(path, "w") as f:
+        grp = f.create_group("data")
+        grp.attrs["env_name"] = "Libero_Floor_Manipulation"
+        grp.attrs["problem_info"] = json.dumps({"problem_name": "libero_floor_manipulation",
+                                                "domain_name": "robosuite",
+                                                "language_instruction": "pick the alphabet soup and place it in the basket"})
+        grp.attrs["macros_image_convention"] = "opengl"
+        grp.attrs["bddl_file_name"] = bddl
+        grp.attrs["bddl_file_content"] = "(define (problem LIBERO_Floor_Manipulation))"
+        grp.attrs["env_args"] = json.dumps({"type": 1, "env_name": "Libero_Floor_Manipulation", "env_kwargs": {}})
+        total = 0
+        for i in range(n_demos):
+            n = int(rng.integers(3, 8))
+            ep = {
+                "agentview_rgb": rng.integers(0, 256, (n, 12, 12, 3), dtype=np.uint8),
+                "eye_in_hand_rgb": rng.integers(0, 256, (n, 12, 12, 3), dtype=np.uint8),
+                "joint_states": rng.normal(size=(n, 7)),
+                "gripper_states": rng.normal(size=(n, 2)),
+                "ee_states": rng.normal(size=(n, 6)),
+                "actions": rng.uniform(-1, 1, (n, 7)),
+                "states": rng.normal(size=(n, 9)),
+            }
+            episodes.append(ep)
+            g = grp.create_group(f"demo_{i}")
+            obs = g.create_group("obs")
+            for key in ("gripper_states", "joint_states", "ee_states", "agentview_rgb", "eye_in_hand_rgb"):
+                obs.create_dataset(key, data=ep[key])
+            if with_ee_split:
+                obs.create_dataset("ee_pos", data=ep["ee_states"][:, :3])
+                obs.create_dataset("ee_ori", data=ep["ee_states"][:, 3:])
+            g.create_dataset("actions", data=ep["actions"])
+            g.create_dataset("states", data=ep["states"])
+            g.create_dataset("robot_states", data=rng.normal(size=(n, 9)))
+            dones = np.zeros(n, dtype=np.uint8)
+            dones[-1] = 1
+            g.create_dataset("rewards", data=dones)
+            g.create_dataset("dones", data=dones)
+            g.attrs["num_samples"] = n
+            g.attrs["model_file"] = "<mujoco/>"
+            g.attrs["init_state"] = ep["states"][0]
+            total += n
+        grp.attrs["num_demos"] = n_demos
+        grp.attrs["total"] = total
+    return episodes
+
+
+@pytest.mark.parametrize("with_ee_split", [True, False])
+def test_importer_reads_official_libero_layout(tmp_path, with_ee_split):
+    rng = np.random.default_rng(3)
+    path = tmp_path / f"{TASK_NAME}_demo.hdf5"
+    episodes = write_official_libero_file(path, rng, n_demos=12, with_ee_split=with_ee_split)
+    demos = read_demo_file(path)
+    # demo_10 and demo_11 come after demo_9 (numeric, not lexicographic, order)
+    assert [d.key for d in demos] == [f"demo_{i}" for i in range(12)]
+    for ep, demo in zip(episodes, demos):
+        for key in ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", "actions", "states"):
+            np.testing.assert_array_equal(getattr(demo, key), ep[key], err_msg=key)
+        np.testing.assert_array_equal(demo.ee_pos, ep["ee_states"][:, :3])
+        np.testing.assert_array_equal(demo.ee_ori, ep["ee_states"][:, 3:])
+        assert demo.language == "pick the alphabet soup and place it in the basket"  # from problem_info
+        assert (demo.suite, demo.task_name, demo.init_state_index) == (SUITE, TASK_NAME, None)
+        assert demo.executed_actions is None and demo.expert_seed is None
+    assert not read_demo_file_meta(path).ours
+
+
+# --------------------------------------------------------------------------------------------
+# Bad input
+# --------------------------------------------------------------------------------------------
+
+
+def test_missing_and_non_hdf5_files(tmp_path):
+    with pytest.raises(DemoFileError, match="does not exist"):
+        read_demo_file(tmp_path / "nope.hdf5")
+    text = tmp_path / "text.hdf5"
+    text.write_text("not hdf5 at all")
+    with pytest.raises(DemoFileError, match="not an HDF5 file"):
+        read_demo_file(text)
+    with h5py.File(tmp_path / "other.hdf5", "w") as f:
+        f.create_dataset("x", data=np.zeros(3))
+    with pytest.raises(DemoFileError, match="missing group 'data'"):
+        read_demo_file(tmp_path / "other.hdf5")
+
+
+def test_truncated_files_fail_clearly_at_every_offset(tmp_path):
+    rng = np.random.default_rng(4)
+    path = write_demo_file(tmp_path / "full.hdf5", [make_demo(rng, 6, init=i) for i in range(3)])
+    size = path.stat().st_size
+    for offset in (0, 8, 512, 4096, size // 3, size // 2, size - 100, size - 1):
+        cut = tmp_path / f"cut_{offset}.hdf5"
+        shutil.copy(path, cut)
+        os.truncate(cut, offset)
+        with pytest.raises(DemoFileError, match=str(cut.name)):
+            read_demo_file(cut)
+
+
+def test_corrupted_bytes_never_read_back_silently_different(tmp_path):
+    rng = np.random.default_rng(5)
+    demos = [make_demo(rng, 6, init=i) for i in range(2)]
+    path = write_demo_file(tmp_path / "good.hdf5", demos, compression=None)
+    raw = path.read_bytes()
+    n_errors = 0
+    for offset in np.linspace(2048, len(raw) - 64, 25).astype(int):
+        bad = tmp_path / "bad.hdf5"
+        bad.write_bytes(raw[:offset] + bytes(b ^ 0xFF for b in raw[offset:offset + 16]) + raw[offset + 16:])
+        try:
+            back = read_demo_file(bad)
+        except DemoFileError:
+            n_errors += 1
+            continue
+        for a, b in zip(demos, back):  # the flip hit unused bytes: data must be intact
+            assert_same_demo(a, b)
+    assert n_errors > 0
+
+
+def test_missing_keys_and_mismatched_lengths_name_the_problem(tmp_path):
+    rng = np.random.default_rng(6)
+    path = write_demo_file(tmp_path / "good.hdf5", [make_demo(rng, 5, init=i) for i in range(2)])
+
+    def broken(name: str, edit) -> Path:
+        target = tmp_path / f"{name}.hdf5"
+        shutil.copy(path, target)
+        with h5py.File(target, "a") as f:
+            edit(f["data"])
+        return target
+
+    with pytest.raises(DemoFileError, match=r"demo_1: missing key 'obs/joint_states'"):
+        read_demo_file(broken("nojoint", lambda d: d["demo_1/obs"].__delitem__("joint_states")))
+    with pytest.raises(DemoFileError, match=r"demo_0: missing key 'actions'"):
+        read_demo_file(broken("noactions", lambda d: d["demo_0"].__delitem__("actions")))
+
+    def drop_ee(d):
+        for key in ("ee_pos", "ee_states"):
+            del d[f"demo_0/obs/{key}"]
+
+    with pytest.raises(DemoFileError, match=r"demo_0: missing key 'obs/ee_pos'"):
+        read_demo_file(broken("noee", drop_ee))
+
+    def shorten_states(d):
+        states = d["demo_1/states"][()]
+        del d["demo_1/states"]
+        d["demo_1"].create_dataset("states", data=states[:3])
+
+    with pytest.raises(DemoFileError, match=r"demo_1: invalid demo: .*'states': 3"):
+        read_demo_file(broken("short", shorten_states))
+    with pytest.raises(DemoFileError, match="problem_info"):
+        read_demo_file(broken("noinfo", lambda d: d.attrs.__delitem__("problem_info")))
+    with pytest.raises(DemoFileError, match="no demo_<i> groups"):
+        read_demo_file(broken("empty", lambda d: [d.__delitem__(k) for k in list(d.keys())]))
+
+
+def test_unknown_suite_task_and_init_index():
+    cfg = RunConfig()
+    with pytest.raises(UnknownSuiteError, match="libero_nope"):
+        DemoRecorder("libero_nope", 0, cfg)
+    with pytest.raises(UnknownTaskError, match="99"):
+        DemoRecorder(SUITE, 99, cfg)
+    with pytest.raises(UnknownTaskError, match="no_such_task"):
+        generate_demos(SUITE, ["no_such_task"], cfg, progress=False)
+    recorder = DemoRecorder(SUITE, 0, cfg)
+    with pytest.raises(InitStateOutOfRangeError, match="got 50"):
+        recorder.rollout(50, seed=0)  # raised before any env is built
+    assert recorder._sim_env is None
+
+
+def test_empty_or_foreign_demo_lists_are_refused(tmp_path):
+    rng = np.random.default_rng(7)
+    with pytest.raises(ValidationError, match="no demos"):
+        write_demo_file(tmp_path / "e.hdf5", [])
+    with pytest.raises(ValidationError, match="demo 1 is of"):
+        write_demo_file(tmp_path / "m.hdf5", [make_demo(rng, 3), make_demo(rng, 3, task_name="other_task")])
+    assert not (tmp_path / "m.hdf5").exists() and not list(tmp_path.glob(".*.tmp"))
+
+
+# --------------------------------------------------------------------------------------------
+# Killed midway
+# --------------------------------------------------------------------------------------------
+
+KILL_SCRIPT = textwrap.dedent(
+    """
+    import sys, time
+    import h5py, numpy as np
+    sys.path.insert(0, {tests!r})
+    from test_demos import make_demo
+    from pipeline.demos import write_demo_file
+    path = {path!r}
+    rng = np.random.default_rng(0)
+    write_demo_file(path, [make_demo(rng, 4, init=0)])          # the previous, complete file
+    original = h5py.Group.create_dataset
+    calls = []
+    def slow_create(self, *args, **kwargs):                    # slow the next write down
+        calls.append(1)
+        if len(calls) == 3:
+            print("WRITING", flush=True)
+            time.sleep(60)
+        return original(self, *args, **kwargs)
+    h5py.Group.create_dataset = slow_create
+    write_demo_file(path, [make_demo(rng, 8, init=i) for i in range(5)])
+    """
+)
+
+
+def test_killed_while_writing_leaves_previous_complete_file(tmp_path):
+    path = tmp_path / "task_demo.hdf5"
+    script = KILL_SCRIPT.format(tests=str(Path(__file__).parent), path=str(path))
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, stdout=subprocess.PIPE, text=True)
+    try:
+        line = proc.stdout.readline()
+        assert line.strip() == "WRITING", line
+        temps = list(tmp_path.glob(".*.tmp"))
+        assert len(temps) == 1  # the new file is being written under a temp name
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    demos = read_demo_file(path)
+    assert len(demos) == 1 and len(demos[0]) == 4  # the previous file, complete
+
+
+# --------------------------------------------------------------------------------------------
+# Generation: resume, deployment init states, failures (real files, a synthetic recorder)
+# --------------------------------------------------------------------------------------------
+
+
+class SyntheticRecorder:
+    """Records random demos instead of running the sim (the scheduler and the files are real).
+
+    Fails deterministically on init states divisible by 4, and logs every request to a file next
+    to the demos so the test can see which init states were ever asked for."""
+
+    def __init__(self, suite: str, task_index: int, cfg: RunConfig) -> None:
+        from pipeline.suites import get_task
+
+        self.task = get_task(suite, task_index)
+        self.log = Path(cfg.demos.out_dir) / f"requests_{os.getpid()}.txt"
+
+    def record(self, init: int, seed: int):
+        with open(self.log, "a") as handle:
+            handle.write(f"{self.task.index} {init}\n")
+        rng = np.random.default_rng(seed)
+        n = 3 + init % 5
+        rollout = Rollout(states=rng.normal(size=(n, 5)), actions=np.zeros((n, 7)), executed_actions=np.zeros((n, 7)),
+                          success=init % 4 != 0, success_step=None if init % 4 == 0 else n - 1, finished=True)
+        if not rollout.kept:
+            return None, rollout
+        demo = make_demo(rng, n, init=init, task_name=self.task.name, suite=self.task.suite)
+        demo.language = self.task.language
+        return demo, rollout
+
+    def close(self) -> None:
+        pass
+
+
+def requested(out_dir: Path) -> list[tuple[int, int]]:
+    pairs = []
+    for log in out_dir.glob("requests_*.txt"):
+        pairs += [tuple(map(int, line.split())) for line in log.read_text().split("\n") if line]
+    return pairs
+
+
+def generation_cfg(out_dir: Path, n_demos: int, n_workers: int = 1) -> RunConfig:
+    cfg = RunConfig()
+    cfg.demos.out_dir = str(out_dir)
+    cfg.demos.n_demos_per_task = n_demos
+    cfg.demos.n_workers = n_workers
+    cfg.env.deploy_init_states = list(range(0, 10)) + list(range(20, 50))  # train: 10..19
+    return cfg
+
+
+def test_generation_resumes_and_never_uses_deployment_init_states(tmp_path):
+    cfg = generation_cfg(tmp_path, n_demos=3)
+    report = generate_demos(SUITE, [0], cfg, progress=False, recorder_factory=SyntheticRecorder)
+    task = report.tasks[0]
+    # train init states are 10..19; the recorder fails on 12 and 16, so the run moves on to 13
+    assert (task.written, task.skipped, task.failed, task.n_demos) == (3, 0, 1, 3)
+    assert task.failed_init_states == [12]
+    path = demo_file_path(tmp_path, SUITE, TASK_NAME)
+    assert [e.init_state_index for e in read_demo_index(path)] == [10, 11, 13]
+    assert not list((tmp_path / SUITE / ".parts" / TASK_NAME).glob("*.hdf5"))  # shards merged
+    n_requests = len(requested(tmp_path))
+
+    again = generate_demos(SUITE, [0], cfg, progress=False, recorder_factory=SyntheticRecorder).tasks[0]
+    assert (again.written, again.skipped) == (0, 3)
+    assert len(requested(tmp_path)) == n_requests  # nothing was recorded again
+
+    # A run killed after writing a shard (and mid-way through another write) resumes from it.
+    cfg.demos.n_demos_per_task = 6
+    shard_dir = tmp_path / SUITE / ".parts" / TASK_NAME
+    rng = np.random.default_rng(demo_seed(cfg.seed, SUITE, 0, 15))
+    write_demo_file(shard_dir / "init_15.hdf5", [make_demo(rng, 4, init=15)], read_demo_file_meta(path))
+    (shard_dir / ".init_17.hdf5.abc.tmp").write_bytes(b"half a file")
+    more = generate_demos(SUITE, [0], cfg, progress=False, recorder_factory=SyntheticRecorder).tasks[0]
+    assert (more.written, more.skipped, more.n_demos) == (2, 4, 6)
+    assert [e.init_state_index for e in read_demo_index(path)] == [10, 11, 13, 14, 15, 17]
+    assert not list(shard_dir.glob(".*.tmp"))
+
+    asked = requested(tmp_path)
+    assert {init for _, init in asked} <= set(cfg.env.train_init_states())
+    assert not {init for _, init in asked} & set(cfg.env.deploy_init_states)
+    assert len(asked) == len(set(asked))  # no init state was recorded twice
+
+    # Exhausting the train init states is reported, not looped on.
+    cfg.demos.n_demos_per_task = 20
+    short = generate_demos(SUITE, [0], cfg, progress=False, recorder_factory=SyntheticRecorder).tasks[0]
+    assert not short.complete and (short.n_demos, short.failed) == (8, 2)  # 10 train states, 2 fail
+
+
+def test_generation_refuses_to_mix_settings(tmp_path):
+    cfg = generation_cfg(tmp_path, n_demos=1)
+    generate_demos(SUITE, [0], cfg, progress=False, recorder_factory=SyntheticRecorder)
+    cfg.demos.dart_noise_std = 0.1
+    cfg.demos.n_demos_per_task = 2
+    with pytest.raises(DemoFileError, match="dart_noise_std"):
+        generate_demos(SUITE, [0], cfg, progress=False, recorder_factory=SyntheticRecorder)
+
+
+def test_generation_in_parallel_processes(tmp_path):
+    """Two spawned workers share two tasks; each task file ends up complete and ordered."""
+    cfg = generation_cfg(tmp_path, n_demos=2, n_workers=2)
+    report = generate_demos(SUITE, [0, 1], cfg, progress=False, recorder_factory=SyntheticRecorder)
+    assert [t.n_demos for t in report.tasks] == [2, 2]
+    logs = list(tmp_path.glob("requests_*.txt"))
+    assert logs and f"requests_{os.getpid()}.txt" not in {p.name for p in logs}  # recorded in workers
+    for t in report.tasks:
+        inits = [e.init_state_index for e in read_demo_index(t.path)]
+        assert inits == sorted(inits) and not set(inits) & set(cfg.env.deploy_init_states)
