@@ -1,0 +1,550 @@
+"""The reviewing and testing phases of RWLA: retrieval-based weighted local adaptation.
+
+For one deployment scenario (suite, task, deployment init states, description) and the base
+policy theta with its memory M (issue 5, section 1):
+
+1. ``n_review_rollouts`` episodes with theta; each keeps its success and per-step agentview
+   embeddings (``pipeline.rollout``).
+2. Retrieve ``k`` demos from M with D_R: the scene key is the scenario's initial agentview
+   embedding (the first frame of the first review rollout, i.e. what the robot sees at deployment,
+   encoded exactly like a demo's scene key), the language key is the description's MiniLM
+   embedding; ``(alpha_v, alpha_l) = cfg.review.alphas(suite)``.
+3. Weights of every retrieved demo from up to ``max_failed_rollouts`` failed rollouts
+   (``pipeline.weighting``; ``weighting="rula"`` = uniform).
+4. Local adaptation: a deep copy of theta is fine-tuned for ``adapt_epochs`` on the retrieved
+   demos with the per-frame weighted loss, through ``pipeline.train.train_epochs`` (the training
+   loop and optimiser settings of the lifelong phase; there is no second loop).  theta is never
+   modified: every scenario starts from the same weights (``ReviewResult.start_digest``).
+5. ``n_test_episodes`` with the adapted copy and, with ``test_base``, with theta on the same init
+   states, so that before/after is paired per episode.
+
+Scenario init states: review rollouts use the first ``n_review_rollouts`` of
+``EnvConfig.deploy_init_states`` and tests the first ``n_test_episodes`` (cycled when longer);
+both only ever use deployment init states (asserted in ``pipeline.rollout``).
+
+Variants are config switches: ``review.weighting`` ("rwla" / "rula"), the base checkpoint's
+algorithm (ER or AGEM: ``ER-RWLA``, ``AGEM-RWLA``), the sensitivity sweep of
+``low_frac``/``high_frac``/``pad`` and the adaptation-epochs sweep.  ``review_variants`` runs several
+of them on one scenario and shares what does not depend on the variant (review rollouts, retrieval,
+base-policy tests).
+"""
+
+from __future__ import annotations
+
+import argparse
+import copy
+import dataclasses
+import hashlib
+import json
+import os
+import tempfile
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Sequence
+
+import numpy as np
+
+from pipeline.config import ReviewConfig, RunConfig
+from pipeline.errors import StoreError, ValidationError
+from pipeline.rollout import (
+    EpisodeResult,
+    PolicySource,
+    RolloutPool,
+    cycled,
+    describe_language,
+    load_policy_source,
+    run_episodes,
+    save_policy_module,
+    success_rate,
+)
+from pipeline.weighting import WeightingResult, demo_weighting, embedding_distance_matrix
+
+
+@dataclass(frozen=True)
+class Scenario:
+    suite: str
+    task: int
+    task_name: str
+    description: str
+    review_init_states: tuple[int, ...]
+    test_init_states: tuple[int, ...]
+
+
+def make_scenario(suite: str, task: int | str, cfg: RunConfig, description: str | None = None) -> Scenario:
+    """The deployment scenario of a task: deployment init states and (default) its instruction."""
+    from pipeline.suites import get_task
+
+    info = get_task(suite, task)
+    return Scenario(
+        suite=suite,
+        task=info.index,
+        task_name=info.name,
+        description=description if description is not None else info.language,
+        review_init_states=tuple(cycled(cfg.env.deploy_init_states, cfg.review.n_review_rollouts)),
+        test_init_states=tuple(cycled(cfg.env.deploy_init_states, cfg.review.n_test_episodes)),
+    )
+
+
+@dataclass
+class ReviewData:
+    """What the base policy's review produced; shared by every variant of one scenario."""
+
+    scenario: Scenario
+    review_episodes: list[EpisodeResult]
+    scene_emb: np.ndarray
+    lang_emb: np.ndarray
+    retrieved: list[Any]  #: store.retrieve results (demo_id, distance, ...)
+    demo_embs: dict[str, np.ndarray]  #: retrieved demo id -> (Td, Dv) agentview embeddings
+    frames: Any  #: FrameArrays of the retrieved demos
+    retrieval_accuracy: float
+    gt_tasks: dict[str, str]  #: metric only: demo id -> ground-truth task
+    base_tests: list[EpisodeResult] | None = None
+    wall_s: float = 0.0
+
+    @property
+    def failed_embs(self) -> list[np.ndarray]:
+        return [e.agentview_emb for e in self.review_episodes if not e.success]
+
+
+@dataclass
+class ReviewResult:
+    method: str  #: e.g. "ER-RWLA", "ER-RULA", "AGEM-RWLA"
+    base_method: str  #: e.g. "ER"
+    seed: int
+    suite: str
+    task: int
+    task_name: str
+    description: str
+    weighting: str
+    adapt_epochs: int
+    low_frac: float
+    high_frac: float
+    pad: int
+    review_init_states: list[int]
+    review_successes: list[bool]
+    retrieved_ids: list[str]
+    retrieved_distances: list[float]
+    retrieval_accuracy: float
+    n_failed_used: int
+    n_no_band: int  #: demo/failed-rollout pairs without a separation band (uniform for that pair)
+    test_init_states: list[int]
+    adapted_successes: list[bool]
+    base_successes: list[bool] | None
+    adapted_asr: float
+    base_asr: float | None
+    start_digest: str  #: digest of the weights adaptation started from (= theta's, every scenario)
+    adapt_losses: list[float] = field(default_factory=list)
+    wall_s: dict[str, float] = field(default_factory=dict)
+    #: For plots (not in the JSON summary): demo id -> weights, and one demo/rollout EDM example.
+    weights: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
+    segments: dict[str, list] = field(default_factory=dict, repr=False)
+    edm_example: np.ndarray | None = field(default=None, repr=False)
+    edm_example_demo: str | None = None
+
+    def summary(self) -> dict[str, Any]:
+        out = dataclasses.asdict(self)
+        for key in ("weights", "edm_example"):
+            out.pop(key)
+        out["segments"] = {k: [list(s) if s else None for s in v] for k, v in self.segments.items()}
+        return out
+
+    def write(self, directory: str | os.PathLike) -> Path:
+        """``<dir>/<task_name>.json`` (numbers) + ``<task_name>.npz`` (weights, EDM example)."""
+        directory = Path(directory)
+        directory.mkdir(parents=True, exist_ok=True)
+        path = directory / f"{self.task_name}.json"
+        _atomic_write_text(path, json.dumps(self.summary(), indent=2, default=_json_default))
+        arrays = {f"weights/{k}": v for k, v in self.weights.items()}
+        if self.edm_example is not None:
+            arrays["edm_example"] = self.edm_example
+        tmp = directory / f".{self.task_name}.tmp.npz"
+        np.savez_compressed(tmp, **arrays)
+        os.replace(tmp, directory / f"{self.task_name}.npz")
+        return path
+
+
+def _json_default(obj: Any) -> Any:
+    if isinstance(obj, np.generic):
+        return obj.item()
+    if isinstance(obj, np.ndarray):
+        return obj.tolist()
+    raise TypeError(f"not JSON serialisable: {type(obj).__name__}")
+
+
+def _atomic_write_text(path: Path, text: str) -> None:
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(text)
+    os.replace(tmp, path)
+
+
+def load_review_results(directory: str | os.PathLike) -> list[dict[str, Any]]:
+    """Every ReviewResult summary JSON under ``directory`` (recursively)."""
+    return [json.loads(p.read_text()) for p in sorted(Path(directory).rglob("*.json")) if _is_review_json(p)]
+
+
+def _is_review_json(path: Path) -> bool:
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, json.JSONDecodeError):
+        return False
+    return isinstance(data, dict) and "adapted_asr" in data and "method" in data
+
+
+# ------------------------------------------------------------------------------------------------
+# Pieces
+# ------------------------------------------------------------------------------------------------
+
+
+def param_digest(policy) -> str:
+    """SHA-256 over every parameter and buffer (name, dtype, shape, bytes): equal iff bit-identical."""
+    import torch
+
+    h = hashlib.sha256()
+    for name, tensor in sorted(policy.state_dict().items()):
+        t = tensor.detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())  # raw bytes of any dtype
+    return h.hexdigest()
+
+
+def gt_tasks_of(store, demo_ids: Sequence[str]) -> dict[str, str]:
+    """Metric only: each demo's ground-truth task label ("<suite>/<task_name>")."""
+    return dict(zip(demo_ids, store.gt_tasks_for_metrics(list(demo_ids))))
+
+
+def is_task(gt_task: str, suite: str, task_name: str) -> bool:
+    """Whether a ``gt_task`` value names this task ("<task>" or "<suite>/<task>")."""
+    return gt_task in (task_name, f"{suite}/{task_name}")
+
+
+def retrieval_accuracy(gt_tasks: Sequence[str], suite: str, task_name: str) -> float:
+    """Fraction of retrieved demos whose ground-truth task is the deployment task (metric only)."""
+    if not gt_tasks:
+        return float("nan")
+    return float(np.mean([is_task(g, suite, task_name) for g in gt_tasks]))
+
+
+def per_demo_embeddings(frames, demo_ids: Sequence[str]) -> dict[str, np.ndarray]:
+    """Agentview embeddings of each demo, in frame order, from FrameArrays."""
+    ids = np.asarray(frames.demo_id).astype(str)
+    order = np.lexsort((np.asarray(frames.frame_index), ids))
+    out = {}
+    for demo_id in demo_ids:
+        rows = order[ids[order] == demo_id]
+        if len(rows) == 0:
+            raise StoreError(f"retrieved demo {demo_id!r} has no frames in the store")
+        out[demo_id] = np.asarray(frames.agentview[rows], dtype=np.float32)
+    return out
+
+
+def compute_weights(data: ReviewData, review_cfg: ReviewConfig) -> dict[str, WeightingResult]:
+    """Weights of every retrieved demo under ``review_cfg`` from the review's failed rollouts."""
+    failed = data.failed_embs
+    return {d: demo_weighting(emb, failed, review_cfg) for d, emb in data.demo_embs.items()}
+
+
+def adapt_policy(
+    base_policy, frames, weights: dict[str, np.ndarray], cfg: RunConfig, epochs: int, seed: int, progress: bool = False
+):
+    """Fine-tune a deep copy of ``base_policy`` on ``frames`` with per-frame ``weights``.
+
+    Uses the lifelong phase's ``train_epochs`` (same optimiser settings).  Returns
+    ``(adapted copy, losses)``; ``base_policy`` is left untouched.
+    """
+    import torch
+
+    from pipeline.data import WindowDataset
+    from pipeline.train import train_epochs
+
+    adapted = copy.deepcopy(base_policy)
+    adapted.train()
+    torch.manual_seed(seed)
+    dataset = WindowDataset(frames, cfg.policy.history, weights=weights, proprio_keys=cfg.policy.proprio_keys)
+    result = train_epochs(
+        adapted, dataset, cfg.train, epochs, np.random.default_rng(seed), progress=progress, desc="adapt"
+    )
+    adapted.eval()
+    return adapted, [float(x) for x in result.epoch_losses]
+
+
+def scenario_seed(cfg: RunConfig, scenario: Scenario) -> int:
+    """The adaptation seed of one scenario: fixed by the run seed and the task."""
+    salt = int.from_bytes(hashlib.sha256(f"{scenario.suite}/{scenario.task_name}".encode()).digest()[:4], "little")
+    return int(np.random.SeedSequence([cfg.seed, salt]).generate_state(1)[0])
+
+
+def method_names(meta: dict[str, Any], cfg: RunConfig) -> tuple[str, str]:
+    """("ER", "ER-RWLA") from the base checkpoint's algorithm and the weighting."""
+    base = str(meta.get("algorithm") or cfg.train.algorithm).upper()
+    return base, f"{base}-{cfg.review.weighting.upper()}"
+
+
+# ------------------------------------------------------------------------------------------------
+# The review
+# ------------------------------------------------------------------------------------------------
+
+
+def collect_review(
+    base: PolicySource, store, scenario: Scenario, cfg: RunConfig, pool: RolloutPool, progress: bool = True
+) -> ReviewData:
+    """Steps 1-2 (and the base-policy tests of step 5): everything that does not depend on the variant."""
+    start = time.perf_counter()
+    lang_emb = describe_language(scenario.description)
+    enc_id = getattr(store, "image_encoder_id", None)
+    episodes = run_episodes(
+        base, scenario.suite, scenario.task, list(scenario.review_init_states), scenario.description, cfg,
+        progress=progress, image_encoder_id=enc_id, pool=pool, language_emb=lang_emb,
+    )  # fmt: skip
+    if not episodes:
+        raise ValidationError(f"{scenario.task_name}: n_review_rollouts must be >= 1 to get a scene key")
+    scene_emb = episodes[0].agentview_emb[0]
+    alpha_v, alpha_l = cfg.review.alphas(scenario.suite)
+    retrieved = store.retrieve(scene_emb, lang_emb, k=cfg.review.k, alpha_v=alpha_v, alpha_l=alpha_l)
+    if not retrieved:
+        raise StoreError(f"retrieval for {scenario.task_name} returned no demos: the memory M is empty")
+    ids = [r.demo_id for r in retrieved]
+    frames = store.load_frames(ids)
+    gt = gt_tasks_of(store, ids)
+    base_tests = None
+    if cfg.review.test_base:
+        base_tests = run_episodes(
+            base, scenario.suite, scenario.task, list(scenario.test_init_states), scenario.description, cfg,
+            progress=progress, image_encoder_id=enc_id, pool=pool, language_emb=lang_emb,
+        )  # fmt: skip
+    return ReviewData(
+        scenario=scenario,
+        review_episodes=episodes,
+        scene_emb=scene_emb,
+        lang_emb=lang_emb,
+        retrieved=retrieved,
+        demo_embs=per_demo_embeddings(frames, ids),
+        frames=frames,
+        retrieval_accuracy=retrieval_accuracy([gt[d] for d in ids], scenario.suite, scenario.task_name),
+        gt_tasks=gt,
+        base_tests=base_tests,
+        wall_s=time.perf_counter() - start,
+    )
+
+
+def adapt_and_test(
+    base_policy,
+    meta: dict[str, Any],
+    data: ReviewData,
+    cfg: RunConfig,
+    pool: RolloutPool,
+    scratch_dir: str,
+    progress: bool = True,
+) -> ReviewResult:
+    """Steps 3-5 for one variant (``cfg.review``) on collected review data."""
+    scenario = data.scenario
+    t0 = time.perf_counter()
+    weighting = compute_weights(data, cfg.review)
+    weights = {d: w.weights.astype(np.float32) for d, w in weighting.items()}
+    start_digest = param_digest(base_policy)
+    seed = scenario_seed(cfg, scenario)
+    t1 = time.perf_counter()
+    adapted, losses = adapt_policy(base_policy, data.frames, weights, cfg, cfg.review.adapt_epochs, seed, progress)
+    t2 = time.perf_counter()
+    source = save_policy_module(adapted, meta, scratch_dir)
+    tests = run_episodes(
+        source, scenario.suite, scenario.task, list(scenario.test_init_states), scenario.description, cfg,
+        progress=progress, pool=pool, language_emb=data.lang_emb,
+    )  # fmt: skip
+    t3 = time.perf_counter()
+    base_method, method = method_names(meta, cfg)
+    first_demo = next(iter(data.demo_embs))
+    failed = data.failed_embs
+    edm = embedding_distance_matrix(data.demo_embs[first_demo], failed[0]).astype(np.float32) if failed else None
+    base_successes = [e.success for e in data.base_tests] if data.base_tests is not None else None
+    return ReviewResult(
+        method=method,
+        base_method=base_method,
+        seed=cfg.seed,
+        suite=scenario.suite,
+        task=scenario.task,
+        task_name=scenario.task_name,
+        description=scenario.description,
+        weighting=cfg.review.weighting,
+        adapt_epochs=cfg.review.adapt_epochs,
+        low_frac=cfg.review.low_frac,
+        high_frac=cfg.review.high_frac,
+        pad=cfg.review.pad,
+        review_init_states=list(scenario.review_init_states),
+        review_successes=[e.success for e in data.review_episodes],
+        retrieved_ids=[r.demo_id for r in data.retrieved],
+        retrieved_distances=[float(r.distance) for r in data.retrieved],
+        retrieval_accuracy=data.retrieval_accuracy,
+        n_failed_used=sum(w.n_failed_used for w in weighting.values()),
+        n_no_band=sum(w.n_no_band for w in weighting.values()),
+        test_init_states=list(scenario.test_init_states),
+        adapted_successes=[e.success for e in tests],
+        base_successes=base_successes,
+        adapted_asr=success_rate(tests),
+        base_asr=success_rate(data.base_tests) if data.base_tests is not None else None,
+        start_digest=start_digest,
+        adapt_losses=losses,
+        wall_s={
+            "review_and_base_tests": data.wall_s,
+            "weighting": t1 - t0,
+            "adaptation": t2 - t1,
+            "adapted_tests": t3 - t2,
+        },
+        weights={d: np.asarray(w, np.float32) for d, w in weights.items()},
+        segments={d: list(w.segments) for d, w in weighting.items()},
+        edm_example=edm,
+        edm_example_demo=first_demo if edm is not None else None,
+    )
+
+
+def review_variants(
+    base_checkpoint: str | PolicySource,
+    store,
+    scenario: Scenario,
+    cfg: RunConfig,
+    variants: Sequence[RunConfig] | None = None,
+    *,
+    pool: RolloutPool | None = None,
+    progress: bool = True,
+) -> list[ReviewResult]:
+    """Review one scenario under several variant configs that share rollouts, retrieval and base tests.
+
+    ``variants`` defaults to ``[cfg]``; they must agree with ``cfg`` on everything that shapes the
+    shared part (suite, env, review rollouts, k, alphas, test episodes).
+    """
+    variants = list(variants) if variants else [cfg]
+    for v in variants:
+        for name in ("n_review_rollouts", "k", "retrieval_weights", "n_test_episodes", "test_base"):
+            if getattr(v.review, name) != getattr(cfg.review, name):
+                raise ValidationError(f"variant changes review.{name}, which the variants share; run it separately")
+    source = base_checkpoint if isinstance(base_checkpoint, PolicySource) else PolicySource.from_path(base_checkpoint)
+    base_policy, meta = load_policy_source(source)
+    own_pool = pool is None
+    pool = pool or RolloutPool(cfg.review.n_workers)
+    try:
+        with tempfile.TemporaryDirectory(prefix="rwla-review-") as scratch:
+            data = collect_review(source, store, scenario, cfg, pool, progress)
+            return [adapt_and_test(base_policy, meta, data, v, pool, scratch, progress) for v in variants]
+    finally:
+        if own_pool:
+            pool.close()
+
+
+def review_scenario(
+    base_checkpoint: str | PolicySource,
+    store,
+    scenario: Scenario,
+    cfg: RunConfig,
+    *,
+    pool: RolloutPool | None = None,
+    progress: bool = True,
+) -> ReviewResult:
+    """Review, adapt and test one deployment scenario (issue 5, section 1) under ``cfg.review``."""
+    return review_variants(base_checkpoint, store, scenario, cfg, [cfg], pool=pool, progress=progress)[0]
+
+
+# ------------------------------------------------------------------------------------------------
+# Variant sets
+# ------------------------------------------------------------------------------------------------
+
+
+def _with_review(cfg: RunConfig, **fields: Any) -> RunConfig:
+    out = copy.deepcopy(cfg)
+    out.review = dataclasses.replace(out.review, **fields)
+    return out
+
+
+def variant_configs(cfg: RunConfig, sweep: str) -> list[RunConfig]:
+    """The variant configs of a sweep.
+
+    ``none``: ``cfg`` itself.  ``rula``: RWLA and RULA.  ``epochs``: RWLA and RULA x
+    ``sweep_adapt_epochs`` (Table 2).  ``sensitivity``: ``low_frac``, ``high_frac`` and ``pad`` each
+    varied over its sweep list with the others at their defaults (the appendix figure).
+    """
+    r = cfg.review
+    if sweep == "none":
+        return [cfg]
+    if sweep == "rula":
+        return [_with_review(cfg, weighting=w) for w in ("rwla", "rula")]
+    if sweep == "epochs":
+        return [_with_review(cfg, weighting=w, adapt_epochs=e) for w in ("rula", "rwla") for e in r.sweep_adapt_epochs]
+    if sweep == "sensitivity":
+        points = {(r.low_frac, r.high_frac, r.pad)}
+        points |= {(lo, r.high_frac, r.pad) for lo in r.sweep_low_fracs}
+        points |= {(r.low_frac, hi, r.pad) for hi in r.sweep_high_fracs}
+        points |= {(r.low_frac, r.high_frac, p) for p in r.sweep_pads}
+        return [
+            _with_review(cfg, weighting="rwla", low_frac=lo, high_frac=hi, pad=p)
+            for lo, hi, p in sorted(points)
+            if lo <= hi
+        ]
+    raise ValidationError(f"unknown sweep {sweep!r}; known: none, rula, epochs, sensitivity")
+
+
+def variant_dir(run_dir: str | os.PathLike, result: ReviewResult, sweep: str) -> Path:
+    """Where a result goes: ``<run_dir>/review/<sweep>/<method>/e<epochs>_lo.._hi.._pad../seed<seed>``."""
+    tag = f"e{result.adapt_epochs}_lo{result.low_frac:.4f}_hi{result.high_frac:.4f}_pad{result.pad}"
+    return Path(run_dir) / "review" / sweep / result.method / tag / f"seed{result.seed}"
+
+
+def review_run(
+    base_checkpoint: str,
+    store,
+    cfg: RunConfig,
+    *,
+    tasks: Sequence[int] | None = None,
+    sweep: str = "none",
+    progress: bool = True,
+) -> list[ReviewResult]:
+    """Review every task of ``cfg.tasks`` (or ``tasks``) as a deployment scenario; write the results."""
+    from pipeline.suites import list_tasks
+
+    task_ids = list(tasks if tasks is not None else (cfg.tasks if cfg.tasks is not None else range(len(list_tasks(cfg.suite)))))
+    variants = variant_configs(cfg, sweep)
+    results: list[ReviewResult] = []
+    with RolloutPool(cfg.review.n_workers) as pool:
+        for task in task_ids:
+            scenario = make_scenario(cfg.suite, task, cfg)
+            for res in review_variants(base_checkpoint, store, scenario, cfg, variants, pool=pool, progress=progress):
+                res.write(variant_dir(cfg.run_dir, res, sweep))
+                results.append(res)
+    return results
+
+
+# ------------------------------------------------------------------------------------------------
+# CLI
+# ------------------------------------------------------------------------------------------------
+
+
+def add_cli(subparsers) -> argparse.ArgumentParser:
+    """``lifelong review``: review (adapt and test) deployment scenarios with a base checkpoint."""
+    from pipeline.protocols import add_config_arguments
+
+    parser = subparsers.add_parser("review", help="RWLA review: retrieval, selective weighting, local adaptation, tests")
+    add_config_arguments(parser)
+    parser.add_argument("--checkpoint", required=True, help="base policy checkpoint (theta) of the lifelong phase")
+    parser.add_argument("--store", default=None, help="memory store URI (default: the config's store.uri)")
+    parser.add_argument("--tasks", type=int, nargs="*", default=None, help="task indices (default: the config's tasks)")
+    parser.add_argument("--sweep", default="none", choices=["none", "rula", "epochs", "sensitivity"])
+    parser.add_argument("--no-progress", action="store_true")
+    parser.set_defaults(func=_cli_review)
+    return parser
+
+
+def _cli_review(args: argparse.Namespace) -> int:
+    import torch
+
+    from pipeline.protocols import config_from_args
+    from store.memory import MemoryStore
+
+    cfg = config_from_args(args)
+    torch.set_num_threads(cfg.train.num_threads)
+    store = MemoryStore.open(args.store or cfg.store.uri, create=False)
+    results = review_run(args.checkpoint, store, cfg, tasks=args.tasks, sweep=args.sweep, progress=not args.no_progress)
+    for r in results:
+        base = "n/a" if r.base_asr is None else f"{r.base_asr:.2f}"
+        print(
+            f"{r.task_name}: {r.method} (epochs {r.adapt_epochs}, lo {r.low_frac:.3f}, hi {r.high_frac:.3f}, pad {r.pad}) "
+            f"ASR {r.adapted_asr:.2f} vs base {base}; retrieval accuracy {r.retrieval_accuracy:.2f}"
+        )
+    return 0

@@ -1,0 +1,222 @@
+"""The review: weighted loss, local adaptation that never touches theta, variants, end to end in the sim."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+
+import numpy as np
+import pytest
+import torch
+
+from pipeline.config import RunConfig
+from pipeline.review import (
+    ReviewResult,
+    adapt_policy,
+    is_task,
+    load_review_results,
+    make_scenario,
+    param_digest,
+    retrieval_accuracy,
+    variant_configs,
+)
+from tests.test_rollout import tiny_cfg, tiny_policy
+
+DIM = 12
+
+
+def synthetic_frames(lengths=(14, 9), dim: int = DIM, seed: int = 0):
+    from store.memory import FrameArrays
+
+    rng = np.random.default_rng(seed)
+    ids, idx, lens = [], [], []
+    for n, length in enumerate(lengths):
+        ids += [f"demo{n}"] * length
+        idx += list(range(length))
+        lens += [length] * length
+    n = len(ids)
+    f32 = lambda *s: rng.standard_normal(s).astype(np.float32)  # noqa: E731
+    return FrameArrays(
+        demo_id=np.array(ids), frame_index=np.array(idx, np.int64), demo_length=np.array(lens, np.int64),
+        agentview=f32(n, dim), eye_in_hand=f32(n, dim), joint_states=f32(n, 7), gripper_states=f32(n, 2),
+        ee_pos=f32(n, 3), ee_ori=f32(n, 3), actions=np.tanh(f32(n, 7)),
+        language={f"demo{i}": f32(384) for i in range(len(lengths))},
+    )  # fmt: skip
+
+
+def test_weighted_loss_matches_hand_computation():
+    from pipeline.data import WindowDataset
+
+    cfg = tiny_cfg()
+    policy = tiny_policy(cfg, dim=DIM)
+    frames = synthetic_frames()
+    weights = {"demo0": np.linspace(0.5, 1.5, 14), "demo1": np.full(9, 2.0)}
+    ds = WindowDataset(frames, cfg.policy.history, weights=weights)
+    batch = ds.batch(np.arange(len(ds)))
+    with torch.no_grad():
+        log_prob = policy(batch).log_prob(batch["actions"]).double()  # (B, T)
+        w = batch["weights"].double() * (~batch["pad_mask"]).double()
+        hand = -(w * log_prob).sum() / w.sum()
+        assert float(policy.loss(batch)) == pytest.approx(float(hand), rel=1e-5)
+        # Uniform weights reproduce the unweighted loss.
+        uniform = ds.with_weights(None).batch(np.arange(len(ds)))
+        unweighted = -(log_prob * (~batch["pad_mask"]).double()).sum() / (~batch["pad_mask"]).sum()
+        assert float(policy.loss(uniform)) == pytest.approx(float(unweighted), rel=1e-5)
+        assert float(policy.loss(uniform, torch.ones_like(uniform["weights"]))) == pytest.approx(float(unweighted), rel=1e-5)
+
+
+def test_adaptation_never_modifies_theta_and_each_scenario_starts_from_it():
+    cfg = tiny_cfg()
+    cfg.train.batch_size = 8
+    theta = tiny_policy(cfg, dim=DIM)
+    before = {k: v.clone() for k, v in theta.state_dict().items()}
+    digest = param_digest(theta)
+    frames = synthetic_frames()
+    weights = {"demo0": np.ones(14, np.float32), "demo1": np.full(9, 1.0, np.float32)}
+    adapted1, losses1 = adapt_policy(theta, frames, weights, cfg, epochs=2, seed=5)
+    assert param_digest(theta) == digest
+    for k, v in theta.state_dict().items():
+        assert torch.equal(v, before[k]), k
+    assert param_digest(adapted1) != digest and len(losses1) == 2
+    # A second scenario in a row starts from theta again: same seed -> bit-identical adaptation.
+    adapted2, _ = adapt_policy(theta, frames, weights, cfg, epochs=2, seed=5)
+    assert param_digest(adapted2) == param_digest(adapted1)
+    assert param_digest(theta) == digest
+    # Weights matter: other weights, other adapted weights.
+    other = {"demo0": np.linspace(0.1, 2.0, 14).astype(np.float32), "demo1": np.ones(9, np.float32)}
+    adapted3, _ = adapt_policy(theta, frames, other, cfg, epochs=2, seed=5)
+    assert param_digest(adapted3) != param_digest(adapted1)
+
+
+def test_variant_configs_and_scenarios():
+    cfg = RunConfig()
+    assert [v.review.weighting for v in variant_configs(cfg, "rula")] == ["rwla", "rula"]
+    epochs = variant_configs(cfg, "epochs")
+    assert [(v.review.weighting, v.review.adapt_epochs) for v in epochs] == [
+        ("rula", 15), ("rula", 20), ("rula", 25), ("rwla", 15), ("rwla", 20), ("rwla", 25)
+    ]  # fmt: skip
+    sens = variant_configs(cfg, "sensitivity")
+    points = {(v.review.low_frac, v.review.high_frac, v.review.pad) for v in sens}
+    assert (1 / 8, 1 / 3, 15) in points and (1 / 16, 1 / 3, 15) in points and (1 / 8, 1 / 3, 25) in points
+    assert len(points) == 7  # one-at-a-time around the default
+    assert cfg.review.adapt_epochs == 20  # variants never touch the caller's config
+    with pytest.raises(Exception, match="unknown sweep"):
+        variant_configs(cfg, "bogus")
+    sc = make_scenario("libero_object", 0, cfg)
+    assert set(sc.review_init_states) <= set(cfg.env.deploy_init_states)
+    assert len(sc.review_init_states) == 10 and len(sc.test_init_states) == 20
+    assert sc.description  # the task's instruction by default
+
+
+def test_retrieval_accuracy_metric():
+    assert is_task("libero_object/t0", "libero_object", "t0") and is_task("t0", "libero_object", "t0")
+    assert retrieval_accuracy(["libero_object/t0", "libero_object/t1", "t0", "x"], "libero_object", "t0") == 0.5
+
+
+def _record_short_demos(suite, task, inits, n_steps, encoder, lang_encoder, rng):
+    """Short real-sim trajectories with small random actions, encoded like ingested demos."""
+    from pipeline.envs import LiberoEnv
+    from store.memory import EncodedDemo
+
+    demos = []
+    with LiberoEnv(suite, task) as env:
+        for i in inits:
+            obs = env.reset(i)
+            observations, actions = [], []
+            for _ in range(n_steps):
+                action = np.concatenate([0.3 * rng.standard_normal(6), [-1.0]])
+                observations.append(obs)
+                actions.append(action)
+                obs = env.step(action)
+            images = np.stack([o.agentview_rgb for o in observations] + [o.eye_in_hand_rgb for o in observations])
+            emb = encoder.encode(images)
+            desc = env.task.language
+            demos.append(
+                EncodedDemo(
+                    content_hash=hashlib.sha256(f"{suite}/{task}/{i}".encode()).hexdigest(),
+                    description=desc,
+                    language_emb=lang_encoder.encode([desc])[0],
+                    agentview_emb=emb[:n_steps], eye_in_hand_emb=emb[n_steps:],
+                    joint_states=np.stack([o.joint_states for o in observations]),
+                    gripper_states=np.stack([o.gripper_states for o in observations]),
+                    ee_pos=np.stack([o.ee_pos for o in observations]),
+                    ee_ori=np.stack([o.ee_ori for o in observations]),
+                    actions=np.stack(actions), stage=0, source_file="test", source_demo=f"demo_{i}",
+                    suite=suite, gt_task=f"{suite}/{env.task.name}",
+                    image_encoder_id=encoder.encoder_id, language_encoder_id=lang_encoder.encoder_id,
+                )  # fmt: skip
+            )
+    return demos
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_review_end_to_end_in_the_real_simulator(tmp_path):
+    from models.encoders import get_image_encoder, get_language_encoder
+    from pipeline.data import WindowDataset
+    from pipeline.review import review_variants
+    from pipeline.rollout import RolloutPool, save_policy_module
+    from pipeline.train import train_epochs
+    from store.memory import MemoryStore
+
+    cfg = tiny_cfg(step_cap=20)
+    cfg.run_dir = str(tmp_path / "run")
+    cfg.train.batch_size = 16
+    cfg.review.n_review_rollouts = 2
+    cfg.review.k = 2
+    cfg.review.max_failed_rollouts = 2
+    cfg.review.adapt_epochs = 1
+    cfg.review.n_test_episodes = 2
+    cfg.review.n_workers = 1
+    encoder = get_image_encoder(cfg.encoder.image_encoder, num_threads=1)
+    lang = get_language_encoder()
+    rng = np.random.default_rng(0)
+    demos = _record_short_demos("libero_object", 0, [0, 1], 20, encoder, lang, rng)
+    demos += _record_short_demos("libero_object", 1, [0], 20, encoder, lang, rng)
+    store = MemoryStore.open(str(tmp_path / "memory"))
+    for d in demos:
+        assert store.add_demo(d)
+    store.add_to_memory(store.demo_ids(), n_per_stage=3)
+
+    # theta: a tiny policy trained for 2 epochs on the memory.
+    theta = tiny_policy(cfg, dim=encoder.dim)
+    frames = store.load_frames(store.demo_ids(in_memory=True))
+    train_epochs(theta, WindowDataset(frames, cfg.policy.history), cfg.train, 2, np.random.default_rng(0), progress=False)
+    theta.eval()
+    meta = {"image_encoder_id": encoder.encoder_id, "algorithm": "er"}
+    source = save_policy_module(theta, meta, tmp_path)
+    theta_bytes = (tmp_path / source.path.split("/")[-1]).read_bytes()
+    digest = param_digest(theta)
+
+    scenario = make_scenario("libero_object", 0, cfg)
+    variants = variant_configs(cfg, "rula")
+    with RolloutPool(1) as pool:
+        first = review_variants(source, store, scenario, cfg, variants, pool=pool, progress=False)
+        second = review_variants(source, store, scenario, cfg, variants[:1], pool=pool, progress=False)
+    rwla, rula = first
+    for res in (rwla, rula, second[0]):
+        assert isinstance(res, ReviewResult)
+        assert res.start_digest == digest  # every scenario starts from theta
+        assert len(res.review_successes) == 2 and len(res.adapted_successes) == 2
+        assert res.base_successes is not None and len(res.base_successes) == 2
+        assert res.test_init_states == list(scenario.test_init_states)
+        assert len(res.retrieved_ids) == 2 and 0.0 <= res.retrieval_accuracy <= 1.0
+        gt = store.gt_tasks_for_metrics(res.retrieved_ids)
+        assert res.retrieval_accuracy == pytest.approx(np.mean([g.endswith(scenario.task_name) for g in gt]))
+        for demo_id, w in res.weights.items():
+            assert w.mean() == pytest.approx(1.0, rel=1e-5) and w.max() <= cfg.review.clip_max + 1e-6
+        assert res.wall_s["adaptation"] > 0
+    assert (rwla.method, rula.method) == ("ER-RWLA", "ER-RULA")
+    for w in rula.weights.values():
+        np.testing.assert_array_equal(w, 1.0)
+    # Same rollouts and retrieval shared by the variants; the base tests too.
+    assert rwla.retrieved_ids == rula.retrieved_ids and rwla.base_successes == rula.base_successes
+    assert (tmp_path / source.path.split("/")[-1]).read_bytes() == theta_bytes
+    assert param_digest(theta) == digest
+    # Results round-trip to disk for the report.
+    path = rwla.write(tmp_path / "out")
+    loaded = load_review_results(tmp_path / "out")
+    assert len(loaded) == 1 and loaded[0]["method"] == "ER-RWLA"
+    assert json.loads(path.read_text())["adapted_asr"] == rwla.adapted_asr
+    with np.load(path.with_suffix(".npz")) as arrays:
+        assert {f"weights/{d}" for d in rwla.weights} <= set(arrays.files)
