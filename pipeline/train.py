@@ -1,0 +1,124 @@
+"""The one optimisation loop: lifelong stages, every baseline and the review's local adaptation use it.
+
+AdamW (lr, betas, weight decay from ``TrainConfig``), gradient-norm clipping, and a cosine schedule
+over the epochs of one call (LIBERO builds a fresh optimizer and schedule per task: T_max = epochs,
+eta_min = ``lr_min``).  Per-frame loss weights are first-class: they ride in every batch
+(``batch["weights"]``) and ``weights=`` replaces the dataset's weights for one call.
+
+What differs between algorithms is one ``StepRule``: how a step turns (batch, replay batch) into
+gradients, and what to enforce after the optimizer moved the weights.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from typing import Any, Callable, Mapping, Protocol
+
+import numpy as np
+import torch
+from torch import Tensor, nn
+from tqdm.auto import tqdm
+
+from pipeline.config import TrainConfig
+from pipeline.data import Batch, WindowDataset, epoch_batches, sample_replay_indices
+
+
+class StepRule(Protocol):
+    def backward(self, policy: nn.Module, batch: Batch, memory_batch: Batch | None) -> Tensor:
+        """Leave the step's gradients in ``.grad`` and return the (detached) loss to log."""
+        ...
+
+    def after_step(self) -> None:
+        """Called after every optimizer step (e.g. to restore frozen weights)."""
+        ...
+
+
+class PlainStep:
+    """Weighted NLL of the current batch; the replay batch (if any) is ignored."""
+
+    def backward(self, policy: nn.Module, batch: Batch, memory_batch: Batch | None) -> Tensor:
+        loss = policy.loss(batch)
+        loss.backward()
+        return loss.detach()
+
+    def after_step(self) -> None:
+        return None
+
+
+@dataclass
+class TrainResult:
+    epoch_losses: list[float] = field(default_factory=list)
+    step_losses: list[float] = field(default_factory=list)
+    optimizer_state: dict[str, Any] | None = None
+    stopped_early: bool = False
+
+
+def trainable_parameters(policy: nn.Module) -> list[nn.Parameter]:
+    return [p for p in policy.parameters() if p.requires_grad]
+
+
+def make_optimizer(policy: nn.Module, cfg: TrainConfig) -> torch.optim.AdamW:
+    return torch.optim.AdamW(
+        trainable_parameters(policy), lr=cfg.lr, betas=tuple(cfg.betas), weight_decay=cfg.weight_decay
+    )
+
+
+def make_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig, epochs: int):
+    return torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, epochs), eta_min=cfg.lr_min)
+
+
+def train_epochs(
+    policy: nn.Module,
+    dataset: WindowDataset,
+    cfg: TrainConfig,
+    epochs: int,
+    rng: np.random.Generator,
+    weights: Mapping[str, np.ndarray] | None = None,
+    *,
+    rule: StepRule | None = None,
+    memory: WindowDataset | None = None,
+    on_epoch_end: Callable[[int, float], bool | None] | None = None,
+    progress: bool = True,
+    desc: str = "train",
+) -> TrainResult:
+    """Train ``policy`` for ``epochs`` passes over ``dataset``.
+
+    - ``weights`` (demo id -> per-frame array) replace the dataset's weights for this call.
+    - ``memory``: when given and non-empty, every step also draws ``cfg.replay_batch_size`` windows
+      from it (uniformly, with replacement) and hands them to ``rule`` as the replay batch.
+    - ``on_epoch_end(epoch, mean_loss)`` runs after each epoch (1-based); returning True stops.
+    Randomness: batch order and replay draws from ``rng``, dropout from torch's global generator.
+    """
+    if weights is not None:
+        dataset = dataset.with_weights(weights)
+    rule = rule or PlainStep()
+    params = trainable_parameters(policy)
+    optimizer = make_optimizer(policy, cfg)
+    scheduler = make_scheduler(optimizer, cfg, epochs)
+    use_memory = memory is not None and len(memory) > 0
+    result = TrainResult()
+    policy.train()
+    bar = tqdm(range(1, epochs + 1), desc=desc, disable=not progress, leave=False)
+    for epoch in bar:
+        losses: list[float] = []
+        for indices in epoch_batches(len(dataset), cfg.batch_size, rng):
+            batch = dataset.batch(indices)
+            memory_batch = (
+                memory.batch(sample_replay_indices(len(memory), cfg.replay_batch_size, rng)) if use_memory else None
+            )
+            optimizer.zero_grad(set_to_none=True)
+            loss = rule.backward(policy, batch, memory_batch)
+            torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
+            optimizer.step()
+            rule.after_step()
+            losses.append(float(loss))
+        scheduler.step()
+        mean_loss = float(np.mean(losses))
+        result.step_losses += losses
+        result.epoch_losses.append(mean_loss)
+        bar.set_postfix(loss=f"{mean_loss:.3f}")
+        if on_epoch_end is not None and on_epoch_end(epoch, mean_loss):
+            result.stopped_early = True
+            break
+    result.optimizer_state = optimizer.state_dict()
+    return result

@@ -1,0 +1,227 @@
+"""The policy, its GMM head and loss, the training windows, inference and checkpoints."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from models.policy import GMM, BCTransformerPolicy, PolicyRunner, attention_mask, weighted_nll
+from pipeline.checkpoint import load_policy, save_checkpoint
+from pipeline.config import PolicyConfig, TrainConfig
+from pipeline.data import WindowDataset, concat_batches, synthetic_frame_arrays, window_offsets
+from pipeline.errors import CheckpointError, ValidationError
+from pipeline.train import train_epochs
+
+DIM = 24
+
+
+def tiny_cfg(**kw) -> PolicyConfig:
+    base = dict(
+        image_embed_dim=16, language_embed_dim=16, proprio_embed_dim=16, input_mlp_hidden=32, history=4,
+        n_layers=2, n_heads=2, head_dim=8, mlp_dim=32, gmm_hidden=32, gmm_layers=2, gmm_modes=3, dropout=0.1,
+    )
+    base.update(kw)
+    return PolicyConfig(**base)
+
+
+def tiny_policy(cfg: PolicyConfig | None = None, seed: int = 0) -> BCTransformerPolicy:
+    torch.manual_seed(seed)
+    return BCTransformerPolicy(cfg or tiny_cfg(), DIM, DIM, language_dim=384)
+
+
+@pytest.fixture(scope="module")
+def frames():
+    return synthetic_frame_arrays([7, 5, 9], np.random.default_rng(0), agentview_dim=DIM, eye_in_hand_dim=DIM)
+
+
+# ---- windows ------------------------------------------------------------------------------------
+
+
+def test_window_offsets_pad_at_demo_start():
+    offsets, pad = window_offsets(np.array([0, 1, 5]), 3)
+    assert pad.tolist() == [[True, True, False], [True, False, False], [False, False, False]]
+    assert offsets.tolist() == [[0, 0, 0], [-1, -1, 0], [-2, -1, 0]]
+
+
+def test_window_dataset_gathers_consecutive_frames(frames):
+    ds = WindowDataset(frames, history=4)
+    assert len(ds) == 21
+    b = ds.batch([0, 3, 8, 20])  # demo 0 frames 0 and 3; demo 1 frame 1; demo 2 frame 8
+    assert b["agentview"].shape == (4, 4, DIM) and b["proprio"].shape == (4, 4, 9)
+    assert b["pad_mask"].tolist() == [[True, True, True, False], [False] * 4, [True, True, False, False], [False] * 4]
+    np.testing.assert_array_equal(b["actions"][1].numpy(), frames.actions[0:4])
+    np.testing.assert_array_equal(b["actions"][2, 2:].numpy(), frames.actions[7:9])
+    np.testing.assert_array_equal(b["agentview"][3].numpy(), frames.agentview[17:21])
+    np.testing.assert_array_equal(b["language"][2].numpy(), frames.language["demo-001"])
+    single = ds[8]
+    assert single["agentview"].shape == (4, DIM)
+
+
+def test_window_dataset_weights_and_errors(frames):
+    w = {"demo-001": np.arange(5, dtype=np.float32)}
+    ds = WindowDataset(frames, history=4, weights=w)
+    b = ds.batch([11])  # demo 1, frame 4: window frames 1..4
+    assert b["weights"][0].tolist() == [1.0, 2.0, 3.0, 4.0]
+    assert ds.with_weights(None).batch([11])["weights"][0].tolist() == [1.0] * 4
+    with pytest.raises(ValidationError, match="demo-001"):
+        WindowDataset(frames, 4, weights={"demo-001": np.ones(3)})
+    with pytest.raises(ValidationError, match="not in the dataset"):
+        WindowDataset(frames, 4, weights={"nope": np.ones(3)})
+    shuffled = synthetic_frame_arrays([4, 4], np.random.default_rng(1), agentview_dim=DIM, eye_in_hand_dim=DIM)
+    shuffled.frame_index = shuffled.frame_index[::-1].copy()
+    with pytest.raises(ValidationError, match="not contiguous"):
+        WindowDataset(shuffled, 4)
+
+
+def test_concat_batches(frames):
+    ds = WindowDataset(frames, 4)
+    both = concat_batches(ds.batch([0, 1]), ds.batch([2]))
+    assert both["agentview"].shape[0] == 3 and both["language"].shape == (3, 384)
+
+
+# ---- GMM and loss -------------------------------------------------------------------------------
+
+
+def test_gmm_log_prob_matches_hand_computation():
+    means = torch.tensor([[[0.0, 1.0], [0.5, -0.5]]])  # (1, K=2, A=2)
+    scales = torch.tensor([[[1.0, 2.0], [0.5, 0.25]]])
+    logits = torch.tensor([[0.3, -0.2]])
+    a = torch.tensor([[0.2, 0.4]])
+    got = GMM(means, scales, logits).log_prob(a).item()
+
+    def normal(x, m, s):
+        return math.exp(-0.5 * ((x - m) / s) ** 2) / (s * math.sqrt(2 * math.pi))
+
+    p = [math.exp(0.3), math.exp(-0.2)]
+    p = [v / sum(p) for v in p]
+    density = p[0] * normal(0.2, 0.0, 1.0) * normal(0.4, 1.0, 2.0) + p[1] * normal(0.2, 0.5, 0.5) * normal(0.4, -0.5, 0.25)
+    assert got == pytest.approx(math.log(density), abs=1e-5)
+    assert GMM(means, scales, logits).mode().tolist() == [[0.0, 1.0]]
+
+
+def test_gmm_head_bounds(frames):
+    policy = tiny_policy()
+    gmm = policy(WindowDataset(frames, 4).batch(np.arange(6)))
+    assert gmm.means.shape == (6, 4, 3, 7) and gmm.logits.shape == (6, 4, 3)
+    assert gmm.means.abs().max() < 1 and gmm.scales.min() >= 1e-4
+
+
+def test_weighted_loss_equals_hand_computation_and_uniform_matches_unweighted(frames):
+    policy = tiny_policy().eval()
+    ds = WindowDataset(frames, 4)
+    batch = ds.batch([0, 2, 9, 15])
+    logp = policy(batch).log_prob(batch["actions"])
+    valid = ~batch["pad_mask"]
+    w = torch.rand(4, 4, generator=torch.Generator().manual_seed(3))
+    hand = -(w * logp * valid).sum() / (w * valid).sum()
+    assert policy.loss(batch, weights=w).item() == pytest.approx(hand.item(), rel=1e-6)
+    unweighted = -logp[valid].mean()
+    assert policy.loss(batch).item() == pytest.approx(unweighted.item(), rel=1e-6)
+    assert policy.loss(batch, weights=torch.full((4, 4), 2.5)).item() == pytest.approx(unweighted.item(), rel=1e-6)
+    # weights carried by the dataset act exactly like weights passed to loss()
+    weighted_ds = ds.with_weights({"demo-002": np.linspace(0.1, 3.0, 9)})
+    wb = weighted_ds.batch([0, 2, 9, 15])
+    assert policy.loss(wb).item() == pytest.approx(policy.loss(batch, weights=wb["weights"]).item(), rel=1e-6)
+    assert weighted_nll(logp, batch["pad_mask"], torch.zeros(4, 4)).item() == 0.0
+
+
+# ---- causality ----------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("tokenization", ["modality", "concat"])
+def test_changing_a_later_frame_never_changes_an_earlier_output(frames, tokenization):
+    policy = tiny_policy(tiny_cfg(tokenization=tokenization)).eval()
+    batch = WindowDataset(frames, 4).batch([5, 18])
+    with torch.no_grad():
+        before = policy(batch).means
+        for t in range(1, 4):
+            changed = {k: v.clone() for k, v in batch.items()}
+            for key in ("agentview", "eye_in_hand", "proprio"):
+                changed[key][:, t] += 5.0
+            after = policy(changed).means
+            assert torch.equal(after[:, :t], before[:, :t]), f"step < {t} changed"
+            assert not torch.allclose(after[:, t], before[:, t])
+
+
+def test_padding_content_is_invisible(frames):
+    policy = tiny_policy().eval()
+    batch = WindowDataset(frames, 4).batch([1])  # two padded slots
+    changed = {k: v.clone() for k, v in batch.items()}
+    changed["agentview"][:, :2] = 100.0
+    with torch.no_grad():
+        assert torch.allclose(policy(batch).means[:, 2:], policy(changed).means[:, 2:], atol=1e-6)
+
+
+def test_attention_mask_is_block_causal():
+    m = attention_mask(3, 2, torch.tensor([[True, False, False]]))[0, 0]
+    # token 2 (step 1) sees step 1 tokens but not the padded step 0; padded tokens see themselves.
+    assert m[2].tolist() == [False, False, True, True, False, False]
+    assert m[0].tolist() == [True, True, False, False, False, False]
+    assert m[5].tolist() == [False, False, True, True, True, True]
+
+
+# ---- learning and inference ---------------------------------------------------------------------
+
+
+def test_tiny_policy_overfits_small_dataset():
+    torch.manual_seed(0)
+    data = synthetic_frame_arrays([12, 12], np.random.default_rng(5), agentview_dim=DIM, eye_in_hand_dim=DIM)
+    ds = WindowDataset(data, 4)
+    policy = tiny_policy(tiny_cfg(dropout=0.0))
+    cfg = TrainConfig(batch_size=8, lr=3e-3, weight_decay=0.0, lr_min=3e-3)
+    start = policy.loss(ds.batch(np.arange(len(ds)))).item()
+    result = train_epochs(policy, ds, cfg, 60, np.random.default_rng(0), progress=False)
+    end = policy.eval().loss(ds.batch(np.arange(len(ds)))).item()
+    assert len(result.epoch_losses) == 60 and result.optimizer_state is not None
+    assert end < start - 8.0, (start, end)
+
+
+def test_policy_runner_matches_the_training_window(frames):
+    policy = tiny_policy().eval()
+    ds = WindowDataset(frames, 4)
+    runner = PolicyRunner(policy, frames.language["demo-002"], 4, "mode", np.random.default_rng(0))
+    rows = range(12, 21)  # demo 2, frames 0..8
+    for k, row in enumerate(rows):
+        action = runner.act(frames.agentview[row], frames.eye_in_hand[row], frames.joint_states[row], frames.gripper_states[row])
+        with torch.no_grad():
+            want = policy(ds.batch([row])).last_step().mode()[0].numpy()
+        np.testing.assert_allclose(action, want, atol=1e-6, err_msg=f"step {k}")
+    runner.reset()
+    assert len(runner.steps) == 0
+    sampler = PolicyRunner(policy, frames.language["demo-002"], 4, "sample", np.random.default_rng(7))
+    again = PolicyRunner(policy, frames.language["demo-002"], 4, "sample", np.random.default_rng(7))
+    args = (frames.agentview[12], frames.eye_in_hand[12], frames.joint_states[12], frames.gripper_states[12])
+    np.testing.assert_array_equal(sampler.act(*args), again.act(*args))
+    with pytest.raises(ValidationError, match="proprio key 'ee_pos'"):
+        PolicyRunner(tiny_policy(tiny_cfg(proprio_keys=["joint_states", "ee_pos"])), frames.language["demo-002"]).act(
+            frames.agentview[12], frames.eye_in_hand[12], frames.joint_states[12], frames.gripper_states[12]
+        )
+
+
+# ---- checkpoints --------------------------------------------------------------------------------
+
+
+def test_checkpoint_round_trip_and_refusals(tmp_path, frames):
+    policy = tiny_policy(seed=3).eval()
+    path = save_checkpoint(tmp_path / "p.pt", policy, note="x")
+    loaded, meta = load_policy(path)
+    batch = WindowDataset(frames, 4).batch([4, 10])
+    with torch.no_grad():
+        assert torch.equal(loaded(batch).means, policy(batch).means)
+    assert meta["note"] == "x"
+    other = tiny_policy(tiny_cfg(n_layers=1))
+    with pytest.raises(CheckpointError, match="n_layers"):
+        load_policy(path, expected_architecture=other.architecture())
+    from pipeline.checkpoint import load_checkpoint, load_policy_state
+
+    with pytest.raises(CheckpointError, match="different architecture"):
+        load_policy_state(other, load_checkpoint(path))
+    (tmp_path / "bad.pt").write_bytes(b"not a checkpoint")
+    with pytest.raises(CheckpointError, match="unreadable"):
+        load_policy(tmp_path / "bad.pt")
+    with pytest.raises(CheckpointError, match="does not exist"):
+        load_policy(tmp_path / "missing.pt")
+    assert not list(tmp_path.glob(".*tmp*"))
