@@ -1,0 +1,396 @@
+"""Result tables and plots of a run, written as markdown + CSV + PNG under ``<run_dir>/report``.
+
+Input: the ``ReviewResult`` JSON/NPZ files the review writes under ``<run_dir>/review`` (and the
+LoRA-FT reference's, same format).  Each result gives one row per (method, suite, task, seed) for
+the adapted policy (``adapted_asr``) and, when the base policy was tested on the same init states,
+one row for the base method (``base_asr``: "ER", "AGEM", ...), counted once per
+(base method, suite, task, seed) however many variants shared those base tests.
+
+Tables (ASR = average success rate in %, mean +- sample std over seeds, n = number of seeds):
+
+- ``table1_asr``: suite x method at the default review settings (the paper's Table 1 layout);
+  a suite's ASR for one seed is the mean over its reviewed tasks.
+- ``table2_epochs``: RULA / RWLA x adaptation epochs (the paper's Table 2 layout), per suite.
+- ``per_task``: task x method (the paper's libero_different_scenes table layout).
+- ``retrieval_accuracy``: per task, fraction of retrieved demos of the deployment task.
+- ``sensitivity``: ASR per (low_frac, high_frac, pad) of the selective-weighting sweep.
+
+Plots (matplotlib, Agg): ``edm_example.png`` (EDM heatmap of one demo / failed-rollout pair with its
+EDC and separation segment), ``weights.png`` (per-frame weights of the retrieved demos of one
+scenario), ``asr_bars.png`` (ASR per method and suite with std error bars).
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import os
+from pathlib import Path
+from typing import Any, Iterable, Sequence
+
+import numpy as np
+
+from pipeline.config import ReviewConfig
+from pipeline.errors import ValidationError
+
+
+# ------------------------------------------------------------------------------------------------
+# Rows
+# ------------------------------------------------------------------------------------------------
+
+
+def is_default_variant(result: dict[str, Any], defaults: ReviewConfig) -> bool:
+    """Whether a result used the default adaptation epochs and selective-weighting constants."""
+    return (
+        int(result.get("adapt_epochs", defaults.adapt_epochs)) == defaults.adapt_epochs
+        and math.isclose(float(result.get("low_frac", defaults.low_frac)), defaults.low_frac)
+        and math.isclose(float(result.get("high_frac", defaults.high_frac)), defaults.high_frac)
+        and int(result.get("pad", defaults.pad)) == defaults.pad
+    )
+
+
+def result_rows(results: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
+    """One row per method and (suite, task, seed): adapted rows from every result, base rows once."""
+    rows: list[dict[str, Any]] = []
+    seen_base: set[tuple] = set()
+    for r in results:
+        common = {k: r[k] for k in ("suite", "task", "task_name", "seed")}
+        variant = {k: r.get(k) for k in ("weighting", "adapt_epochs", "low_frac", "high_frac", "pad")}
+        rows.append({**common, **variant, "method": r["method"], "asr": 100.0 * float(r["adapted_asr"]),
+                     "kind": "adapted", "retrieval_accuracy": r.get("retrieval_accuracy")})  # fmt: skip
+        if r.get("base_asr") is not None:
+            key = (r["base_method"], r["suite"], r["task_name"], r["seed"])
+            if key not in seen_base:
+                seen_base.add(key)
+                rows.append({**common, "method": r["base_method"], "asr": 100.0 * float(r["base_asr"]),
+                             "kind": "base", "retrieval_accuracy": None})  # fmt: skip
+    return rows
+
+
+def mean_std(values: Sequence[float]) -> tuple[float, float, int]:
+    """Mean, sample standard deviation (nan for one value) and count."""
+    arr = np.asarray([v for v in values if v is not None and not math.isnan(v)], dtype=np.float64)
+    if len(arr) == 0:
+        return float("nan"), float("nan"), 0
+    return float(arr.mean()), float(arr.std(ddof=1)) if len(arr) > 1 else float("nan"), len(arr)
+
+
+def format_cell(mean: float, std: float, n: int, digits: int = 1) -> str:
+    if n == 0:
+        return "-"
+    if n == 1 or math.isnan(std):
+        return f"{mean:.{digits}f} (n=1)"
+    return f"{mean:.{digits}f} ± {std:.{digits}f} (n={n})"
+
+
+def _method_order(methods: Iterable[str]) -> list[str]:
+    """Base methods first, then their review variants, then references; stable otherwise."""
+    def key(m: str) -> tuple:
+        return ("-" in m and not m.startswith("LoRA"), m.startswith("LoRA"), m)
+
+    return sorted(set(methods), key=key)
+
+
+def seed_means(rows: Sequence[dict[str, Any]], group: Sequence[str], value: str = "asr") -> dict[tuple, list[float]]:
+    """Per group: a list with one value per seed = the mean of ``value`` over that seed's rows."""
+    per: dict[tuple, dict[Any, list[float]]] = {}
+    for r in rows:
+        if r.get(value) is None:
+            continue
+        per.setdefault(tuple(r[g] for g in group), {}).setdefault(r["seed"], []).append(float(r[value]))
+    return {k: [float(np.mean(v)) for _, v in sorted(seeds.items())] for k, seeds in per.items()}
+
+
+# ------------------------------------------------------------------------------------------------
+# Tables (each: header list + rows of cells)
+# ------------------------------------------------------------------------------------------------
+
+Table = tuple[list[str], list[list[str]], list[dict[str, Any]]]  # markdown header, cells, CSV records
+
+
+def table1_asr(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
+    picked = [r for r in rows if r["kind"] == "base" or is_default_variant(r, defaults)]
+    stats = seed_means(picked, ("suite", "method"))
+    suites = sorted({k[0] for k in stats})
+    methods = _method_order(k[1] for k in stats)
+    cells, records = [], []
+    for suite in suites:
+        line = [suite]
+        for m in methods:
+            mu, sd, n = mean_std(stats.get((suite, m), []))
+            line.append(format_cell(mu, sd, n))
+            if n:
+                records.append({"suite": suite, "method": m, "asr_mean": mu, "asr_std": sd, "n_seeds": n})
+        cells.append(line)
+    return ["suite", *methods], cells, records
+
+
+def table2_epochs(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
+    picked = [
+        r for r in rows
+        if r["kind"] == "adapted" and r.get("weighting") in ("rula", "rwla")
+        and is_default_variant({**r, "adapt_epochs": defaults.adapt_epochs}, defaults)
+    ]  # fmt: skip
+    stats = seed_means(picked, ("suite", "method", "adapt_epochs"))
+    epochs = sorted({k[2] for k in stats})
+    cells, records = [], []
+    for suite, method in sorted({(k[0], k[1]) for k in stats}):
+        line = [suite, method]
+        for e in epochs:
+            mu, sd, n = mean_std(stats.get((suite, method, e), []))
+            line.append(format_cell(mu, sd, n))
+            if n:
+                records.append({"suite": suite, "method": method, "adapt_epochs": e, "asr_mean": mu,
+                                "asr_std": sd, "n_seeds": n})  # fmt: skip
+        cells.append(line)
+    return ["suite", "method", *[f"{e} epochs" for e in epochs]], cells, records
+
+
+def per_task_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
+    picked = [r for r in rows if r["kind"] == "base" or is_default_variant(r, defaults)]
+    stats = seed_means(picked, ("suite", "task", "task_name", "method"))
+    methods = _method_order(k[3] for k in stats)
+    cells, records = [], []
+    for suite, task, name in sorted({k[:3] for k in stats}):
+        line = [suite, str(task), name]
+        for m in methods:
+            mu, sd, n = mean_std(stats.get((suite, task, name, m), []))
+            line.append(format_cell(mu, sd, n))
+            if n:
+                records.append({"suite": suite, "task": task, "task_name": name, "method": m, "asr_mean": mu,
+                                "asr_std": sd, "n_seeds": n})  # fmt: skip
+        cells.append(line)
+    return ["suite", "task", "task_name", *methods], cells, records
+
+
+def retrieval_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
+    picked = [r for r in rows if r["kind"] == "adapted" and is_default_variant(r, defaults)
+              and r.get("weighting") == defaults.weighting]  # fmt: skip
+    stats = seed_means(picked, ("suite", "task", "task_name", "method"), value="retrieval_accuracy")
+    cells, records = [], []
+    for (suite, task, name, method), vals in sorted(stats.items()):
+        mu, sd, n = mean_std([100.0 * v for v in vals])
+        cells.append([suite, str(task), name, method, format_cell(mu, sd, n)])
+        records.append({"suite": suite, "task": task, "task_name": name, "method": method,
+                        "retrieval_accuracy_mean": mu, "retrieval_accuracy_std": sd, "n_seeds": n})  # fmt: skip
+    return ["suite", "task", "task_name", "method", "retrieval accuracy (%)"], cells, records
+
+
+def sensitivity_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
+    picked = [r for r in rows if r["kind"] == "adapted" and r.get("weighting") == "rwla"
+              and r.get("adapt_epochs") == defaults.adapt_epochs]  # fmt: skip
+    stats = seed_means(picked, ("suite", "method", "low_frac", "high_frac", "pad"))
+    cells, records = [], []
+    for (suite, method, lo, hi, pad), vals in sorted(stats.items()):
+        mu, sd, n = mean_std(vals)
+        cells.append([suite, method, f"{lo:.4f}", f"{hi:.4f}", str(pad), format_cell(mu, sd, n)])
+        records.append({"suite": suite, "method": method, "low_frac": lo, "high_frac": hi, "pad": pad,
+                        "asr_mean": mu, "asr_std": sd, "n_seeds": n})  # fmt: skip
+    return ["suite", "method", "low_frac", "high_frac", "pad", "ASR (%)"], cells, records
+
+
+def markdown_table(header: Sequence[str], cells: Sequence[Sequence[str]]) -> str:
+    lines = ["| " + " | ".join(header) + " |", "|" + "|".join("---" for _ in header) + "|"]
+    lines += ["| " + " | ".join(str(c) for c in row) + " |" for row in cells]
+    return "\n".join(lines) + "\n"
+
+
+def _write_table(out: Path, name: str, title: str, table: Table) -> str:
+    import pandas as pd
+
+    header, cells, records = table
+    md = f"## {title}\n\n" + (markdown_table(header, cells) if cells else "_no results_\n")
+    (out / f"{name}.md").write_text(md)
+    pd.DataFrame.from_records(records).to_csv(out / f"{name}.csv", index=False)
+    return md
+
+
+# ------------------------------------------------------------------------------------------------
+# Plots
+# ------------------------------------------------------------------------------------------------
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def plot_edm(edm: np.ndarray, cfg: ReviewConfig, path: Path, title: str = "") -> Path:
+    """EDM heatmap (demo frames x rollout frames) with the smoothed EDC and its separation segment."""
+    from pipeline.weighting import embedding_distance_curve, separation_segment, smooth
+
+    plt = _pyplot()
+    edc = smooth(embedding_distance_curve(edm), cfg.smooth_window)
+    seg = separation_segment(edc, cfg.low_frac, cfg.high_frac, cfg.pad)
+    fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4.5), gridspec_kw={"width_ratios": [1.3, 1]})
+    im = ax0.imshow(edm, aspect="auto", origin="lower", cmap="viridis")
+    ax0.set_xlabel("failed rollout frame")
+    ax0.set_ylabel("retrieved demo frame")
+    ax0.set_title("embedding distance matrix (L2)")
+    fig.colorbar(im, ax=ax0, fraction=0.046)
+    frames = np.arange(len(edc))
+    ax1.plot(frames, embedding_distance_curve(edm), color="0.6", lw=1, label="EDC (row min)")
+    ax1.plot(frames, edc, color="C0", lw=2, label=f"EDC smoothed (w={cfg.smooth_window})")
+    peak = edc.max()
+    ax1.axhline(cfg.low_frac * peak, color="C2", ls="--", lw=1, label=f"{cfg.low_frac:.3f} x max")
+    ax1.axhline(cfg.high_frac * peak, color="C3", ls="--", lw=1, label=f"{cfg.high_frac:.3f} x max")
+    if seg is not None:
+        ax1.axvspan(seg[0], seg[1] - 1, color="C1", alpha=0.25, label=f"segment [{seg[0]}, {seg[1]}) incl. pad {cfg.pad}")
+        for y in (seg[0], seg[1] - 1):
+            ax0.axhline(y, color="white", ls="--", lw=1.2)
+    else:
+        ax1.text(0.5, 0.9, "no frame in the band", transform=ax1.transAxes, ha="center")
+    ax1.set_xlabel("retrieved demo frame")
+    ax1.set_ylabel("distance to the closest rollout frame")
+    ax1.set_title("embedding distance curve")
+    ax1.legend(fontsize=8, loc="upper left")
+    if title:
+        fig.suptitle(title, fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_weights(weights: dict[str, np.ndarray], path: Path, title: str = "") -> Path:
+    """Per-frame weights of the retrieved demos of one scenario (one line each)."""
+    plt = _pyplot()
+    fig, ax = plt.subplots(figsize=(9, 4))
+    for n, (demo_id, w) in enumerate(sorted(weights.items())):
+        ax.plot(np.arange(len(w)), w, lw=1.5, label=f"{demo_id[:10]} (T={len(w)})", color=f"C{n % 10}")
+    ax.axhline(1.0, color="0.5", ls=":", lw=1)
+    ax.set_xlabel("demo frame")
+    ax.set_ylabel("weight (mean 1 per demo)")
+    ax.set_title(title or "selective weights of the retrieved demos")
+    ax.legend(fontsize=7, ncol=2)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def plot_asr_bars(records: Sequence[dict[str, Any]], path: Path) -> Path:
+    """ASR per method (bars) and suite (groups) with std error bars over seeds."""
+    plt = _pyplot()
+    suites = sorted({r["suite"] for r in records})
+    methods = _method_order(r["method"] for r in records)
+    width = 0.8 / max(1, len(methods))
+    fig, ax = plt.subplots(figsize=(max(6, 1.8 * len(suites) * max(1, len(methods)) / 2), 4.5))
+    lookup = {(r["suite"], r["method"]): r for r in records}
+    for j, m in enumerate(methods):
+        xs, ys, es = [], [], []
+        for i, s in enumerate(suites):
+            r = lookup.get((s, m))
+            if r is None:
+                continue
+            xs.append(i + (j - (len(methods) - 1) / 2) * width)
+            ys.append(r["asr_mean"])
+            es.append(0.0 if math.isnan(r["asr_std"]) else r["asr_std"])
+        ax.bar(xs, ys, width=width * 0.95, yerr=es, capsize=3, label=m, color=f"C{j % 10}")
+    ax.set_xticks(range(len(suites)))
+    ax.set_xticklabels(suites)
+    ax.set_ylabel("ASR (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title("average success rate (mean ± std over seeds)")
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+    return path
+
+
+def _example_arrays(review_dir: Path, defaults: ReviewConfig) -> tuple[dict[str, Any], dict[str, np.ndarray]] | None:
+    """The first default-variant RWLA result with an EDM example, and its arrays."""
+    import json
+
+    for js in sorted(review_dir.rglob("*.json")):
+        try:
+            data = json.loads(js.read_text())
+        except (OSError, ValueError):
+            continue
+        npz = js.with_suffix(".npz")
+        if not (isinstance(data, dict) and data.get("weighting") == "rwla" and npz.exists()):
+            continue
+        if not is_default_variant(data, defaults):
+            continue
+        with np.load(npz) as arrays:
+            loaded = {k: arrays[k] for k in arrays.files}
+        if "edm_example" in loaded:
+            return data, loaded
+    return None
+
+
+# ------------------------------------------------------------------------------------------------
+# The report
+# ------------------------------------------------------------------------------------------------
+
+
+def write_report(run_dir: str | os.PathLike, defaults: ReviewConfig | None = None,
+                 results: Sequence[dict[str, Any]] | None = None) -> Path:  # fmt: skip
+    """Write every table and plot under ``<run_dir>/report``; returns ``report.md``'s path."""
+    from pipeline.review import load_review_results
+
+    defaults = defaults or ReviewConfig()
+    run_dir = Path(run_dir)
+    review_dir = run_dir / "review"
+    results = list(results) if results is not None else load_review_results(review_dir)
+    if not results:
+        raise ValidationError(f"no review results under {str(review_dir)!r}; run `lifelong review` first")
+    out = run_dir / "report"
+    out.mkdir(parents=True, exist_ok=True)
+    rows = result_rows(results)
+    seeds = sorted({r["seed"] for r in rows})
+    parts = [
+        "# RWLA results\n",
+        f"ASR in % (mean ± sample std over seeds {seeds}; n = seeds). Default review settings for tables 1 "
+        f"and 3: {defaults.adapt_epochs} adaptation epochs, band [{defaults.low_frac:.4f}, {defaults.high_frac:.4f}] "
+        f"x max, pad {defaults.pad}.\n",
+    ]
+    t1 = table1_asr(rows, defaults)
+    parts.append(_write_table(out, "table1_asr", "Table 1: ASR per suite and method", t1))
+    parts.append(_write_table(out, "table2_epochs", "Table 2: RULA vs RWLA by adaptation epochs", table2_epochs(rows, defaults)))
+    parts.append(_write_table(out, "per_task", "Per-task ASR", per_task_table(rows, defaults)))
+    parts.append(_write_table(out, "retrieval_accuracy", "Retrieval accuracy per task (metric only)", retrieval_table(rows, defaults)))
+    parts.append(_write_table(out, "sensitivity", "Selective-weighting sensitivity", sensitivity_table(rows, defaults)))
+    no_band = sum(int(r.get("n_no_band", 0)) for r in results if r.get("weighting") == "rwla")
+    used = sum(int(r.get("n_failed_used", 0)) for r in results if r.get("weighting") == "rwla")
+    parts.append(f"\nDemo/failed-rollout pairs without a separation band (uniform for that pair): {no_band} of {used}.\n")
+    if t1[2]:
+        plot_asr_bars(t1[2], out / "asr_bars.png")
+        parts.append("\n![ASR](asr_bars.png)\n")
+    example = _example_arrays(review_dir, defaults)
+    if example is not None:
+        data, arrays = example
+        title = f"{data['task_name']} (seed {data['seed']}): demo {data.get('edm_example_demo', '')[:10]} vs failed rollout 1"
+        plot_edm(arrays["edm_example"], defaults, out / "edm_example.png", title=title)
+        weights = {k.split("/", 1)[1]: v for k, v in arrays.items() if k.startswith("weights/")}
+        plot_weights(weights, out / "weights.png", title=f"selective weights, {data['task_name']} (seed {data['seed']})")
+        parts.append("\n![EDM](edm_example.png)\n\n![weights](weights.png)\n")
+    report = out / "report.md"
+    report.write_text("\n".join(parts))
+    return report
+
+
+def add_cli(subparsers) -> argparse.ArgumentParser:
+    """``lifelong report``: tables (markdown + CSV) and plots (PNG) of a run's review results."""
+    from pipeline.protocols import add_config_arguments
+
+    parser = subparsers.add_parser("report", help="write the run's result tables and plots")
+    add_config_arguments(parser)
+    parser.add_argument("--run-dir", default=None, help="run directory (default: the config's run_dir)")
+    parser.set_defaults(func=_cli_report)
+    return parser
+
+
+def _cli_report(args: argparse.Namespace) -> int:
+    from pipeline.protocols import config_from_args
+
+    cfg = config_from_args(args)
+    path = write_report(args.run_dir or cfg.run_dir, cfg.review)
+    print(path.read_text())
+    print(f"written: {path.parent}")
+    return 0
