@@ -101,6 +101,13 @@ class StoreConfig:
     n_memory_per_stage: int = 8
     #: Memory size (demos) above which retrieval builds an ANN index instead of brute force.
     index_threshold: int = 100_000
+    #: Each demo's own description is a paraphrase of its instruction (the paper used an LLM):
+    #: ``pipeline.paraphrase`` provider name, its model directory (``local-lm`` only) and the seed
+    #: that fixes every demo's paraphrase.  A data seed, not the training seed: one store serves
+    #: all training seeds.
+    paraphraser: str = "template"
+    paraphraser_model_dir: str | None = None
+    description_seed: int = 0
 
 
 # --------------------------------------------------------------------------------------------

@@ -1,0 +1,196 @@
+"""Read-only DuckDB SQL over the memory's tables (``demos``, ``frames``) by name.
+
+Three independent layers keep a query read-only:
+
+1. DuckDB's own parser (``duckdb.extract_statements``): exactly one statement, of type SELECT
+   (so INSERT/UPDATE/DELETE/CREATE/DROP/ALTER/COPY/ATTACH/INSTALL/LOAD/PRAGMA/SET/CALL/EXPORT
+   ... are refused by statement type, not by a regex).
+2. DuckDB's serialized syntax tree (``json_serialize_sql``): every table reference must be
+   ``demos``, ``frames`` or a CTE of the query (no quoted file paths, no other catalogs), table
+   functions must be in a short allowlist (no ``read_csv``/``read_parquet``/``glob``/...), and a
+   denylist of scalar functions that read files or the environment is refused.
+3. The DuckDB connection runs with ``enable_external_access = false`` and a locked
+   configuration, so even a construct the checks above missed cannot touch the file system.
+
+The tables are handed to DuckDB as Arrow tables of committed rows only (frames that a demos row
+names), projected to the columns the query uses when it has no ``*``.
+"""
+
+from __future__ import annotations
+
+import json
+from collections.abc import Iterator
+from typing import TYPE_CHECKING, Any
+
+import duckdb
+import pyarrow as pa
+
+from pipeline.errors import ReadOnlyViolation, ValidationError
+from store.schema import DEMOS_TABLE, FRAMES_TABLE
+
+if TYPE_CHECKING:
+    from store.memory import MemoryStore
+
+TABLES = (DEMOS_TABLE, FRAMES_TABLE)
+
+#: Table functions a read-only query may use (they make rows, they read nothing).
+ALLOWED_TABLE_FUNCTIONS = frozenset({"range", "generate_series", "unnest"})
+
+#: Scalar functions that read files, the environment or the settings of the process.
+DENIED_FUNCTIONS = frozenset({
+    "read_text", "read_blob", "read_csv", "read_csv_auto", "read_parquet", "parquet_scan",
+    "read_json", "read_json_auto", "read_json_objects", "read_ndjson", "glob", "getenv",
+    "sniff_csv", "parquet_metadata", "parquet_schema", "parquet_file_metadata", "parquet_kv_metadata",
+    "iceberg_scan", "delta_scan", "sqlite_scan", "postgres_scan", "mysql_scan", "install_extension",
+    "load_extension", "query", "query_table",
+})
+
+
+def _walk(node: Any) -> Iterator[dict]:
+    if isinstance(node, dict):
+        yield node
+        for value in node.values():
+            yield from _walk(value)
+    elif isinstance(node, list):
+        for value in node:
+            yield from _walk(value)
+
+
+def _cte_names(tree: Any) -> set[str]:
+    names: set[str] = set()
+    for node in _walk(tree):
+        cte_map = node.get("cte_map")
+        if isinstance(cte_map, dict):
+            for entry in cte_map.get("map", []):
+                if isinstance(entry, dict) and "key" in entry:
+                    names.add(str(entry["key"]).lower())
+    return names
+
+
+def check_read_only(query: str) -> dict:
+    """Raise ``ReadOnlyViolation`` unless ``query`` is one SELECT over the memory's tables.
+
+    Returns what the query references: {"tables": set, "columns": set | None (None = all)}.
+    """
+    if not isinstance(query, str) or not query.strip():
+        raise ValidationError("empty SQL query")
+    try:
+        statements = duckdb.extract_statements(query)
+    except duckdb.Error as err:
+        raise ValidationError(f"SQL does not parse: {err}") from None
+    if len(statements) != 1:
+        raise ReadOnlyViolation(f"exactly one SQL statement is allowed; got {len(statements)}")
+    kind = statements[0].type
+    if kind != duckdb.StatementType.SELECT:
+        raise ReadOnlyViolation(
+            f"only SELECT queries are allowed on the memory (read-only); got a {kind.name} statement"
+        )
+    serialized = duckdb.execute("SELECT json_serialize_sql(?)", [query]).fetchone()[0]
+    tree = json.loads(serialized)
+    if tree.get("error"):
+        raise ReadOnlyViolation(f"query cannot be inspected: {tree.get('error_message', tree)}")
+    ctes = _cte_names(tree)
+    tables: set[str] = set()
+    columns: set[str] | None = set()
+    for node in _walk(tree):
+        kind_ = node.get("type")
+        if kind_ == "BASE_TABLE":
+            name = str(node.get("table_name", "")).lower()
+            if node.get("catalog_name") or node.get("schema_name"):
+                raise ReadOnlyViolation(
+                    f"qualified table {node.get('catalog_name')}.{node.get('schema_name')}.{name} "
+                    f"is not allowed; tables: {', '.join(TABLES)}"
+                )
+            if name in ctes:
+                continue
+            if name not in TABLES:
+                raise ReadOnlyViolation(f"unknown table {name!r} (files are not readable); "
+                                        f"tables: {', '.join(TABLES)}")
+            tables.add(name)
+        elif kind_ == "TABLE_FUNCTION":
+            function = node.get("function", {}).get("function_name", "?").lower()
+            if function not in ALLOWED_TABLE_FUNCTIONS:
+                raise ReadOnlyViolation(f"table function {function}() is not allowed on the memory; "
+                                        f"allowed: {', '.join(sorted(ALLOWED_TABLE_FUNCTIONS))}")
+        elif node.get("class") == "FUNCTION":
+            function = str(node.get("function_name", "")).lower()
+            if function in DENIED_FUNCTIONS:
+                raise ReadOnlyViolation(f"function {function}() reads files or the environment; refused")
+        elif node.get("class") in ("STAR", "COLUMNS") or kind_ in ("STAR", "COLUMNS"):
+            columns = None
+        elif kind_ == "COLUMN_REF" and columns is not None:
+            columns.update(str(part) for part in node.get("column_names", []))
+        if columns is not None and isinstance(node.get("using_columns"), list):
+            columns.update(str(c) for c in node["using_columns"])
+    return {"tables": tables, "columns": columns}
+
+
+def _connection() -> duckdb.DuckDBPyConnection:
+    return duckdb.connect(config={"enable_external_access": False, "lock_configuration": True})
+
+
+def run_sql_arrow(store: "MemoryStore", query: str) -> pa.Table:
+    """Run a read-only query over the store's tables; the result as an Arrow table."""
+    refs = check_read_only(query)
+    try:
+        return _execute(store, query, refs["tables"], refs["columns"])
+    except duckdb.BinderException:
+        if refs["columns"] is None:
+            raise
+        # The column projection missed a reference the syntax tree spells differently: run on
+        # whole tables (slower, same result).
+        return _execute(store, query, refs["tables"], None)
+
+
+def _execute(store: "MemoryStore", query: str, tables: set[str], columns: set[str] | None) -> pa.Table:
+    con = _connection()
+    try:
+        for name in sorted(tables):
+            schema_names = store._table(name).schema.names
+            wanted = None
+            if columns is not None:
+                wanted = [c for c in schema_names if c in columns] or schema_names[:1]
+            con.register(name, store.arrow_table(name, wanted))
+        relation = con.sql(query)
+        return relation.to_arrow_table() if hasattr(relation, "to_arrow_table") else relation.arrow()
+    except duckdb.PermissionException as err:
+        raise ReadOnlyViolation(f"query tried to reach outside the memory: {err}") from None
+    finally:
+        con.close()
+
+
+def run_sql(store: "MemoryStore", query: str):
+    """Run a read-only query; the result as a pandas DataFrame."""
+    return run_sql_arrow(store, query).to_pandas()
+
+
+def format_result(table: pa.Table, max_rows: int = 50, max_vector: int = 4) -> str:
+    """A printable table; long vectors are shown as their first values and their width."""
+    frame = table.slice(0, max_rows).to_pandas()
+    for name in frame.columns:
+        field = table.schema.field(name)
+        if pa.types.is_fixed_size_list(field.type) or pa.types.is_list(field.type):
+            frame[name] = frame[name].map(
+                lambda v: "[" + ", ".join(f"{x:.3g}" for x in list(v)[:max_vector])
+                + (f", ... ({len(v)})]" if len(v) > max_vector else "]") if v is not None else "null"
+            )
+    text = frame.to_string(index=False)
+    if table.num_rows > max_rows:
+        text += f"\n... {table.num_rows - max_rows} more rows ({table.num_rows} in all)"
+    return text
+
+
+def write_result(table: pa.Table, *, csv: str | None = None, parquet: str | None = None) -> None:
+    """Write a result table to CSV and/or Parquet (by this process, not by DuckDB)."""
+    if parquet:
+        import pyarrow.parquet as pq
+
+        pq.write_table(table, parquet)
+    if csv:
+        frame = table.to_pandas()
+        for name in frame.columns:
+            if pa.types.is_fixed_size_list(table.schema.field(name).type) or pa.types.is_list(
+                table.schema.field(name).type
+            ):
+                frame[name] = frame[name].map(lambda v: json.dumps([float(x) for x in v]) if v is not None else "")
+        frame.to_csv(csv, index=False)

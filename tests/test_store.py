@@ -1,0 +1,363 @@
+"""The LanceDB memory: schema, atomic idempotent writes, validation, reads, the memory M.
+
+Every test runs against a real LanceDB database in a temporary directory, with vectors made here.
+``make_encoded_demo`` is shared by the other store tests (``from test_store import ...``).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import hashlib
+
+import numpy as np
+import pytest
+
+from pipeline.errors import EncoderMismatchError, StoreError, ValidationError
+from store.memory import EncodedDemo, MemoryStore
+from store.schema import LOW_DIM_WIDTHS
+
+DV, DW, DL = 16, 8, 6
+
+
+def make_encoded_demo(i: int, *, T: int = 5, stage: int = 0, dv: int = DV, dw: int = DW, dl: int = DL,
+                      gt_task: str | None = None, n_aug: int = 0, image_encoder_id: str = "img-test",
+                      language_encoder_id: str = "lang-test", rng: np.random.Generator | None = None,
+                      **overrides) -> EncodedDemo:
+    rng = rng or np.random.default_rng(1000 + i)
+    demo = EncodedDemo(
+        content_hash=hashlib.sha256(f"demo {i}".encode()).hexdigest(),
+        description=f"please do thing number {i}",
+        language_emb=rng.normal(size=dl).astype(np.float32),
+        agentview_emb=rng.normal(size=(T, dv)).astype(np.float32),
+        eye_in_hand_emb=rng.normal(size=(T, dw)).astype(np.float32),
+        **{name: rng.normal(size=(T, w)) for name, w in LOW_DIM_WIDTHS.items()},
+        stage=stage,
+        source_file="synthetic.hdf5",
+        source_demo=f"demo_{i}",
+        suite="libero_object",
+        gt_task=gt_task or f"libero_object/task_{i % 3}",
+        image_encoder_id=image_encoder_id,
+        language_encoder_id=language_encoder_id,
+        agentview_aug=rng.normal(size=(T, n_aug, dv)).astype(np.float32) if n_aug else None,
+        eye_in_hand_aug=rng.normal(size=(T, n_aug, dw)).astype(np.float32) if n_aug else None,
+    )
+    return dataclasses.replace(demo, **overrides) if overrides else demo
+
+
+@pytest.fixture
+def store(tmp_path) -> MemoryStore:
+    return MemoryStore.open(tmp_path / "memory")
+
+
+def _count_frame_rows(store: MemoryStore) -> int:
+    return store._frames().count_rows() if store._has_tables() else 0
+
+
+# ---------------------------------------------------------------------------------------------
+# Writing and reading
+# ---------------------------------------------------------------------------------------------
+
+
+def test_round_trip_frames_sorted_and_exact(store):
+    demos = [make_encoded_demo(i, T=3 + i) for i in range(6)]
+    for demo in reversed(demos):
+        assert store.add_demo(demo) is True
+    wanted = [demos[4].demo_id, demos[1].demo_id, demos[2].demo_id]
+    frames = store.load_frames(wanted)
+    by_id = {d.demo_id: d for d in demos}
+    order = sorted(wanted)
+    assert list(dict.fromkeys(frames.demo_id)) == order
+    assert len(frames) == sum(by_id[d].length for d in wanted)
+    for demo_id, sl in frames.demo_slices().items():
+        demo = by_id[demo_id]
+        np.testing.assert_array_equal(frames.frame_index[sl], np.arange(demo.length))
+        np.testing.assert_array_equal(frames.demo_length[sl], demo.length)
+        np.testing.assert_array_equal(frames.agentview[sl], demo.agentview_emb)
+        np.testing.assert_array_equal(frames.eye_in_hand[sl], demo.eye_in_hand_emb)
+        for name in LOW_DIM_WIDTHS:
+            np.testing.assert_array_equal(getattr(frames, name)[sl], getattr(demo, name).astype(np.float32))
+        np.testing.assert_array_equal(frames.language[demo_id], demo.language_emb)
+    assert frames.agentview.dtype == np.float32
+    assert set(frames.language) == set(wanted)
+
+
+def test_load_frames_is_one_scan(store, monkeypatch):
+    for i in range(5):
+        store.add_demo(make_encoded_demo(i))
+    table = store._frames()
+    calls = []
+    original = table.search
+
+    def counting_search(*args, **kwargs):
+        calls.append(args)
+        return original(*args, **kwargs)
+
+    monkeypatch.setattr(table, "search", counting_search)
+    frames = store.load_frames(store.demo_ids())
+    assert len(frames) == 25 and len(calls) == 1
+
+
+def test_load_frames_empty_and_unknown(store):
+    store.add_demo(make_encoded_demo(0))
+    empty = store.load_frames([])
+    assert len(empty) == 0 and empty.agentview.shape == (0, DV)
+    with pytest.raises(StoreError, match="demo-nope"):
+        store.load_frames(["demo-nope"])
+
+
+def test_idempotent_by_content_hash(store):
+    demo = make_encoded_demo(0)
+    assert store.add_demo(demo) is True
+    # Same content (hash) with other fields: still the same demo, never duplicated.
+    assert store.add_demo(dataclasses.replace(demo, stage=3, description="another text")) is False
+    assert store.demo_ids() == [demo.demo_id]
+    assert _count_frame_rows(store) == demo.length
+    assert store.stats()["demos"] == 1
+
+
+def test_demo_id_carries_no_task_information():
+    a = make_encoded_demo(0, gt_task="libero_object/alphabet_soup")
+    b = dataclasses.replace(a, gt_task="libero_goal/other", suite="libero_goal")
+    assert a.demo_id == b.demo_id and "soup" not in a.demo_id
+
+
+# ---------------------------------------------------------------------------------------------
+# Validation before writing
+# ---------------------------------------------------------------------------------------------
+
+
+@pytest.mark.parametrize(
+    "change, message",
+    [
+        (lambda d: {"agentview_emb": d.agentview_emb[:, :-1]}, "agentview_emb"),
+        (lambda d: {"eye_in_hand_emb": d.eye_in_hand_emb[:-1]}, "eye_in_hand_emb"),
+        (lambda d: {"language_emb": np.zeros(DL + 1, np.float32)}, "language_emb"),
+        (lambda d: {"actions": d.actions[:, :6]}, "actions"),
+        (lambda d: {"joint_states": d.joint_states[:-1]}, "joint_states"),
+        (lambda d: {"agentview_emb": np.where(np.eye(5, DV, dtype=bool), np.nan, d.agentview_emb)}, "NaN"),
+        (lambda d: {"gripper_states": np.full((5, 2), np.inf)}, "NaN or inf"),
+        (lambda d: {"ee_pos": None}, "missing"),
+        (lambda d: {"description": ""}, "description"),
+        (lambda d: {"gt_task": None}, "gt_task"),
+        (lambda d: {"content_hash": "abc"}, "content_hash"),
+        (lambda d: {"stage": -1}, "stage"),
+        (lambda d: {"agentview_emb": np.zeros((0, DV), np.float32)}, "at least one frame"),
+        (lambda d: {"agentview_aug": np.zeros((5, 1, DV), np.float32)}, "n_aug = 0"),
+    ],
+)
+def test_invalid_demo_is_refused_and_nothing_written(store, change, message):
+    store.add_demo(make_encoded_demo(0))
+    before = (store.demo_ids(), _count_frame_rows(store))
+    bad = make_encoded_demo(1)
+    bad = dataclasses.replace(bad, **change(bad))
+    with pytest.raises(ValidationError, match=message):
+        store.add_demo(bad)
+    assert (store.demo_ids(), _count_frame_rows(store)) == before
+
+
+def test_invalid_first_demo_creates_nothing(tmp_path):
+    store = MemoryStore.open(tmp_path / "m")
+    bad = make_encoded_demo(0, actions=np.full((5, 7), np.nan))
+    with pytest.raises(ValidationError):
+        store.add_demo(bad)
+    assert not store._has_tables() and store.stats()["demos"] == 0
+
+
+@pytest.mark.parametrize(
+    "override",
+    [{"image_encoder_id": "r3m-resnet18/other"}, {"language_encoder_id": "other-minilm"}],
+)
+def test_encoder_id_mismatch(store, override):
+    store.add_demo(make_encoded_demo(0))
+    with pytest.raises(EncoderMismatchError, match="other"):
+        store.add_demo(make_encoded_demo(1, **override))
+    assert len(store.demo_ids()) == 1 and _count_frame_rows(store) == 5
+    assert store.image_encoder_id == "img-test" and store.language_encoder_id == "lang-test"
+
+
+def test_vector_width_mismatch(store):
+    store.add_demo(make_encoded_demo(0))
+    with pytest.raises(ValidationError, match="agentview_emb"):
+        store.add_demo(make_encoded_demo(1, dv=DV * 2))
+    assert len(store.demo_ids()) == 1
+
+
+def test_rows_with_missing_columns_are_refused_not_null_filled(store):
+    """LanceDB fills a missing nullable column with nulls; the store's own append path refuses."""
+    import pyarrow as pa
+
+    from store.memory import _assert_complete
+
+    store.add_demo(make_encoded_demo(0))
+    schema = store._demos().schema
+    partial = pa.table({"demo_id": ["x"], "description": ["y"]})
+    with pytest.raises(ValidationError, match="missing column"):
+        _assert_complete(partial, schema, "demos row")
+    full = store._demos().search().limit(1).to_arrow()
+    with_null = full.set_column(full.schema.get_field_index("description"), "description",
+                                pa.array([None], pa.string()))
+    with pytest.raises(ValidationError, match="nulls"):
+        _assert_complete(with_null, schema, "demos row")
+
+
+# ---------------------------------------------------------------------------------------------
+# Atomicity: a crash between frames and commit leaves nothing visible
+# ---------------------------------------------------------------------------------------------
+
+
+def test_crash_before_commit_is_invisible_and_cleaned(tmp_path, monkeypatch):
+    uri = tmp_path / "m"
+    store = MemoryStore.open(uri)
+    committed = make_encoded_demo(0)
+    store.add_demo(committed)
+    crashing = make_encoded_demo(1, T=7)
+
+    def crash(self, demo, write_id):
+        raise KeyboardInterrupt("simulated crash between frames and commit")
+
+    monkeypatch.setattr(MemoryStore, "_commit_demo_row", crash)
+    with pytest.raises(KeyboardInterrupt):
+        store.add_demo(crashing)
+    monkeypatch.undo()
+    assert _count_frame_rows(store) == 5 + 7  # the half-written demo's frames are on disk ...
+    reader = MemoryStore.open(uri)  # ... but no reader sees them (grace: the writer may be alive)
+    assert reader.demo_ids() == [committed.demo_id]
+    assert reader.stats()["frames"] == 5 and reader.stats()["frame_rows"] == 12
+    assert len(reader.load_frames(reader.demo_ids())) == 5
+    with pytest.raises(StoreError):
+        reader.load_frames([crashing.demo_id])
+    assert reader.sql("SELECT count(*) AS n FROM frames")["n"][0] == 5
+    assert len(reader.arrow_table("frames", ["demo_id"])) == 5
+    # Opening after the grace period removes the orphans; the demo can then be written whole.
+    cleaner = MemoryStore.open(uri, orphan_grace_s=0)
+    assert _count_frame_rows(cleaner) == 5
+    assert cleaner.add_demo(crashing) is True
+    assert len(cleaner.load_frames([crashing.demo_id])) == 7
+
+
+def test_retry_after_crash_without_cleanup_does_not_duplicate(tmp_path, monkeypatch):
+    store = MemoryStore.open(tmp_path / "m")
+    demo = make_encoded_demo(0, T=4)
+    monkeypatch.setattr(MemoryStore, "_commit_demo_row", lambda *a: (_ for _ in ()).throw(RuntimeError("crash")))
+    with pytest.raises(RuntimeError):
+        store.add_demo(demo)
+    monkeypatch.undo()
+    assert store.add_demo(demo) is True  # the retry replaces its own earlier frames
+    assert _count_frame_rows(store) == 4
+    assert len(store.load_frames([demo.demo_id])) == 4
+
+
+# ---------------------------------------------------------------------------------------------
+# Layout options
+# ---------------------------------------------------------------------------------------------
+
+
+def test_float16_store(tmp_path):
+    s16 = MemoryStore.open(tmp_path / "f16", dtype="float16")
+    s32 = MemoryStore.open(tmp_path / "f32")
+    demos = [make_encoded_demo(i, T=40, dv=256, dw=256) for i in range(3)]
+    for d in demos:
+        s16.add_demo(d)
+        s32.add_demo(d)
+    f16 = s16.load_frames([demos[0].demo_id])
+    assert f16.agentview.dtype == np.float32
+    np.testing.assert_allclose(f16.agentview, demos[0].agentview_emb, rtol=1e-3, atol=1e-3)
+    np.testing.assert_array_equal(f16.agentview, demos[0].agentview_emb.astype(np.float16).astype(np.float32))
+    assert s16.stats()["bytes_per_frame"] < 0.7 * s32.stats()["bytes_per_frame"]
+    assert MemoryStore.open(tmp_path / "f16").dtype == "float16"
+    with pytest.raises(StoreError, match="float16"):
+        MemoryStore.open(tmp_path / "f16", dtype="float32")
+    with pytest.raises(ValidationError, match="overflows float16"):
+        s16.add_demo(make_encoded_demo(9, T=40, dv=256, dw=256, ee_pos=np.zeros((40, 3)),
+                                       agentview_emb=np.full((40, 256), 1e6, np.float32)))
+
+
+def test_augmented_variants_round_trip(tmp_path):
+    store = MemoryStore.open(tmp_path / "aug", n_aug=2)
+    demo = make_encoded_demo(0, n_aug=2)
+    store.add_demo(demo)
+    frames = store.load_frames([demo.demo_id])
+    assert frames.agentview_aug.shape == (5, 2, DV) and frames.eye_in_hand_aug.shape == (5, 2, DW)
+    np.testing.assert_array_equal(frames.agentview_aug, demo.agentview_aug)
+    np.testing.assert_array_equal(frames.eye_in_hand_aug, demo.eye_in_hand_aug)
+    with pytest.raises(ValidationError, match="agentview_aug"):
+        store.add_demo(make_encoded_demo(1))  # no variants for a store that keeps 2
+    assert MemoryStore.open(tmp_path / "aug").n_aug == 2
+
+
+def test_open_missing_store_without_create(tmp_path):
+    with pytest.raises(StoreError, match="no memory store"):
+        MemoryStore.open(tmp_path / "absent", create=False)
+
+
+def test_other_handles_see_new_commits(tmp_path):
+    uri = tmp_path / "m"
+    writer = MemoryStore.open(uri)
+    writer.add_demo(make_encoded_demo(0))
+    live = MemoryStore.open(uri)  # read_consistency_interval=0: always the latest version
+    pinned = MemoryStore.open(uri, read_consistency_interval=None)
+    assert len(live.demo_ids()) == len(pinned.demo_ids()) == 1
+    writer.add_demo(make_encoded_demo(1))
+    assert len(live.demo_ids()) == 2
+    assert len(pinned.demo_ids()) == 1
+    pinned.refresh()
+    assert len(pinned.demo_ids()) == 2
+
+
+# ---------------------------------------------------------------------------------------------
+# The memory M, the demos frame, stats
+# ---------------------------------------------------------------------------------------------
+
+
+def test_add_to_memory_random_seeded_and_order_free(store):
+    for i in range(20):
+        store.add_demo(make_encoded_demo(i, stage=i // 10))
+    stage0 = store.demo_ids(stage=0)
+    chosen = store.add_to_memory(stage0, n_per_stage=4, seed=3)
+    assert len(chosen) == 4 and set(chosen) <= set(stage0)
+    assert store.demo_ids(in_memory=True) == chosen
+    # Same set in another order, same seed -> same draw; another seed -> (here) another draw.
+    other = MemoryStore.open(store.uri + "-copy")
+    for i in range(20):
+        other.add_demo(make_encoded_demo(i, stage=i // 10))
+    assert other.add_to_memory(list(reversed(stage0)), n_per_stage=4, seed=3) == chosen
+    other.clear_memory()
+    assert other.add_to_memory(stage0, n_per_stage=4, seed=4) != chosen
+    # More than there are: all of them.
+    assert store.add_to_memory(store.demo_ids(stage=1), n_per_stage=50, seed=0) == store.demo_ids(stage=1)
+    stats = store.stats()
+    assert stats["memory_per_stage"] == {0: 4, 1: 10} and stats["memory"] == 14
+    with pytest.raises(StoreError, match="demo-unknown"):
+        store.add_to_memory(["demo-unknown"], 1)
+
+
+def test_draws_differ_across_seeds_in_general(store):
+    for i in range(30):
+        store.add_demo(make_encoded_demo(i))
+    ids = store.demo_ids()
+    draws = set()
+    for seed in range(6):
+        store.clear_memory()
+        draws.add(tuple(store.add_to_memory(ids, 8, seed=seed)))
+    assert len(draws) > 1
+
+
+def test_demos_frame_hides_gt_task_unless_asked(store):
+    store.add_demo(make_encoded_demo(0))
+    frame = store.demos_frame()
+    assert "gt_task" not in frame.columns and "description" in frame.columns
+    assert store.demos_frame(["demo_id", "gt_task"])["gt_task"].tolist() == ["libero_object/task_0"]
+    with pytest.raises(ValidationError, match="no column"):
+        store.demos_frame(["nope"])
+
+
+def test_stats(store):
+    assert store.stats()["demos"] == 0
+    for i in range(4):
+        store.add_demo(make_encoded_demo(i, stage=i % 2))
+    store.add_to_memory(store.demo_ids(stage=1), 1, seed=0)
+    stats = store.stats()
+    assert stats["demos"] == 4 and stats["frames"] == 20 and stats["memory"] == 1
+    assert stats["demos_per_stage"] == {0: 2, 1: 2} and stats["memory_per_stage"] == {0: 0, 1: 1}
+    assert stats["bytes_on_disk"]["frames"] > 0 and stats["bytes_per_frame"] > 0
+    assert stats["image_encoder_id"] == "img-test" and stats["dims"] == {"agentview": DV, "eye_in_hand": DW, "language": DL}
