@@ -248,6 +248,9 @@ class DemoRecorder:
 
     def to_demo(self, rollout: Rollout, init_state_index: int, seed: int | None) -> Demo:
         """Pass 2: render both cameras (and the low-dim obs) from the recorded states."""
+        # A reset first: robosuite hides the gripper's visualisation sites only in reset(), so an
+        # env that never was reset renders a green/red marker line no live rollout ever shows.
+        self.render_env.reset(init_state_index)
         obs = render_states(self.render_env, rollout.states)
         return Demo(
             **obs,
@@ -308,15 +311,15 @@ class ReplayComparison:
     agentview_frac_diff: np.ndarray
     eye_in_hand_max_abs: np.ndarray
     eye_in_hand_frac_diff: np.ndarray
-    #: rendering the *live* state through set_sim_state versus the live frame (0 = the render is
-    #: a pure function of the state)
+    #: rendering the *live* state through set_sim_state in another env versus the live frame
+    #: (0 = the render is a pure function of the state); empty without a render env
     rerender_agentview_max_abs: np.ndarray
     rerender_joint_max_abs: np.ndarray
     live_success: bool
 
     def summary(self) -> dict[str, float]:
         return {
-            name: float(np.max(getattr(self, name)))
+            name: float(np.max(getattr(self, name))) if len(getattr(self, name)) else float("nan")
             for name in (
                 "state_max_abs",
                 "joint_max_abs",
@@ -332,19 +335,25 @@ class ReplayComparison:
         } | {"live_success": float(self.live_success), "n_steps_compared": float(len(self.steps))}
 
 
-def compare_replay_to_live(demo: Demo, live_env, render_env, steps: Iterable[int] | None = None) -> ReplayComparison:
+def compare_replay_to_live(
+    demo: Demo, live_env, render_env=None, steps: Iterable[int] | None = None
+) -> ReplayComparison:
     """Step ``live_env`` (a camera ``LiberoEnv``) with the demo's executed actions from its init
-    state and compare what it shows with the demo's stored observations at ``steps``; also
-    re-render each live state in ``render_env`` to separate physics drift from rendering."""
+    state and compare what it shows with the demo's stored observations at ``steps`` (all by
+    default); with a ``render_env``, also re-render each live state there to separate physics
+    drift from rendering differences."""
     if demo.init_state_index is None or demo.executed_actions is None:
         raise ValidationError("compare_replay_to_live needs a demo with init_state_index and executed_actions")
     wanted = set(range(len(demo)) if steps is None else steps)
     rows: dict[str, list[float]] = {f.name: [] for f in dataclasses.fields(ReplayComparison) if f.name != "live_success"}
+    if render_env is live_env:
+        raise ValueError("compare_replay_to_live: render_env must be another env than live_env")
     obs = live_env.reset(demo.init_state_index)
+    if render_env is not None:
+        render_env.reset(demo.init_state_index)  # hides the gripper sites, as in to_demo
     for t in range(len(demo)):
         if t in wanted:
             state = live_env.get_sim_state()
-            rerendered = render_env.set_sim_state(state)
             rows["steps"].append(t)
             rows["state_max_abs"].append(float(np.max(np.abs(state - demo.states[t]))))
             rows["joint_max_abs"].append(float(np.max(np.abs(obs.joint_states - demo.joint_states[t]))))
@@ -355,10 +364,12 @@ def compare_replay_to_live(demo: Demo, live_env, render_env, steps: Iterable[int
                 diff = np.abs(live - stored.astype(np.int16))
                 rows[f"{cam}_max_abs"].append(float(diff.max()))
                 rows[f"{cam}_frac_diff"].append(float(np.mean(diff > 0)))
-            rows["rerender_agentview_max_abs"].append(
-                float(np.max(np.abs(rerendered.agentview_rgb.astype(np.int16) - obs.agentview_rgb.astype(np.int16))))
-            )
-            rows["rerender_joint_max_abs"].append(float(np.max(np.abs(rerendered.joint_states - obs.joint_states))))
+            if render_env is not None:
+                again = render_env.set_sim_state(state)
+                rows["rerender_agentview_max_abs"].append(
+                    float(np.max(np.abs(again.agentview_rgb.astype(np.int16) - obs.agentview_rgb.astype(np.int16))))
+                )
+                rows["rerender_joint_max_abs"].append(float(np.max(np.abs(again.joint_states - obs.joint_states))))
         obs = live_env.step(demo.executed_actions[t])
     return ReplayComparison(**{k: np.asarray(v) for k, v in rows.items()}, live_success=live_env.success())
 

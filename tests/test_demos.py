@@ -493,3 +493,71 @@ def test_generation_in_parallel_processes(tmp_path):
     for t in report.tasks:
         inits = [e.init_state_index for e in read_demo_index(t.path)]
         assert inits == sorted(inits) and not set(inits) & set(cfg.env.deploy_init_states)
+
+
+# --------------------------------------------------------------------------------------------
+# Real simulator
+# --------------------------------------------------------------------------------------------
+
+
+class FixedReach:
+    """A fixed open-loop action sequence (down and sideways, then close): drives the recorder's
+    machinery through the real sim without depending on an expert's success."""
+
+    def __init__(self, n_steps: int) -> None:
+        self.n_steps, self.t = n_steps, 0
+
+    def act(self) -> np.ndarray:
+        self.t += 1
+        down = self.t <= self.n_steps // 2
+        return np.array([0.3, -0.2, -0.5 if down else 0.3, 0.0, 0.0, 0.1, -1.0 if down else 1.0])
+
+    @property
+    def finished(self) -> bool:
+        return self.t >= self.n_steps
+
+
+@pytest.mark.sim
+def test_replayed_observations_equal_a_live_camera_run(tmp_path):
+    """Pass 1 without cameras + pass 2 replay rendering == stepping a camera env live, bit for bit."""
+    from pipeline.demos import compare_replay_to_live, run_rollout
+
+    cfg = RunConfig()
+    with DemoRecorder(SUITE, 0, cfg) as recorder:
+        rollout = run_rollout(recorder.sim_env, 3, lambda env: FixedReach(10), cfg.env.step_cap(SUITE),
+                              dart_noise_std=0.2, noise_rng=np.random.default_rng(0))
+        assert len(rollout.actions) == 10 and rollout.finished and not rollout.kept  # no success, rejected
+        assert not np.allclose(rollout.actions, rollout.executed_actions)  # noise was executed ...
+        np.testing.assert_array_equal(rollout.actions[0], FixedReach(10).act())  # ... the label is clean
+        demo = recorder.to_demo(rollout, 3, seed=0)
+        assert demo.agentview_rgb.shape == (10, 128, 128, 3) and demo.agentview_rgb.std() > 10
+        assert demo.eye_in_hand_rgb.std() > 10
+        comparison = compare_replay_to_live(demo, recorder.render_env)  # the camera env, stepped live
+    summary = comparison.summary()
+    for name in ("state_max_abs", "joint_max_abs", "gripper_max_abs", "ee_pos_max_abs",
+                 "agentview_max_abs", "eye_in_hand_max_abs"):
+        assert summary[name] == 0.0, (name, summary)
+    assert summary["n_steps_compared"] == 10
+    back = read_demo_file(write_demo_file(tmp_path / "real.hdf5", [demo]))[0]
+    assert_same_demo(back, demo)
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_record_one_real_expert_demo(tmp_path):
+    """The real expert, end to end through generate_demos: one libero_object demo, then a resume."""
+    cfg = RunConfig()
+    cfg.demos.out_dir = str(tmp_path)
+    cfg.demos.n_demos_per_task = 1
+    cfg.demos.n_workers = 1
+    cfg.demos.dart_noise_std = 0.05
+    report = generate_demos(SUITE, [0], cfg, progress=False).tasks[0]
+    assert report.n_demos == 1, report
+    (demo,) = read_demo_file(report.path)
+    assert demo.init_state_index in cfg.env.train_init_states()
+    assert demo.language == LANGUAGE and demo.task_name == TASK_NAME
+    assert 20 < len(demo) <= cfg.env.step_cap(SUITE)
+    assert np.all(np.abs(demo.actions) <= 1.0) and demo.dart_noise_std == 0.05
+    assert demo.agentview_rgb.shape[1:] == (128, 128, 3)
+    again = generate_demos(SUITE, [0], cfg, progress=False).tasks[0]
+    assert (again.written, again.skipped) == (0, 1)
