@@ -1,0 +1,412 @@
+"""The pick-and-place expert: ``(On obj target)`` / ``(In obj region)`` for a movable object.
+
+Plan, re-evaluated from the sim every step (closed loop):
+1. Grasp choice (``plan_grasp``): top-down, at the object's centre for solid objects, on the rim
+   for hollow ones (bowls, mugs: the fingers straddle the wall), on the thinnest part for objects
+   too wide for the hand (a pan's handle).  The yaw is the candidate with the least overlap
+   between the hand (two fingers; the palm ~3 cm above the grip point spanning ~+-10 cm along the
+   finger axis) and the neighbouring objects and fixtures.
+2. Approach above the grasp point, descend decelerating, close the gripper over several steps,
+   lift; if the object did not rise with the hand, open and re-grasp.
+3. Transport at a height that clears everything between here and the target, lower until the
+   object's bottom is just above the support (ray cast) under the place point, release (for rim
+   grasps the hand moves toward the object's centre while opening), retreat.
+4. If the goal does not hold after release, grasp and place again (``ScriptedExpert`` restarts).
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Iterator
+
+import mujoco
+import numpy as np
+
+from pipeline.experts import register_expert
+from pipeline.experts.goals import GoalPredicate, TargetInfo, describe_target
+from pipeline.experts.primitives import (
+    GRIPPER_CLOSE,
+    GRIPPER_OPEN,
+    MAX_GRIPPER_WIDTH,
+    ExpertContext,
+    Pose,
+    ScriptedExpert,
+    aabb,
+    body_pos,
+    box_overlap,
+    collision_geoms,
+    current_yaw,
+    geom_corners,
+    hold,
+    move_to,
+    nearest_equivalent_yaw,
+    obstacle_corners,
+    retreat,
+    set_gripper,
+    site_pos,
+    site_rot,
+    top_down_rotation,
+    width_along,
+    yaw_of_finger_axis,
+)
+
+#: Hand geometry relative to the grip site (measured on LIBERO's Panda): fingertips ~1 cm below
+#: it, the palm from ~3 cm above it, spanning ~+-10 cm along the finger axis and ~+-3 cm across.
+FINGER_HALF = 0.012
+PALM_HALF_U, PALM_HALF_V = 0.105, 0.035
+PALM_Z_LO, PALM_Z_HI = 0.035, 0.16
+FINGER_Z_LO = -0.013
+#: Largest object width the open fingers close around comfortably.
+GRASPABLE_WIDTH = 0.068
+
+
+@dataclass
+class GraspPlan:
+    pos: np.ndarray  #: grip-site target (3,)
+    yaw: float
+    rim: bool  #: grasped on a rim (release moves toward the centre)
+    centre: np.ndarray  #: object centre (3,), for release
+
+
+def _candidate_cost(obstacles, grip: np.ndarray, u: np.ndarray, opening: float) -> float:
+    """Overlap volume of the hand at a grasp with the obstacles (fingers and palm)."""
+    v = np.array([-u[1], u[0], 0.0])
+    cost = 0.0
+    for side in (-1.0, 1.0):
+        tip = grip + side * u * (opening / 2 + FINGER_HALF)
+        cost += box_overlap(obstacles, tip, u, FINGER_HALF, FINGER_HALF * 1.5, grip[2] + FINGER_Z_LO, grip[2] + PALM_Z_LO)
+    cost += box_overlap(obstacles, grip, u, PALM_HALF_U, PALM_HALF_V, grip[2] + PALM_Z_LO, grip[2] + PALM_Z_HI)
+    del v
+    return cost
+
+
+def surface_height(env, xy: np.ndarray, z_from: float, exclude_geoms: set[int]) -> float | None:
+    """Height of the first surface below (xy, z_from), ignoring the robot and ``exclude_geoms``."""
+    model, data = env.sim.model._model, env.sim.data._data
+    pnt = np.array([xy[0], xy[1], z_from], dtype=np.float64)
+    vec = np.array([0.0, 0.0, -1.0])
+    geomid = np.zeros(1, dtype=np.int32)
+    robot_root = set()
+    for _ in range(12):
+        dist = mujoco.mj_ray(model, data, pnt, vec, None, 1, -1, geomid)
+        if dist < 0:
+            return None
+        g = int(geomid[0])
+        hit = pnt + vec * dist
+        body = model.body(int(model.geom_bodyid[g])).name
+        if g in exclude_geoms or body.startswith(("robot", "gripper")) or (
+            model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0
+        ):
+            pnt = hit + vec * 1e-4
+            continue
+        del robot_root
+        return float(hit[2])
+    return None
+
+
+class PickPlaceExpert(ScriptedExpert):
+    #: attempts at grasp-and-place before giving up
+    max_attempts = 5
+
+    def __init__(self, env, pred: GoalPredicate, ctx: ExpertContext, **kwargs) -> None:
+        super().__init__(env, ctx.rng, ctx.cfg, ctx=ctx, **kwargs)
+        self.pred = pred
+        self.obj = pred.subject
+        self.target: TargetInfo = describe_target(env, pred.target)
+        self.obj_geoms = collision_geoms(env, self.obj)
+        self._obj_geom_set = set(int(g) for g in self.obj_geoms)
+        self.plan: GraspPlan | None = None
+        self._finger_geoms = self._gripper_geoms()
+        self._place_jitter = ctx.jitter_xy()
+
+    # ------------------------------------------------------------------ state
+    def _gripper_geoms(self) -> set[int]:
+        model = self.env.sim.model
+        return {
+            g
+            for g in range(model.ngeom)
+            if (model.body_id2name(int(model.geom_bodyid[g])) or "").startswith("gripper0_")
+        }
+
+    def obj_corners(self) -> np.ndarray:
+        return geom_corners(self.env, self.obj_geoms)
+
+    def obj_bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        return aabb(self.obj_corners())
+
+    def touching(self) -> tuple[bool, bool]:
+        """Whether the left / right finger touches the object."""
+        data, model = self.env.sim.data, self.env.sim.model
+        left = right = False
+        for i in range(data.ncon):
+            c = data.contact[i]
+            g1, g2 = int(c.geom1), int(c.geom2)
+            for a, b in ((g1, g2), (g2, g1)):
+                if a in self._finger_geoms and b in self._obj_geom_set:
+                    name = model.body_id2name(int(model.geom_bodyid[a])) or ""
+                    if "left" in name or "joint1" in name:
+                        left = True
+                    else:
+                        right = True
+        return left, right
+
+    def holding(self) -> bool:
+        st = self.ctx.state()
+        left, right = self.touching()
+        return self.ctx.gripper > 0 and st.gripper_width > 0.004 and (left or right) and (left and right or st.gripper_width < 0.07)
+
+    # ------------------------------------------------------------------ grasp planning
+    def plan_grasp(self) -> GraspPlan:
+        corners = self.obj_corners()
+        lo, hi = aabb(corners)
+        centre = (lo + hi) / 2
+        height = hi[2] - lo[2]
+        obstacles = obstacle_corners(self.env, exclude=[self.obj])
+        cur = current_yaw(self.ctx.state().ee_rot)
+        surface = surface_height(self.env, centre[:2], hi[2] + 0.05, set())
+        hollow = (
+            surface is not None
+            and height > 0.025
+            and hi[2] - surface > 0.55 * height
+            and min(hi[0] - lo[0], hi[1] - lo[1]) > 0.05
+        )
+        best: tuple[float, GraspPlan] | None = None
+        if hollow:
+            # rim: pieces whose top is near the object's top; wall radius from their centres
+            tops = corners[..., 2].max(axis=1)
+            rim_pieces = corners[tops > hi[2] - 0.015]
+            piece_centres = rim_pieces.mean(axis=1)
+            radii = np.linalg.norm(piece_centres[:, :2] - centre[:2], axis=1)
+            radius = float(np.median(radii)) if len(radii) else 0.5 * min(hi[0] - lo[0], hi[1] - lo[1]) - 0.01
+            z = hi[2] - 0.012
+            for k in range(16):
+                phi = 2 * math.pi * k / 16
+                d = np.array([math.cos(phi), math.sin(phi), 0.0])
+                grip = np.array([centre[0], centre[1], z]) + d * radius
+                cost = _candidate_cost(obstacles, grip, d, 0.05) * 1e5
+                # prefer the side facing the robot (base at -x) and a small turn from now
+                cost += 0.3 * (1 + math.cos(phi)) * 0 + 0.15 * (1 - (-d[0]))
+                yaw = nearest_equivalent_yaw(yaw_of_finger_axis(d), cur)
+                cost += 0.05 * abs(yaw - cur)
+                if best is None or cost < best[0]:
+                    best = (cost, GraspPlan(grip, yaw, True, centre))
+            assert best is not None
+            return best[1]
+        depth = float(np.clip(0.5 * height, 0.008, 0.03))
+        grip_centre = np.array([centre[0], centre[1], hi[2] - depth])
+        for k in range(18):
+            yaw = math.pi * k / 18 - math.pi / 2
+            u = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+            width = width_along(corners, u)
+            cost = _candidate_cost(obstacles, grip_centre, u, min(MAX_GRIPPER_WIDTH, width + 0.02)) * 1e5
+            cost += max(0.0, width - GRASPABLE_WIDTH) * 100 + 0.5 * width
+            yaw_c = nearest_equivalent_yaw(yaw, cur)
+            cost += 0.02 * abs(yaw_c - cur)
+            if best is None or cost < best[0]:
+                best = (cost, GraspPlan(grip_centre, yaw_c, False, centre))
+        assert best is not None
+        plan = best[1]
+        u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
+        if width_along(corners, u) > GRASPABLE_WIDTH:
+            plan = self._thin_part_grasp(corners, obstacles, cur) or plan
+        return plan
+
+    def _thin_part_grasp(self, corners, obstacles, cur: float) -> GraspPlan | None:
+        """For objects wider than the hand: grasp the geom piece that is thin across some axis and
+        farthest from the bulk (a pan's handle), near its outer end's inner part."""
+        lo, hi = aabb(corners)
+        centre = (lo + hi) / 2
+        best = None
+        for piece in corners:
+            plo, phi_ = aabb(piece)
+            pc = (plo + phi_) / 2
+            for k in range(12):
+                yaw = math.pi * k / 12 - math.pi / 2
+                u = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+                width = width_along(piece, u)
+                if width > GRASPABLE_WIDTH - 0.01:
+                    continue
+                grip = np.array([pc[0], pc[1], phi_[2] - float(np.clip(0.5 * (phi_[2] - plo[2]), 0.008, 0.025))])
+                cost = _candidate_cost(obstacles, grip, u, width + 0.02) * 1e5
+                # prefer pieces far from the object's centre (handles) and reachable heights
+                cost -= 0.5 * float(np.linalg.norm(pc[:2] - centre[:2]))
+                yaw_c = nearest_equivalent_yaw(yaw, cur)
+                cost += 0.02 * abs(yaw_c - cur)
+                if best is None or cost < best[0]:
+                    best = (cost, GraspPlan(grip, yaw_c, False, centre))
+        return None if best is None else best[1]
+
+    # ------------------------------------------------------------------ place planning
+    def place_xy(self) -> np.ndarray:
+        t = self.target
+        if t.kind == "site":
+            p = site_pos(self.env, t.name)
+        else:
+            p = body_pos(self.env, t.name)
+        return p[:2] + self._place_jitter[:2]
+
+    def place_bottom_z(self, xy: np.ndarray, from_z: float) -> float:
+        """Height at which the object's bottom should be released over ``xy``."""
+        support = surface_height(self.env, xy, from_z, self._obj_geom_set)
+        if support is None:
+            support = 0.9
+        z = support + 0.012
+        t = self.target
+        if t.kind == "site" and self.pred.name == "on" and t.half_size is not None:
+            # ``under`` regions want the object's origin a little above the site's top face
+            top = site_pos(self.env, t.name)[2] + t.half_size[2]
+            z = max(z, top + 0.005)
+        return z
+
+    def clear_height(self, start_xy: np.ndarray, goal_xy: np.ndarray, margin: float) -> float:
+        """Highest obstacle top in the corridor between two points (xy) of half-width ``margin``."""
+        obstacles = obstacle_corners(self.env, exclude=[self.obj])
+        if len(obstacles) == 0:
+            return 0.9
+        seg = goal_xy - start_xy
+        length = float(np.linalg.norm(seg))
+        u = seg / length if length > 1e-6 else np.array([1.0, 0.0])
+        mid = (start_xy + goal_xy) / 2
+        rel = obstacles[..., :2] - mid
+        v = np.array([-u[1], u[0]])
+        cu, cv = rel @ u, rel @ v
+        inside = (cu.max(1) > -length / 2 - margin) & (cu.min(1) < length / 2 + margin) & (cv.max(1) > -margin) & (cv.min(1) < margin)
+        if not inside.any():
+            return 0.9
+        return float(obstacles[inside][..., 2].max())
+
+    # ------------------------------------------------------------------ the script
+    def script(self) -> Iterator[np.ndarray]:
+        for _ in range(self.max_attempts):
+            if not self.holding():
+                grasped = yield from self.grasp()
+                if not grasped:
+                    continue
+            yield from self.transport_and_place()
+            # let the object settle; the base class notices success
+            yield from hold(self.ctx, 4)
+
+    def grasp(self) -> Iterator[np.ndarray]:
+        ctx = self.ctx
+        if ctx.gripper > GRIPPER_OPEN or ctx.state().gripper_width < 0.06:
+            yield from set_gripper(ctx, close=False, n=3, settle=6)
+        st = ctx.state()
+        lo, hi = self.obj_bounds()
+        # rise first if the hand is low near the object (after a failed grasp or a release)
+        if st.ee_pos[2] < hi[2] + 0.04:
+            yield from move_to(ctx, Pose(st.ee_pos + np.array([0, 0, hi[2] + 0.06 - st.ee_pos[2]]), st.ee_rot), GRIPPER_OPEN, tol=0.015, max_steps=20)
+        self.plan = self.plan_grasp()
+        jitter = ctx.jitter_xy()
+        hover = 0.05 + 0.02 * ctx.rng.random()
+
+        def above() -> Pose:
+            plan = self.plan_grasp_tracked()
+            return Pose(plan.pos + jitter + np.array([0, 0, hover]), top_down_rotation(plan.yaw))
+
+        def at() -> Pose:
+            plan = self.plan_grasp_tracked()
+            return Pose(plan.pos + jitter, top_down_rotation(plan.yaw))
+
+        yield from move_to(ctx, above, GRIPPER_OPEN, tol=0.02, rot_tol=0.2, max_steps=60)
+        yield from move_to(ctx, at, GRIPPER_OPEN, tol=0.006, rot_tol=0.1, max_steps=50, max_speed=0.6)
+        yield from hold(ctx, 2, at)
+        yield from set_gripper(ctx, close=True, n=5, target=at)
+        if ctx.state().gripper_width < 0.004:
+            return False  # closed on nothing
+        # lift a little and check the object came along
+        z0 = self.obj_bounds()[0][2]
+        st = ctx.state()
+        lift_target = Pose(st.ee_pos + np.array([0, 0, 0.06]), st.ee_rot)
+        yield from move_to(ctx, lift_target, GRIPPER_CLOSE, tol=0.01, max_steps=15, max_speed=0.4)
+        rose = self.obj_bounds()[0][2] - z0
+        if rose < 0.025 or not self.holding():
+            yield from set_gripper(ctx, close=False, n=3, settle=6)
+            return False
+        return True
+
+    def plan_grasp_tracked(self) -> GraspPlan:
+        """The grasp plan moved with the object (it may be nudged while the hand approaches)."""
+        assert self.plan is not None
+        lo, hi = self.obj_bounds()
+        centre = (lo + hi) / 2
+        shift = centre - self.plan.centre
+        return GraspPlan(self.plan.pos + shift, self.plan.yaw, self.plan.rim, centre)
+
+    def transport_and_place(self) -> Iterator[np.ndarray]:
+        ctx = self.ctx
+        rot = ctx.state().ee_rot.copy()
+        lo, hi = self.obj_bounds()
+        radius = 0.5 * float(max(hi[0] - lo[0], hi[1] - lo[1]))
+
+        def offset() -> float:  # grip site above the object's bottom
+            return float(ctx.state().ee_pos[2] - self.obj_bounds()[0][2])
+
+        start_xy = ctx.state().ee_pos[:2].copy()
+        goal_obj_xy = self.place_xy()
+        # grip site offset from the object's centre (xy) so that the object lands on the target
+        def hand_xy() -> np.ndarray:
+            olo, ohi = self.obj_bounds()
+            ocentre = (olo + ohi) / 2
+            return self.place_xy() + (ctx.state().ee_pos[:2] - ocentre[:2])
+
+        carry_bottom = max(self.clear_height(start_xy, goal_obj_xy, radius + 0.04), self.place_bottom_z(goal_obj_xy, 1.6)) + 0.05
+        carry_bottom = min(carry_bottom, 1.35)
+
+        def up() -> Pose:
+            st = ctx.state()
+            return Pose(np.array([st.ee_pos[0], st.ee_pos[1], carry_bottom + offset()]), rot)
+
+        def over() -> Pose:
+            xy = hand_xy()
+            return Pose(np.array([xy[0], xy[1], carry_bottom + offset()]), rot)
+
+        def down() -> Pose:
+            xy = hand_xy()
+            bottom = self.place_bottom_z(self.place_xy(), carry_bottom - 0.005)
+            return Pose(np.array([xy[0], xy[1], bottom + offset()]), rot)
+
+        if ctx.state().ee_pos[2] < carry_bottom + offset() - 0.02:
+            yield from move_to(ctx, up, GRIPPER_CLOSE, tol=0.02, max_steps=40)
+        yield from move_to(ctx, over, GRIPPER_CLOSE, tol=0.012, max_steps=80)
+        yield from move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=50, max_speed=0.7)
+        if not self.holding():
+            return
+        yield from hold(ctx, 2)
+        yield from self.release()
+
+    def release(self) -> Iterator[np.ndarray]:
+        """Open the hand (toward the object's centre for rim grasps), then retreat up."""
+        ctx = self.ctx
+        st = ctx.state()
+        target = Pose(st.ee_pos.copy(), st.ee_rot)
+        if self.plan is not None and self.plan.rim:
+            lo, hi = self.obj_bounds()
+            centre = (lo + hi) / 2
+            shift = centre[:2] - st.ee_pos[:2]
+            target = Pose(np.array([st.ee_pos[0] + 0.6 * shift[0], st.ee_pos[1] + 0.6 * shift[1], st.ee_pos[2]]), st.ee_rot)
+        yield from set_gripper(ctx, close=False, n=4, target=target, settle=6)
+        yield from retreat(ctx, dz=0.07 + 0.02 * ctx.rng.random(), max_steps=20)
+
+    def post_success_script(self) -> Iterator[np.ndarray]:
+        if self.ctx.gripper > GRIPPER_OPEN or self.holding():
+            yield from self.release()
+        else:
+            yield from retreat(self.ctx, dz=0.05, max_steps=15)
+        while True:
+            yield self.ctx.action_to(self.ctx.hold_pose(), GRIPPER_OPEN)
+
+
+def _claims(env, pred: GoalPredicate) -> bool:
+    """A movable object to be put on/in something (objects, fixtures or regions)."""
+    if pred.name not in ("on", "in") or pred.target is None:
+        return False
+    inner = env.raw.env
+    return pred.subject in inner.objects_dict and (
+        pred.target in inner.objects_dict or pred.target in inner.fixtures_dict or pred.target in inner.object_sites_dict
+    )
+
+
+@register_expert("pick_place", claims=_claims, priority=0)
+def build_pick_place(env, pred: GoalPredicate, ctx: ExpertContext, **kwargs) -> PickPlaceExpert:
+    return PickPlaceExpert(env, pred, ctx, **kwargs)
