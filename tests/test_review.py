@@ -155,7 +155,9 @@ def test_review_end_to_end_in_the_real_simulator(tmp_path):
     from models.encoders import get_image_encoder, get_language_encoder
     from pipeline.data import WindowDataset
     from pipeline.review import review_variants
-    from pipeline.rollout import RolloutPool, save_policy_module
+    from pipeline.checkpoint import save_checkpoint
+    from pipeline.lora import lora_reference
+    from pipeline.rollout import RolloutPool
     from pipeline.train import train_epochs
     from store.memory import MemoryStore
 
@@ -183,9 +185,9 @@ def test_review_end_to_end_in_the_real_simulator(tmp_path):
     frames = store.load_frames(store.demo_ids(in_memory=True))
     train_epochs(theta, WindowDataset(frames, cfg.policy.history), cfg.train, 2, np.random.default_rng(0), progress=False)
     theta.eval()
-    meta = {"image_encoder_id": encoder.encoder_id, "algorithm": "er"}
-    source = save_policy_module(theta, meta, tmp_path)
-    theta_bytes = (tmp_path / source.path.split("/")[-1]).read_bytes()
+    ckpt = save_checkpoint(tmp_path / "theta.pt", theta, image_encoder_id=encoder.encoder_id, algorithm="er")
+    source = str(ckpt)
+    theta_bytes = ckpt.read_bytes()
     digest = param_digest(theta)
 
     scenario = make_scenario("libero_object", 0, cfg)
@@ -193,6 +195,8 @@ def test_review_end_to_end_in_the_real_simulator(tmp_path):
     with RolloutPool(1) as pool:
         first = review_variants(source, store, scenario, cfg, variants, pool=pool, progress=False)
         second = review_variants(source, store, scenario, cfg, variants[:1], pool=pool, progress=False)
+        lora = lora_reference(source, store, "libero_object", 0, cfg, pool=pool, progress=False)
+    assert lora.method == "LoRA-FT" and len(lora.adapted_successes) == 2 and lora.start_digest == digest
     rwla, rula = first
     for res in (rwla, rula, second[0]):
         assert isinstance(res, ReviewResult)
@@ -211,7 +215,7 @@ def test_review_end_to_end_in_the_real_simulator(tmp_path):
         np.testing.assert_array_equal(w, 1.0)
     # Same rollouts and retrieval shared by the variants; the base tests too.
     assert rwla.retrieved_ids == rula.retrieved_ids and rwla.base_successes == rula.base_successes
-    assert (tmp_path / source.path.split("/")[-1]).read_bytes() == theta_bytes
+    assert ckpt.read_bytes() == theta_bytes
     assert param_digest(theta) == digest
     # Results round-trip to disk for the report.
     path = rwla.write(tmp_path / "out")
@@ -220,3 +224,48 @@ def test_review_end_to_end_in_the_real_simulator(tmp_path):
     assert json.loads(path.read_text())["adapted_asr"] == rwla.adapted_asr
     with np.load(path.with_suffix(".npz")) as arrays:
         assert {f"weights/{d}" for d in rwla.weights} <= set(arrays.files)
+
+
+# ------------------------------------------------------------------------------------------------
+# LoRA-FT reference
+# ------------------------------------------------------------------------------------------------
+
+
+def test_lora_starts_from_the_pretrained_function_and_trains_only_adapters_and_head():
+    from pipeline.data import WindowDataset
+    from pipeline.lora import LoRALinear, apply_lora, count_trainable, lora_finetune, merge_lora
+
+    cfg = tiny_cfg()
+    cfg.train.batch_size = 8
+    cfg.review.lora_epochs = 2
+    pretrained = tiny_policy(cfg, dim=DIM)
+    digest = param_digest(pretrained)
+    frames = synthetic_frames()
+    batch = WindowDataset(frames, cfg.policy.history).batch(np.arange(10))
+    tuned = apply_lora(pretrained, cfg.review.lora_rank, cfg.review.lora_alpha).eval()
+    with torch.no_grad():
+        a, b = pretrained(batch), tuned(batch)
+    torch.testing.assert_close(a.means, b.means)  # B = 0: the same function at the start
+    assert 0 < count_trainable(tuned) < count_trainable(pretrained)
+    assert all(p.requires_grad for p in tuned.head.parameters())
+    assert not any(p.requires_grad for p in tuned.blocks[0].mlp.parameters())
+    qkv = tuned.blocks[0].attn.qkv
+    assert isinstance(qkv, LoRALinear) and len(qkv.slices) == 2
+
+    merged, losses = lora_finetune(pretrained, frames, cfg, seed=3)
+    assert len(losses) == 2 and param_digest(pretrained) == digest
+    hd = cfg.policy.n_heads * cfg.policy.head_dim
+    w0 = pretrained.blocks[0].attn.qkv.weight
+    w1 = merged.blocks[0].attn.qkv.weight
+    assert torch.equal(w0[hd : 2 * hd], w1[hd : 2 * hd])  # k untouched
+    assert not torch.equal(w0[:hd], w1[:hd])  # q adapted
+    assert torch.equal(pretrained.blocks[0].mlp[0].weight, merged.blocks[0].mlp[0].weight)  # frozen
+    assert not torch.equal(pretrained.head.means.weight, merged.head.means.weight)  # head tuned
+    # Merging is exact: the merged plain policy computes what the adapted one does.
+    tuned2 = apply_lora(pretrained, 2, 4.0, seed=1)
+    with torch.no_grad():
+        for p in tuned2.parameters():
+            if p.requires_grad:
+                p.add_(0.05 * torch.randn_like(p))
+        tuned2.eval()
+        torch.testing.assert_close(tuned2(batch).means, merge_lora(tuned2)(batch).means, rtol=1e-4, atol=1e-5)
