@@ -240,7 +240,7 @@ class DemoRecorder:
         return run_rollout(
             self.sim_env,
             init_state_index,
-            lambda env: make_expert(env, expert_rng, self.cfg.demos),
+            lambda env: make_expert(env, expert_rng, self.cfg.demos, max_steps=self.step_cap),
             self.step_cap,
             self.cfg.demos.dart_noise_std,
             np.random.default_rng(noise_ss),
@@ -842,34 +842,41 @@ def _drain(events, on_event: Callable[[tuple], None]) -> None:
 
 
 def add_cli(subparsers) -> argparse.ArgumentParser:
-    """``lifelong generate``: record scripted demos for a suite's tasks (resumable)."""
+    """``lifelong generate``: record scripted demos for a suite's tasks (parallel, resumable)."""
+    from pipeline.protocols import add_config_arguments
+
     parser = subparsers.add_parser(
         "generate",
         help="record scripted demonstrations in LIBERO's HDF5 layout (parallel, resumable)",
-        description=generate_demos.__doc__,
+        description="Record cfg.demos.n_demos_per_task scripted-expert demos per task into "
+        "<out-dir>/<suite>/<task>_demo.hdf5, from the train init states only. Re-running resumes: demos "
+        "already written are skipped. Exit status 1 if a task ended with fewer demos than asked.",
     )
-    parser.add_argument("--suite", required=True, choices=SUITES)
-    parser.add_argument("--tasks", type=str, default=None, help="task indices or names, comma-separated (default: all)")
-    parser.add_argument("--n-demos", type=int, default=None, help="demos per task (default: config)")
-    parser.add_argument("--out-dir", type=str, default=None, help="output directory (default: config)")
+    parser.add_argument("--tasks", type=str, default=None,
+                        help="task indices or names, comma-separated (default: the config's tasks, else all)")
+    parser.add_argument("--n-demos", type=int, default=None, help="demos per task (default: the config's)")
+    parser.add_argument("--out-dir", type=str, default=None, help="output directory (default: the config's)")
     parser.add_argument("--workers", type=int, default=None, help="worker processes; 0 = one per core")
     parser.add_argument("--dart-noise", type=float, default=None, help="std of DART noise on executed actions")
-    parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument("--config", type=str, default=None, help="a RunConfig JSON file to start from")
-    parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--seed", type=int, default=None, help="generation seed (default: the config's)")
+    parser.add_argument("--no-progress", action="store_true", help="no progress bar")
+    add_config_arguments(parser)
     parser.set_defaults(func=run_generate_cli)
     return parser
 
 
 def parse_task_list(text: str | None) -> list[int | str] | None:
+    """``"0,2,pick_up_the_ketchup_and_place_it_in_the_basket"`` -> ``[0, 2, "pick_up_..."]``."""
     if text is None or not text.strip():
         return None
     return [int(t) if t.strip().isdigit() else t.strip() for t in text.split(",") if t.strip()]
 
 
-def config_from_args(args: argparse.Namespace) -> RunConfig:
-    cfg = RunConfig.from_json(args.config) if args.config else RunConfig()
-    cfg.suite = args.suite
+def generate_config_from_args(args: argparse.Namespace) -> RunConfig:
+    """The run config (protocol / --config / --set) with the command's own options applied."""
+    from pipeline.protocols import config_from_args
+
+    cfg = config_from_args(args)
     if args.n_demos is not None:
         cfg.demos.n_demos_per_task = args.n_demos
     if args.out_dir is not None:
@@ -884,7 +891,10 @@ def config_from_args(args: argparse.Namespace) -> RunConfig:
 
 
 def run_generate_cli(args: argparse.Namespace) -> int:
-    cfg = config_from_args(args)
-    report = generate_demos(args.suite, parse_task_list(args.tasks), cfg, progress=not args.no_progress)
+    cfg = generate_config_from_args(args)
+    tasks = parse_task_list(args.tasks)
+    if tasks is None and cfg.tasks is not None:
+        tasks = list(cfg.tasks)
+    report = generate_demos(cfg.suite, tasks, cfg, progress=not args.no_progress)
     print(report.summary())
     return 0 if report.complete else 1

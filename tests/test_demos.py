@@ -495,6 +495,23 @@ def test_generation_in_parallel_processes(tmp_path):
         assert inits == sorted(inits) and not set(inits) & set(cfg.env.deploy_init_states)
 
 
+def test_generate_command_options_reach_the_config(tmp_path):
+    import argparse
+
+    from pipeline.demos import add_cli, generate_config_from_args, parse_task_list, run_generate_cli
+
+    parser = argparse.ArgumentParser()
+    add_cli(parser.add_subparsers())
+    args = parser.parse_args(["generate", "--suite", "libero_goal", "--tasks", "0,2,open_the_middle_drawer_of_the_cabinet",
+                              "--n-demos", "3", "--out-dir", str(tmp_path), "--workers", "2", "--dart-noise", "0.1",
+                              "--seed", "5", "--no-progress"])
+    assert args.func is run_generate_cli
+    cfg = generate_config_from_args(args)
+    assert (cfg.suite, cfg.demos.n_demos_per_task, cfg.demos.out_dir, cfg.demos.n_workers) == ("libero_goal", 3, str(tmp_path), 2)
+    assert (cfg.demos.dart_noise_std, cfg.seed) == (0.1, 5)
+    assert parse_task_list(args.tasks) == [0, 2, "open_the_middle_drawer_of_the_cabinet"]
+
+
 # --------------------------------------------------------------------------------------------
 # Real simulator
 # --------------------------------------------------------------------------------------------
