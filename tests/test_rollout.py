@@ -112,9 +112,37 @@ def test_rollout_smoke_real_env_encoder_policy(tmp_path):
     with LiberoEnv("libero_object", 0, msaa_samples=cfg.env.render_msaa_samples) as env:
         first = encoder.encode(env.reset(30).agentview_rgb[None])[0]
     np.testing.assert_allclose(r.agentview_emb[0], first, rtol=1e-4, atol=1e-4)
+    # The lifelong evaluator: success per task, from an in-memory policy.
+    from pipeline.rollout import make_evaluator
+
+    evaluator = make_evaluator(cfg, n_workers=1, n_episodes=1)
+    try:
+        assert evaluator(policy, [0], {"image_encoder_id": encoder.encoder_id}) == {0: 0.0}
+    finally:
+        evaluator.close()
     # A store made with another encoder is refused.
     with pytest.raises(EncoderMismatchError):
         run_episodes(
             source, "libero_object", 0, [30], "x", cfg, n_workers=1, progress=False,
             image_encoder_id="some-other-encoder", language_emb=lang,
         )  # fmt: skip
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_two_worker_processes_match_in_process(tmp_path):
+    """Spawned workers give the same episodes as the in-process path (seeded sampling inference)."""
+    from models.encoders import get_image_encoder
+
+    cfg = tiny_cfg(step_cap=3)
+    cfg.policy.inference = "sample"
+    encoder = get_image_encoder(cfg.encoder.image_encoder, num_threads=1)
+    source = save_policy_module(tiny_policy(cfg, dim=encoder.dim), {"image_encoder_id": encoder.encoder_id}, tmp_path)
+    lang = np.zeros(384, np.float32)
+    kwargs = dict(progress=False, language_emb=lang, image_encoder_id=encoder.encoder_id)
+    parallel = run_episodes(source, "libero_object", 0, [31, 32], "x", cfg, n_workers=2, **kwargs)
+    serial = run_episodes(source, "libero_object", 0, [31, 32], "x", cfg, n_workers=1, **kwargs)
+    assert [r.init_state_index for r in parallel] == [31, 32]
+    for p, s in zip(parallel, serial):
+        assert (p.length, p.success) == (s.length, s.success)
+        np.testing.assert_allclose(p.agentview_emb, s.agentview_emb, rtol=1e-4, atol=1e-4)
