@@ -29,7 +29,7 @@ from pipeline.retrieval import gt_task_label
 
 if TYPE_CHECKING:
     from pipeline.config import RunConfig
-    from store.memory import EncodedDemo, MemoryStore
+    from store.memory import EncodedDemo, MemoryStore  # noqa: F401
 
 #: An image augmentation: uint8 (N, H, W, 3) images and an rng -> augmented uint8 images.
 Augmenter = Callable[[np.ndarray, np.random.Generator], np.ndarray]
@@ -194,9 +194,13 @@ def ingest_demo_files(
     seed: int = 0,
     paraphraser: Any = "template",
     augmenter: Augmenter | None = None,
+    write_batch: int = 8,
     progress: bool = True,
 ) -> IngestReport:
     """Encode the demos of ``paths`` into ``store`` as arrival ``stage``.
+
+    Demos are written ``write_batch`` at a time (one commit each; every demo still appears
+    whole or not at all); a crash loses at most the uncommitted batch, which a re-run redoes.
 
     Idempotent: a demo whose content hash is stored is skipped without encoding.  ``seed`` fixes
     each demo's paraphrased description (with its content hash); ``paraphraser`` is a
@@ -215,6 +219,23 @@ def ingest_demo_files(
     totals = [_count_demos(str(p)) for p in paths]
     total = sum(totals) if all(t is not None for t in totals) else None
     bar = tqdm(total=total, desc=f"ingest stage {stage}", unit="demo", disable=not progress)
+    pending: list["EncodedDemo"] = []
+
+    def flush() -> None:
+        t0 = time.perf_counter()
+        written = store.add_demos(pending)
+        report.write_seconds += time.perf_counter() - t0
+        for encoded, added in zip(pending, written):
+            if added:
+                report.demos_added += 1
+                report.frames_added += encoded.length
+                report.added_ids.append(encoded.demo_id)
+            else:  # a concurrent ingest stored it first
+                report.demos_skipped += 1
+                report.skipped_ids.append(encoded.demo_id)
+        pending.clear()
+        bar.set_postfix(added=report.demos_added, skipped=report.demos_skipped)
+
     try:
         for path in paths:
             for demo in _iter_demos(str(path)):
@@ -226,23 +247,17 @@ def ingest_demo_files(
                     bar.update(1)
                     continue
                 t0 = time.perf_counter()
-                encoded = encode_demo(demo, content_hash, image_encoder, language_encoder, stage=stage,
-                                      seed=seed, source_file=str(path), paraphraser=paraphraser,
-                                      n_aug=store.n_aug, augmenter=augmenter)
-                t1 = time.perf_counter()
-                added = store.add_demo(encoded)
-                report.encode_seconds += t1 - t0
-                report.write_seconds += time.perf_counter() - t1
+                pending.append(encode_demo(
+                    demo, content_hash, image_encoder, language_encoder, stage=stage, seed=seed,
+                    source_file=str(path), paraphraser=paraphraser, n_aug=store.n_aug,
+                    augmenter=augmenter))
+                report.encode_seconds += time.perf_counter() - t0
                 present.add(content_hash)
-                if added:
-                    report.demos_added += 1
-                    report.frames_added += encoded.length
-                    report.added_ids.append(encoded.demo_id)
-                else:  # a concurrent ingest stored it first
-                    report.demos_skipped += 1
-                    report.skipped_ids.append(encoded.demo_id)
+                if len(pending) >= write_batch:
+                    flush()
                 bar.update(1)
-                bar.set_postfix(added=report.demos_added, skipped=report.demos_skipped)
+        if pending:
+            flush()
     finally:
         bar.close()
     if report.demos_added:

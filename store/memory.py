@@ -30,6 +30,7 @@ from pathlib import Path
 from typing import Any
 
 import lancedb
+from lancedb.index import IvfPq
 import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
@@ -267,6 +268,8 @@ class MemoryStore:
         self.index_threshold = int(index_threshold)
         self.orphan_grace_s = float(orphan_grace_s)
         self._tables: dict[str, Any] = {}
+        self._schemas: dict[str, pa.Schema] = {}  # our tables' schemas never change once created
+        self._exists = False
         self._encoder_ids: tuple[str, str] | None = None
 
     # -- opening -------------------------------------------------------------------------------
@@ -322,7 +325,14 @@ class MemoryStore:
             return set(self._db.table_names())
 
     def _has_tables(self) -> bool:
-        return {FRAMES_TABLE, DEMOS_TABLE} <= self._table_names()
+        if not self._exists:  # once both exist they stay (only _ensure_tables drops them)
+            self._exists = {FRAMES_TABLE, DEMOS_TABLE} <= self._table_names()
+        return self._exists
+
+    def _schema(self, name: str) -> pa.Schema:
+        if name not in self._schemas:
+            self._schemas[name] = self._table(name).schema
+        return self._schemas[name]
 
     def _table(self, name: str):
         if name not in self._tables:
@@ -337,6 +347,11 @@ class MemoryStore:
     def _demos(self):
         return self._table(DEMOS_TABLE)
 
+    def _forget_tables(self) -> None:
+        self._tables.clear()
+        self._schemas.clear()
+        self._exists = False
+
     def refresh(self) -> None:
         """See commits made by other processes since this store was opened."""
         for table in self._tables.values():
@@ -347,13 +362,13 @@ class MemoryStore:
     @property
     def dtype(self) -> str:
         if self._has_tables():
-            return schema_dtype(self._frames().schema)
+            return schema_dtype(self._schema(FRAMES_TABLE))
         return self._requested_dtype or "float32"
 
     @property
     def n_aug(self) -> int:
         if self._has_tables():
-            schema = self._frames().schema
+            schema = self._schema(FRAMES_TABLE)
             if "agentview_aug" not in schema.names:
                 return 0
             return fixed_width(schema, "agentview_aug") // fixed_width(schema, "agentview_emb")
@@ -363,7 +378,7 @@ class MemoryStore:
         """Vector widths of the tables (None before the first ingest)."""
         if not self._has_tables():
             return None
-        fs, ds = self._frames().schema, self._demos().schema
+        fs, ds = self._schema(FRAMES_TABLE), self._schema(DEMOS_TABLE)
         return {
             "agentview": fixed_width(fs, "agentview_emb"),
             "eye_in_hand": fixed_width(fs, "eye_in_hand_emb"),
@@ -429,13 +444,13 @@ class MemoryStore:
             # No committed demo: the tables only hold orphans of a crashed first write.
             for name in (FRAMES_TABLE, DEMOS_TABLE):
                 self._db.drop_table(name)
-            self._tables.clear()
+            self._forget_tables()
         dtype = self._requested_dtype or "float32"
         n_aug = self._requested_n_aug or 0
         self._db.create_table(FRAMES_TABLE, schema=frames_model(dv, dw, n_aug, dtype).to_arrow_schema(),
                               exist_ok=True)
         self._db.create_table(DEMOS_TABLE, schema=demos_model(dv, dl).to_arrow_schema(), exist_ok=True)
-        self._tables.clear()
+        self._forget_tables()
         self._check_requested_layout()
         if self.dims() != {"agentview": dv, "eye_in_hand": dw, "language": dl}:
             raise EncoderMismatchError(f"store {self.uri!r} was created concurrently with other widths")
@@ -466,24 +481,66 @@ class MemoryStore:
         )
         self.check_encoders(demo.image_encoder_id, demo.language_encoder_id)
 
+    def _validate_batch(self, demos: Sequence[EncodedDemo]) -> None:
+        """``validate`` for many demos: the table layout and encoder ids are read once."""
+        dims = self.dims() or {}
+        n_aug, dtype = self.n_aug, self.dtype
+        for demo in demos:
+            validate_encoded_demo(demo, agentview_dim=dims.get("agentview"),
+                                  eye_in_hand_dim=dims.get("eye_in_hand"),
+                                  language_dim=dims.get("language"), n_aug=n_aug, dtype=dtype)
+        first = demos[0]
+        for demo in demos[1:]:
+            if (demo.image_encoder_id, demo.language_encoder_id) != (first.image_encoder_id,
+                                                                     first.language_encoder_id):
+                raise EncoderMismatchError(
+                    f"demos of one batch come from different encoders: {first.image_encoder_id!r}/"
+                    f"{first.language_encoder_id!r} and {demo.image_encoder_id!r}/{demo.language_encoder_id!r}")
+            if demo.agentview_emb.shape[1:] != first.agentview_emb.shape[1:] or (
+                    demo.eye_in_hand_emb.shape[1:] != first.eye_in_hand_emb.shape[1:]) or (
+                    demo.language_emb.shape != first.language_emb.shape):
+                raise ValidationError(f"demos of one batch have different vector widths "
+                                      f"({first.source_demo} vs {demo.source_demo})")
+        self.check_encoders(first.image_encoder_id, first.language_encoder_id)
+
     def add_demo(self, demo: EncodedDemo) -> bool:
         """Write one demo atomically.  False (nothing written) if its content hash is present."""
-        self.validate(demo)
-        if self.has_content_hash(demo.content_hash):
-            return False
-        self._ensure_tables(demo)
-        self.validate(demo)  # widths of freshly created tables (a concurrent creator) still hold
-        write_id = uuid.uuid4().hex
-        # Frames left by an earlier crashed attempt at this same demo: they are invisible anyway.
-        self._frames().delete(f"demo_id = {_sql_str(demo.demo_id)}")
-        self._write_frames(demo, write_id)
-        inserted = self._commit_demo_row(demo, write_id)
-        if not inserted:  # a concurrent writer committed the same content first
-            self._frames().delete(f"write_id = {_sql_str(write_id)}")
-        return inserted
+        return self.add_demos([demo])[0]
+
+    def add_demos(self, demos: Sequence[EncodedDemo]) -> list[bool]:
+        """Write demos (each atomically; one commit for the batch).  Per demo: True if written,
+        False if its content hash was already stored (or appears earlier in ``demos``).
+
+        Every demo is validated before anything is written: one invalid demo writes none.
+        """
+        demos = list(demos)
+        if not demos:
+            return []
+        self._validate_batch(demos)
+        first = {}
+        for i, demo in enumerate(demos):
+            first.setdefault(demo.content_hash, i)
+        present = self.content_hashes() if self._has_tables() else set()
+        todo = [d for i, d in enumerate(demos)
+                if first[d.content_hash] == i and d.content_hash not in present]
+        if not todo:
+            return [False] * len(demos)
+        self._ensure_tables(todo[0])
+        self._validate_batch(todo)  # widths of freshly created tables (maybe by a concurrent creator)
+        write_ids = {d.content_hash: uuid.uuid4().hex for d in todo}
+        # Frames left by earlier crashed attempts at these same demos: invisible, now replaced.
+        self._frames().delete(_in_list("demo_id", [d.demo_id for d in todo]))
+        self._write_frames(todo, write_ids)
+        self._commit_demo_rows(todo, write_ids)
+        committed = set(self._demo_rows([d.demo_id for d in todo], ["write_id"])["write_id"].to_pylist())
+        lost = [w for w in write_ids.values() if w not in committed]
+        if lost:  # a concurrent writer committed the same content first: drop our copies
+            self._frames().delete(_in_list("write_id", lost))
+        return [first[d.content_hash] == i and write_ids.get(d.content_hash) in committed
+                for i, d in enumerate(demos)]
 
     def _frame_table(self, demo: EncodedDemo, write_id: str) -> pa.Table:
-        schema = self._frames().schema
+        schema = self._schema(FRAMES_TABLE)
         vt = schema.field("agentview_emb").type.value_type
         T = demo.length
         dv, dw = demo.agentview_emb.shape[1], demo.eye_in_hand_emb.shape[1]
@@ -504,11 +561,17 @@ class MemoryStore:
             columns["eye_in_hand_aug"] = _fsl(demo.eye_in_hand_aug, self.n_aug * dw, vt)
         return _assert_complete(pa.table(columns), schema, f"frames of {demo.demo_id}")
 
-    def _write_frames(self, demo: EncodedDemo, write_id: str) -> None:
-        self._frames().add(self._frame_table(demo, write_id))
+    def _write_frames(self, demos: Sequence[EncodedDemo], write_ids: dict[str, str]) -> None:
+        self._frames().add(pa.concat_tables(
+            [self._frame_table(d, write_ids[d.content_hash]) for d in demos]))
 
-    def _commit_demo_row(self, demo: EncodedDemo, write_id: str) -> bool:
-        schema = self._demos().schema
+    def _commit_demo_rows(self, demos: Sequence[EncodedDemo], write_ids: dict[str, str]) -> None:
+        """The commit: one insert-if-absent of the demos rows (keyed on content hash)."""
+        rows = pa.concat_tables([self._demo_row(d, write_ids[d.content_hash]) for d in demos])
+        self._demos().merge_insert("content_hash").when_not_matched_insert_all().execute(rows)
+
+    def _demo_row(self, demo: EncodedDemo, write_id: str) -> pa.Table:
+        schema = self._schema(DEMOS_TABLE)
         row = {
             "demo_id": [demo.demo_id],
             "write_id": [write_id],
@@ -528,9 +591,7 @@ class MemoryStore:
             "n_aug": [self.n_aug],
             "ingested_at": [time.time()],
         }
-        table = _assert_complete(pa.table(row), schema, f"demos row of {demo.demo_id}")
-        result = self._demos().merge_insert("content_hash").when_not_matched_insert_all().execute(table)
-        return int(result.num_inserted_rows) == 1
+        return _assert_complete(pa.table(row), schema, f"demos row of {demo.demo_id}")
 
     def clean_orphans(self, grace_s: float | None = None) -> int:
         """Delete frames no committed demo names, older than ``grace_s``; returns rows deleted."""
@@ -719,9 +780,10 @@ class MemoryStore:
         parts = num_partitions or max(1, min(1024, int(np.sqrt(rows))))
         for column in ("scene_key", "language_emb"):
             dim = fixed_width(self._demos().schema, column)
-            subs = num_sub_vectors or next(s for s in (dim // 16, dim // 8, dim // 4, 1) if s and dim % s == 0)
-            self._demos().create_index(metric="l2", vector_column_name=column, index_type="IVF_PQ",
-                                       num_partitions=parts, num_sub_vectors=subs, replace=True)
+            wanted = num_sub_vectors or max(1, dim // 16)
+            subs = max(s for s in range(1, min(wanted, dim) + 1) if dim % s == 0)
+            self._demos().create_index(column, config=IvfPq(distance_type="l2", num_partitions=parts,
+                                                            num_sub_vectors=subs), replace=True)
         return True
 
     def _memory_vectors(self, where: str | None = None) -> tuple[list[str], np.ndarray, np.ndarray]:

@@ -212,10 +212,10 @@ def test_crash_before_commit_is_invisible_and_cleaned(tmp_path, monkeypatch):
     store.add_demo(committed)
     crashing = make_encoded_demo(1, T=7)
 
-    def crash(self, demo, write_id):
+    def crash(self, demos, write_ids):
         raise KeyboardInterrupt("simulated crash between frames and commit")
 
-    monkeypatch.setattr(MemoryStore, "_commit_demo_row", crash)
+    monkeypatch.setattr(MemoryStore, "_commit_demo_rows", crash)
     with pytest.raises(KeyboardInterrupt):
         store.add_demo(crashing)
     monkeypatch.undo()
@@ -238,7 +238,7 @@ def test_crash_before_commit_is_invisible_and_cleaned(tmp_path, monkeypatch):
 def test_retry_after_crash_without_cleanup_does_not_duplicate(tmp_path, monkeypatch):
     store = MemoryStore.open(tmp_path / "m")
     demo = make_encoded_demo(0, T=4)
-    monkeypatch.setattr(MemoryStore, "_commit_demo_row", lambda *a: (_ for _ in ()).throw(RuntimeError("crash")))
+    monkeypatch.setattr(MemoryStore, "_commit_demo_rows", lambda *a: (_ for _ in ()).throw(RuntimeError("crash")))
     with pytest.raises(RuntimeError):
         store.add_demo(demo)
     monkeypatch.undo()
@@ -310,16 +310,14 @@ def test_other_handles_see_new_commits(tmp_path):
 
 
 def test_add_to_memory_random_seeded_and_order_free(store):
-    for i in range(20):
-        store.add_demo(make_encoded_demo(i, stage=i // 10))
+    store.add_demos([make_encoded_demo(i, stage=i // 10) for i in range(20)])
     stage0 = store.demo_ids(stage=0)
     chosen = store.add_to_memory(stage0, n_per_stage=4, seed=3)
     assert len(chosen) == 4 and set(chosen) <= set(stage0)
     assert store.demo_ids(in_memory=True) == chosen
     # Same set in another order, same seed -> same draw; another seed -> (here) another draw.
     other = MemoryStore.open(store.uri + "-copy")
-    for i in range(20):
-        other.add_demo(make_encoded_demo(i, stage=i // 10))
+    other.add_demos([make_encoded_demo(i, stage=i // 10) for i in reversed(range(20))])
     assert other.add_to_memory(list(reversed(stage0)), n_per_stage=4, seed=3) == chosen
     other.clear_memory()
     assert other.add_to_memory(stage0, n_per_stage=4, seed=4) != chosen
@@ -332,8 +330,7 @@ def test_add_to_memory_random_seeded_and_order_free(store):
 
 
 def test_draws_differ_across_seeds_in_general(store):
-    for i in range(30):
-        store.add_demo(make_encoded_demo(i))
+    store.add_demos([make_encoded_demo(i) for i in range(30)])
     ids = store.demo_ids()
     draws = set()
     for seed in range(6):
@@ -361,3 +358,15 @@ def test_stats(store):
     assert stats["demos_per_stage"] == {0: 2, 1: 2} and stats["memory_per_stage"] == {0: 0, 1: 1}
     assert stats["bytes_on_disk"]["frames"] > 0 and stats["bytes_per_frame"] > 0
     assert stats["image_encoder_id"] == "img-test" and stats["dims"] == {"agentview": DV, "eye_in_hand": DW, "language": DL}
+
+
+def test_add_demos_batch(store):
+    demos = [make_encoded_demo(i) for i in range(4)]
+    assert store.add_demos(demos[:2]) == [True, True]
+    # Already stored, duplicated inside the batch, new.
+    assert store.add_demos([demos[0], demos[2], demos[2], demos[3]]) == [False, True, False, True]
+    assert len(store.demo_ids()) == 4 and _count_frame_rows(store) == 20
+    bad = make_encoded_demo(9, actions=np.full((5, 7), np.nan))
+    with pytest.raises(ValidationError):
+        store.add_demos([make_encoded_demo(8), bad])  # one invalid demo: none written
+    assert len(store.demo_ids()) == 4

@@ -1,0 +1,281 @@
+"""Retrieval: the numpy reference, and the LanceDB path equal to it exactly (ties included)."""
+
+from __future__ import annotations
+
+import dataclasses
+
+import numpy as np
+import pytest
+
+from pipeline.errors import StoreError, ValidationError
+from pipeline.retrieval import (
+    brute_force_top_k,
+    gt_task_label,
+    l2_distances,
+    recall_at_k,
+    retrieval_accuracy,
+    retrieval_distance,
+    union_bound_is_exact,
+)
+from store.memory import MemoryStore
+from test_store import DL, DV, make_encoded_demo
+
+# ---------------------------------------------------------------------------------------------
+# The numpy reference
+# ---------------------------------------------------------------------------------------------
+
+
+def test_retrieval_distance_is_the_papers_formula():
+    rng = np.random.default_rng(0)
+    keys, langs = rng.normal(size=(7, 5)).astype(np.float32), rng.normal(size=(7, 3)).astype(np.float32)
+    sq, lq = rng.normal(size=5).astype(np.float32), rng.normal(size=3).astype(np.float32)
+    d, dv, dl = retrieval_distance(keys, langs, sq, lq, 0.7, 0.2)
+    manual = [0.7 * np.linalg.norm(keys[i].astype(float) - sq) + 0.2 * np.linalg.norm(langs[i].astype(float) - lq)
+              for i in range(7)]
+    np.testing.assert_allclose(d, manual, rtol=1e-12)
+    np.testing.assert_allclose(dv, np.linalg.norm(keys.astype(float) - sq, axis=1), rtol=1e-12)
+    with pytest.raises(ValidationError):
+        retrieval_distance(keys, langs[:3], sq, lq, 1, 1)
+    with pytest.raises(ValidationError):
+        retrieval_distance(keys, langs, sq, lq, -1, 1)
+    with pytest.raises(ValidationError):
+        l2_distances(keys, lq)
+
+
+def test_row_distances_do_not_depend_on_other_rows():
+    rng = np.random.default_rng(1)
+    x, q = rng.normal(size=(50, 1280)).astype(np.float32), rng.normal(size=1280).astype(np.float32)
+    whole = l2_distances(x, q)
+    assert all(l2_distances(x[i:i + 1], q)[0] == whole[i] for i in range(50))
+    assert np.array_equal(l2_distances(x[::3], q), whole[::3])
+
+
+def test_brute_force_ties_broken_by_demo_id():
+    keys = np.zeros((4, 2), np.float32)
+    langs = np.zeros((4, 2), np.float32)
+    top = brute_force_top_k(["d", "b", "c", "a"], keys, langs, np.ones(2), np.ones(2), 3, 1.0, 1.0)
+    assert [r.demo_id for r in top] == ["a", "b", "c"]
+    assert len({r.distance for r in top}) == 1
+
+
+def test_union_bound():
+    assert union_bound_is_exact(1.0, [(1.0, 2.0), (0.5, 1.0)])
+    assert not union_bound_is_exact(2.5, [(1.0, 2.0), (0.5, 1.0)])  # 2.5 == bound: a tie could enter
+    assert not union_bound_is_exact(2.4999999, [(1.0, 2.0), (0.5, 1.0)])  # within the float32 margin
+    assert union_bound_is_exact(9.0, [(1.0, np.inf)])
+
+
+def test_metrics():
+    assert recall_at_k(["a", "b", "c"], ["a", "c", "d", "e"]) == 0.5
+    label = gt_task_label("libero_object", "pick_up_the_soup")
+    assert label == "libero_object/pick_up_the_soup"
+    assert retrieval_accuracy([label, label, "libero_object/x", label], label) == 0.75
+    assert retrieval_accuracy([label, "libero_object/x"], "pick_up_the_soup") == 0.5
+    with pytest.raises(ValidationError):
+        retrieval_accuracy([], label)
+
+
+# ---------------------------------------------------------------------------------------------
+# LanceDB retrieval == brute force
+# ---------------------------------------------------------------------------------------------
+
+
+def _memory(tmp_path, n: int, *, seed: int = 0, ties: bool = False, name: str = "m") -> MemoryStore:
+    store = MemoryStore.open(tmp_path / name)
+    rng = np.random.default_rng(seed)
+    # With ties, demos share a handful of distinct keys/descriptions (as repeated demos of one
+    # scene and paraphrases that coincide would): many exactly equal distances.
+    key_pool = rng.normal(size=(3, DV)).astype(np.float32)
+    lang_pool = rng.normal(size=(2, DL)).astype(np.float32)
+    demos = []
+    for i in range(n):
+        demo = make_encoded_demo(i, T=2, rng=np.random.default_rng(seed * 100_003 + i))
+        if ties:
+            av = demo.agentview_emb.copy()
+            av[0] = key_pool[i % 3]
+            demo = dataclasses.replace(demo, agentview_emb=av, language_emb=lang_pool[(i // 3) % 2])
+        demos.append(demo)
+    assert all(store.add_demos(demos))
+    store.add_to_memory(store.demo_ids(), n_per_stage=max(1, (3 * n) // 4), seed=seed)
+    return store
+
+
+def _reference(store: MemoryStore, sq, lq, k, a_v, a_l, memory=None):
+    """Brute force over M; ``memory`` = (ids, keys, langs) read once by the caller."""
+    ids, keys, langs = memory or store._memory_vectors()
+    return brute_force_top_k(ids, keys, langs, sq, lq, k, a_v, a_l)
+
+
+ALPHAS = [(1.0, 0.5), (0.5, 1.0), (1.0, 0.1), (1.0, 0.0), (0.0, 1.0), (0.0, 0.0)]
+
+
+@pytest.mark.parametrize("n", [1, 6, 40, 300])
+def test_retrieve_equals_brute_force(tmp_path, n):
+    store = _memory(tmp_path, n, seed=n)
+    memory = store._memory_vectors()
+    rng = np.random.default_rng(n + 7)
+    for trial in range(3):
+        sq, lq = rng.normal(size=DV), rng.normal(size=DL)
+        if trial == 2:  # a query that sits on a memory key
+            sq, lq = memory[1][0], memory[2][0]
+        for a_v, a_l in ALPHAS:
+            for k in (1, 8, 50):
+                got = store.retrieve(sq, lq, k=k, alpha_v=a_v, alpha_l=a_l)
+                assert got == _reference(store, sq, lq, k, a_v, a_l, memory), (n, trial, a_v, a_l, k)
+                assert len(got) == min(k, store.memory_size())
+
+
+@pytest.mark.parametrize("n", [12, 90])
+def test_retrieve_equals_brute_force_with_ties(tmp_path, n):
+    store = _memory(tmp_path, n, seed=3, ties=True)
+    rng = np.random.default_rng(5)
+    memory = store._memory_vectors()
+    ids, keys, langs = memory
+    queries = [(keys[0], langs[0]), (rng.normal(size=DV), rng.normal(size=DL))]
+    for sq, lq in queries:
+        for a_v, a_l in ALPHAS:
+            for k in (1, 4, 8):
+                got = store.retrieve(sq, lq, k=k, alpha_v=a_v, alpha_l=a_l)
+                ref = _reference(store, sq, lq, k, a_v, a_l, memory)
+                assert got == ref
+    # The ties are real: several retrieved demos share one distance.
+    top = store.retrieve(keys[0], langs[0], k=8, alpha_v=1.0, alpha_l=0.5)
+    assert len({r.distance for r in top}) < len(top)
+
+
+def test_small_candidate_counts_are_extended_until_exact(tmp_path, monkeypatch):
+    store = _memory(tmp_path, 200, seed=11)
+    calls = []
+    original = store._column_candidates
+
+    def spy(column, query, c, **kw):
+        calls.append(c)
+        return original(column, query, c, **kw)
+
+    monkeypatch.setattr(store, "_column_candidates", spy)
+    rng = np.random.default_rng(2)
+    for _ in range(5):
+        sq, lq = rng.normal(size=DV), rng.normal(size=DL)
+        got = store.retrieve(sq, lq, k=8, alpha_v=1.0, alpha_l=1.0, n_candidates=8)
+        assert got == _reference(store, sq, lq, 8, 1.0, 1.0)
+    assert max(calls) > 8  # the bound did not hold at c = k for random data: c grew
+
+
+def test_vector_search_distances_are_difference_based():
+    """The union bound's float32 margin assumes LanceDB computes sum((x - q)^2), not the
+    |x|^2 + |q|^2 - 2 x.q expansion (which loses all precision for near vectors of large norm)."""
+    import lancedb
+    import pyarrow as pa
+    import tempfile
+
+    rng = np.random.default_rng(0)
+    base = (rng.normal(size=256) * 30).astype(np.float32)
+    x = (base + rng.normal(size=(300, 256)) * 1e-3).astype(np.float32)
+    q = (base + rng.normal(size=256) * 1e-3).astype(np.float32)
+    with tempfile.TemporaryDirectory() as tmp:
+        table = lancedb.connect(tmp).create_table(
+            "t", data=pa.table({"i": np.arange(300), "v": pa.FixedSizeListArray.from_arrays(pa.array(x.ravel()), 256)}))
+        res = table.search(q, vector_column_name="v").limit(300).select(["i", "_distance"]).to_arrow()
+    exact = ((x[res["i"].to_numpy()].astype(np.float64) - q) ** 2).sum(1)
+    assert np.abs(res["_distance"].to_numpy() / exact - 1).max() < 1e-5
+
+
+def test_retrieve_errors(tmp_path):
+    store = MemoryStore.open(tmp_path / "m")
+    with pytest.raises(StoreError, match="empty"):
+        store.retrieve(np.zeros(DV), np.zeros(DL))
+    store.add_demo(make_encoded_demo(0))
+    with pytest.raises(StoreError, match="add_to_memory"):
+        store.retrieve(np.zeros(DV), np.zeros(DL))
+    store.add_to_memory(store.demo_ids(), 1)
+    with pytest.raises(ValidationError, match="widths"):
+        store.retrieve(np.zeros(DV + 1), np.zeros(DL))
+    with pytest.raises(ValidationError, match="NaN"):
+        store.retrieve(np.full(DV, np.nan), np.zeros(DL))
+    assert [r.demo_id for r in store.retrieve(np.zeros(DV), np.zeros(DL), k=8)] == store.demo_ids()
+
+
+def test_only_memory_demos_are_retrieved(tmp_path):
+    store = _memory(tmp_path, 40, seed=1)
+    in_m = set(store.demo_ids(in_memory=True))
+    assert len(in_m) == 30
+    ids, keys, langs = store._memory_vectors(where="in_memory = false")
+    # Query exactly on a demo outside M: it must not come back.
+    got = store.retrieve(keys[0], langs[0], k=40)
+    assert {r.demo_id for r in got} == in_m and ids[0] not in in_m
+
+
+def test_ann_index_recall(tmp_path):
+    store = MemoryStore.open(tmp_path / "ann", index_threshold=300)
+    rng = np.random.default_rng(0)
+    centres = rng.normal(size=(10, DV)).astype(np.float32) * 3
+    demos = []
+    for i in range(400):
+        demo = make_encoded_demo(i, T=1, rng=np.random.default_rng(i))
+        av = (centres[i % 10] + demo.agentview_emb * 0.3).astype(np.float32)
+        demos.append(dataclasses.replace(demo, agentview_emb=av))
+    store.add_demos(demos)
+    store.add_to_memory(store.demo_ids(), 400, seed=0)
+    assert not store.has_index()
+    assert store.ensure_index(num_partitions=8, num_sub_vectors=4) and store.has_index()
+    queries = rng.normal(size=(4, DV)).astype(np.float32) * 3
+    recall = store.index_recall(queries, rng.normal(size=(4, DL)), k=8, alpha_v=1.0, alpha_l=0.5)
+    assert 0.5 <= recall <= 1.0
+    # The default switches to the index once it exists; distances stay exact re-ranked values.
+    got = store.retrieve(queries[0], np.zeros(DL), k=8)
+    ref = {r.demo_id: r.distance for r in _reference(store, queries[0], np.zeros(DL), 400, 1.0, 0.5)}
+    assert all(ref[r.demo_id] == r.distance for r in got)
+    assert store.retrieve(queries[0], np.zeros(DL), k=8, exact=True) == _reference(store, queries[0], np.zeros(DL), 8, 1.0, 0.5)
+
+
+# ---------------------------------------------------------------------------------------------
+# Nothing but metrics reads gt_task
+# ---------------------------------------------------------------------------------------------
+
+
+def test_retrieval_and_training_inputs_ignore_gt_task(tmp_path):
+    """Two stores with identical demos but scrambled ground-truth labels give identical memory
+    draws, arrival streams, training frames and retrievals; only the metric differs."""
+    from pipeline.ingest import arrival_stream
+
+    rng = np.random.default_rng(0)
+    labels = [f"libero_object/task_{i % 4}" for i in range(24)]
+    scrambled = list(rng.permutation(labels))
+    assert scrambled != labels
+    stores = []
+    for name, lab in (("true", labels), ("scrambled", scrambled)):
+        store = MemoryStore.open(tmp_path / name)
+        store.add_demos([make_encoded_demo(i, stage=i // 12, gt_task=lab[i]) for i in range(24)])
+        stores.append(store)
+    a, b = stores
+    for stage in (0, 1):
+        assert arrival_stream(a, stage, seed=5) == arrival_stream(b, stage, seed=5)
+        assert a.add_to_memory(a.demo_ids(stage=stage), 4, seed=stage) == b.add_to_memory(
+            b.demo_ids(stage=stage), 4, seed=stage)
+    fa, fb = a.load_frames(arrival_stream(a, 0, 5)), b.load_frames(arrival_stream(b, 0, 5))
+    for field in dataclasses.fields(fa):
+        va, vb = getattr(fa, field.name), getattr(fb, field.name)
+        if isinstance(va, dict):
+            assert va.keys() == vb.keys() and all(np.array_equal(va[k], vb[k]) for k in va)
+        elif va is not None:
+            np.testing.assert_array_equal(va, vb)
+    q = np.random.default_rng(1)
+    for _ in range(3):
+        sq, lq = q.normal(size=DV), q.normal(size=DL)
+        ra, rb = a.retrieve(sq, lq, k=6), b.retrieve(sq, lq, k=6)
+        assert ra == rb
+    ids = [r.demo_id for r in ra]
+    accs = {a.retrieval_accuracy(ids, "libero_object/task_0"), b.retrieval_accuracy(ids, "libero_object/task_0")}
+    assert a.gt_tasks_for_metrics(ids) != b.gt_tasks_for_metrics(ids) or len(accs) == 1
+
+
+def test_arrival_stream_shuffles_within_stage(tmp_path):
+    from pipeline.ingest import arrival_stream
+
+    store = MemoryStore.open(tmp_path / "m")
+    store.add_demos([make_encoded_demo(i, T=1, stage=i % 2) for i in range(30)])
+    stream = arrival_stream(store, 0, seed=1)
+    assert sorted(stream) == store.demo_ids(stage=0)
+    assert stream != store.demo_ids(stage=0)
+    assert stream == arrival_stream(store, 0, seed=1)
+    assert stream != arrival_stream(store, 0, seed=2)
