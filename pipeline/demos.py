@@ -511,6 +511,12 @@ def _scan_task(out_dir: str, task: TaskInfo, cfg: RunConfig) -> _TaskState:
                 record = json.loads(item.read_text())
                 _check_generation(item, record.get("generation", {}), wanted)
                 failed[int(m.group(1))] = record.get("reason", "")
+    reserved = (set(in_file) | set(shards)) & set(cfg.env.deploy_init_states)
+    if reserved:
+        raise DemoFileError(
+            f"{path}: has demos from init states {sorted(reserved)}, which the config reserves for deployment "
+            "(env.deploy_init_states); use another out_dir"
+        )
     return _TaskState(task, path, parts, in_file, shards, failed)
 
 
@@ -568,7 +574,9 @@ class TaskReport:
     failure_reasons: dict[str, int] = field(default_factory=dict)
     n_demos: int = 0  #: demos in the task file after the run
     mean_length: float = float("nan")  #: mean steps per demo in the task file
-    seconds: float = 0.0
+    seconds: float = 0.0  #: wall time of the task in this run
+    #: mean worker seconds per demo written in this run (expert pass + render pass + write)
+    seconds_per_demo: float = float("nan")
 
     @property
     def complete(self) -> bool:
@@ -589,11 +597,11 @@ class GenerationReport:
         return all(t.complete for t in self.tasks)
 
     def summary(self) -> str:
-        lines = [f"{'task':<72} {'demos':>5} {'new':>4} {'skip':>4} {'fail':>4} {'len':>6} {'sec':>7}"]
+        lines = [f"{'task':<72} {'demos':>5} {'new':>4} {'skip':>4} {'fail':>4} {'len':>6} {'s/demo':>6} {'sec':>7}"]
         for t in self.tasks:
             lines.append(
                 f"{t.suite + '/' + t.task_name:<72.72} {t.n_demos:>5} {t.written:>4} {t.skipped:>4} "
-                f"{t.failed:>4} {t.mean_length:>6.1f} {t.seconds:>7.1f}"
+                f"{t.failed:>4} {t.mean_length:>6.1f} {t.seconds_per_demo:>6.1f} {t.seconds:>7.1f}"
             )
         lines.append(f"{self.written} new demos in {self.seconds:.1f} s; complete: {self.complete}")
         return "\n".join(lines)
@@ -729,7 +737,7 @@ def generate_demos(
             reports[i].skipped = min(len(state.done), n_requested)
         needs = {i: max(0, n_requested - len(s.done)) for i, s in states.items()}
         bar = tqdm(total=sum(needs.values()), desc=f"demos {suite}", unit="demo", disable=not progress)
-        lengths_seconds: list[float] = []
+        demo_seconds: dict[int, list[float]] = {i: [] for i in reports}
 
         def on_event(event: tuple) -> None:
             kind, task_index, init, value, extra = event
@@ -737,7 +745,7 @@ def generate_demos(
             if kind == "demo":
                 report.written += 1
                 states[task_index].shards[init] = _parts_dir(out_dir, suite, report.task_name) / f"init_{init}.hdf5"
-                lengths_seconds.append(extra)
+                demo_seconds[task_index].append(extra)
                 bar.update(1)
             elif kind == "failed":
                 states[task_index].failed[init] = value
@@ -769,6 +777,8 @@ def generate_demos(
                 report.n_demos = len(entries)
                 report.mean_length = float(np.mean([e.num_samples for e in entries]))
             report.seconds = time.perf_counter() - task_started[i]
+            if demo_seconds[i]:
+                report.seconds_per_demo = float(np.mean(demo_seconds[i]))
     return GenerationReport(tasks=[reports[t.index] for t in chosen], seconds=time.perf_counter() - started)
 
 

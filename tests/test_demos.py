@@ -578,3 +578,12 @@ def test_record_one_real_expert_demo(tmp_path):
     assert demo.agentview_rgb.shape[1:] == (128, 128, 3)
     again = generate_demos(SUITE, [0], cfg, progress=False).tasks[0]
     assert (again.written, again.skipped) == (0, 1)
+
+
+def test_generation_refuses_files_with_deployment_init_states(tmp_path):
+    cfg = generation_cfg(tmp_path, n_demos=2)
+    generate_demos(SUITE, [0], cfg, progress=False, recorder_factory=SyntheticRecorder)
+    cfg.env.deploy_init_states = [10, 11, 12]  # now the file's demos 10, 11 are deployment states
+    cfg.demos.n_demos_per_task = 3
+    with pytest.raises(DemoFileError, match=r"init states \[10, 11\].*deployment"):
+        generate_demos(SUITE, [0], cfg, progress=False, recorder_factory=SyntheticRecorder)
