@@ -45,6 +45,7 @@ import numpy as np
 
 from pipeline.config import RunConfig
 from pipeline.demos_hdf5 import (
+    default_file_mode,
     Demo,
     DemoFileMeta,
     DemoFileReader,
@@ -523,6 +524,7 @@ def _scan_task(out_dir: str, task: TaskInfo, cfg: RunConfig) -> _TaskState:
 def _write_json_atomic(path: Path, payload: dict[str, Any]) -> None:
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
+    os.chmod(tmp, default_file_mode())
     with os.fdopen(fd, "w") as handle:
         json.dump(payload, handle, sort_keys=True)
         handle.flush()
@@ -550,6 +552,9 @@ def _merge_task(state: _TaskState, cfg: RunConfig) -> None:
     merge_demo_files(ordered, state.path, task_file_meta(state.task, cfg))
     for shard in state.shards.values():
         shard.unlink()
+    for directory in (state.parts, state.parts.parent):  # .parts/<task>, then .parts, once empty
+        with contextlib.suppress(OSError):
+            directory.rmdir()
     state.in_file = {e.init_state_index: e for e in read_demo_index(state.path) if e.init_state_index is not None}
     state.shards.clear()
 

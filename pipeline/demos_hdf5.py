@@ -280,6 +280,7 @@ def _atomic_h5(path: Path) -> Iterator[Any]:
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
     try:
+        os.chmod(tmp_name, default_file_mode())  # mkstemp makes 0600; a data file is shared
         with h5py.File(tmp_name, "w") as f:
             yield f
         with open(tmp_name, "rb") as handle:
@@ -290,6 +291,13 @@ def _atomic_h5(path: Path) -> Iterator[Any]:
             os.unlink(tmp_name)
         raise
     _fsync_dir(path.parent)
+
+
+def default_file_mode() -> int:
+    """0666 minus the process umask: the mode ``open()`` would give a new file."""
+    umask = os.umask(0)
+    os.umask(umask)
+    return 0o666 & ~umask
 
 
 def _fsync_dir(directory: Path) -> None:
