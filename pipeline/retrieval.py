@@ -68,13 +68,21 @@ def retrieval_distance(
     return float(alpha_v) * d_v + float(alpha_l) * d_l, d_v, d_l
 
 
-def rank_by_distance(distances: np.ndarray, demo_ids: Sequence[str]) -> np.ndarray:
-    """Indices sorting by (distance, demo_id): the deterministic order both paths use."""
-    ids = np.asarray(demo_ids, dtype=object)
+def rank_by_distance(distances: np.ndarray, demo_ids: Sequence[str], k: int | None = None) -> np.ndarray:
+    """Indices sorting by (distance, demo_id), the deterministic order both paths use; with ``k``
+    only the first k (same result as the full sort cut at k, without sorting everything)."""
+    distances = np.asarray(distances)
+    ids = np.asarray(demo_ids)
     if len(ids) != len(distances):
         raise ValidationError(f"rank_by_distance: {len(distances)} distances but {len(ids)} demo ids")
+    candidates = np.arange(len(distances))
+    if k is not None and k < len(distances):
+        # Everything at or below the k-th smallest distance, ties at the boundary included.
+        kth = np.partition(distances, k - 1)[k - 1]
+        candidates = np.flatnonzero(distances <= kth)
     # lexsort sorts by the last key first; ids as str give a total order for ties.
-    return np.lexsort((ids.astype(str), np.asarray(distances)))
+    order = candidates[np.lexsort((ids[candidates].astype(str), distances[candidates]))]
+    return order if k is None else order[:k]
 
 
 def brute_force_top_k(
@@ -91,7 +99,7 @@ def brute_force_top_k(
     if k < 1:
         raise ValidationError(f"k must be >= 1; got {k}")
     d_r, d_v, d_l = retrieval_distance(scene_keys, lang_embs, scene_q, lang_q, alpha_v, alpha_l)
-    order = rank_by_distance(d_r, demo_ids)[:k]
+    order = rank_by_distance(d_r, demo_ids, k)
     return [
         Retrieved(str(demo_ids[i]), float(d_r[i]), float(d_v[i]), float(d_l[i])) for i in order
     ]

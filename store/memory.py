@@ -875,7 +875,7 @@ class MemoryStore:
                 break
             c *= 4
         d_r, d_v, d_l = retrieval_distance(keys, langs, scene_q, lang_q, alpha_v, alpha_l)
-        order = rank_by_distance(d_r, ids)[:k]
+        order = rank_by_distance(d_r, ids, k)
         return [Retrieved(str(ids[i]), float(d_r[i]), float(d_v[i]), float(d_l[i])) for i in order]
 
     def index_recall(self, scene_queries: np.ndarray, lang_queries: np.ndarray, k: int = 8,

@@ -279,3 +279,14 @@ def test_arrival_stream_shuffles_within_stage(tmp_path):
     assert stream != store.demo_ids(stage=0)
     assert stream == arrival_stream(store, 0, seed=1)
     assert stream != arrival_stream(store, 0, seed=2)
+
+
+def test_partial_rank_equals_full_sort():
+    from pipeline.retrieval import rank_by_distance
+
+    rng = np.random.default_rng(4)
+    d = rng.integers(0, 5, 200).astype(float)  # heavy ties
+    ids = [f"d{j:03d}" for j in rng.permutation(200)]
+    full = rank_by_distance(d, ids)
+    for k in (1, 7, 40, 199, 200, 500):
+        np.testing.assert_array_equal(rank_by_distance(d, ids, k), full[:k])
