@@ -487,6 +487,41 @@ def variant_dir(run_dir: str | os.PathLike, result: ReviewResult, sweep: str) ->
     return Path(run_dir) / "review" / sweep / result.method / tag / f"seed{result.seed}"
 
 
+def run_memory_ids(checkpoint: str | os.PathLike) -> list[str] | None:
+    """The memory M of the lifelong run that wrote ``checkpoint`` (its ``resume.pt``), if recorded."""
+    from pipeline.checkpoint import load_checkpoint
+
+    resume = Path(checkpoint).parent / "resume.pt"
+    if not resume.is_file():
+        return None
+    state = load_checkpoint(resume).get("lifelong") or {}
+    ids = state.get("memory_ids")
+    return sorted(str(d) for d in ids) if ids is not None else None
+
+
+def sync_store_memory(store, memory_ids: Sequence[str] | None, *, sync: bool = True) -> bool:
+    """Make the store's ``in_memory`` flags equal the run's M before retrieving.
+
+    Several lifelong runs (seeds, algorithms) can share one store and each flags its own M there;
+    retrieval must search the reviewed run's M only.  Returns True if the flags were changed.
+    With ``sync=False`` a mismatch is an error instead.
+    """
+    if memory_ids is None:
+        return False
+    wanted = sorted(set(memory_ids))
+    current = store.demo_ids(in_memory=True)
+    if current == wanted:
+        return False
+    if not sync:
+        raise StoreError(
+            f"the store's memory M ({len(current)} demos) is not the reviewed run's M ({len(wanted)} demos); "
+            "review with memory sync enabled or use the run's own store"
+        )
+    store.clear_memory()
+    store.add_to_memory(wanted, n_per_stage=len(wanted))
+    return True
+
+
 def review_run(
     base_checkpoint: str,
     store,
@@ -495,12 +530,17 @@ def review_run(
     tasks: Sequence[int] | None = None,
     sweep: str = "none",
     progress: bool = True,
+    sync_memory: bool = True,
 ) -> list[ReviewResult]:
-    """Review every task of ``cfg.tasks`` (or ``tasks``) as a deployment scenario; write the results."""
+    """Review every task of ``cfg.tasks`` (or ``tasks``) as a deployment scenario; write the results.
+
+    The store's M is first set to the reviewed run's M (``sync_store_memory``) when the run recorded it.
+    """
     from pipeline.suites import list_tasks
 
     task_ids = list(tasks if tasks is not None else (cfg.tasks if cfg.tasks is not None else range(len(list_tasks(cfg.suite)))))
     variants = variant_configs(cfg, sweep)
+    sync_store_memory(store, run_memory_ids(base_checkpoint), sync=sync_memory)
     results: list[ReviewResult] = []
     with RolloutPool(cfg.review.n_workers) as pool:
         for task in task_ids:
@@ -527,6 +567,8 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--tasks", type=int, nargs="*", default=None, help="task indices (default: the config's tasks)")
     parser.add_argument("--sweep", default="none", choices=["none", "rula", "epochs", "sensitivity"])
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-sync-memory", action="store_true",
+                        help="fail instead of setting the store's memory flags to the run's M")  # fmt: skip
     parser.set_defaults(func=_cli_review)
     return parser
 
@@ -540,7 +582,8 @@ def _cli_review(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     torch.set_num_threads(cfg.train.num_threads)
     store = MemoryStore.open(args.store or cfg.store.uri, create=False)
-    results = review_run(args.checkpoint, store, cfg, tasks=args.tasks, sweep=args.sweep, progress=not args.no_progress)
+    results = review_run(args.checkpoint, store, cfg, tasks=args.tasks, sweep=args.sweep,
+                         progress=not args.no_progress, sync_memory=not args.no_sync_memory)  # fmt: skip
     for r in results:
         base = "n/a" if r.base_asr is None else f"{r.base_asr:.2f}"
         print(

@@ -269,3 +269,39 @@ def test_lora_starts_from_the_pretrained_function_and_trains_only_adapters_and_h
                 p.add_(0.05 * torch.randn_like(p))
         tuned2.eval()
         torch.testing.assert_close(tuned2(batch).means, merge_lora(tuned2)(batch).means, rtol=1e-4, atol=1e-5)
+
+
+def test_store_memory_is_synced_to_the_reviewed_runs_memory(tmp_path):
+    from pipeline.errors import StoreError
+    from pipeline.review import run_memory_ids, sync_store_memory
+    from store.memory import EncodedDemo, MemoryStore
+
+    rng = np.random.default_rng(0)
+    store = MemoryStore.open(str(tmp_path / "mem"))
+    for i in range(4):
+        t = 5
+        store.add_demo(EncodedDemo(
+            content_hash=hashlib.sha256(str(i).encode()).hexdigest(), description="d",
+            language_emb=rng.standard_normal(384).astype(np.float32),
+            agentview_emb=rng.standard_normal((t, DIM)).astype(np.float32),
+            eye_in_hand_emb=rng.standard_normal((t, DIM)).astype(np.float32),
+            joint_states=np.zeros((t, 7)), gripper_states=np.zeros((t, 2)), ee_pos=np.zeros((t, 3)),
+            ee_ori=np.zeros((t, 3)), actions=np.zeros((t, 7)), stage=0, source_file="f", source_demo=f"demo_{i}",
+            suite="libero_object", gt_task="libero_object/t", image_encoder_id="e", language_encoder_id="l",
+        ))  # fmt: skip
+    ids = store.demo_ids()
+    store.add_to_memory(ids[:2], n_per_stage=2)  # another run's M
+    assert sync_store_memory(store, None) is False
+    with pytest.raises(StoreError, match="not the reviewed run's M"):
+        sync_store_memory(store, ids[2:], sync=False)
+    assert sync_store_memory(store, ids[2:]) is True
+    assert store.demo_ids(in_memory=True) == sorted(ids[2:])
+    assert sync_store_memory(store, ids[2:]) is False
+    # The run's M is read from the resume checkpoint next to a stage checkpoint.
+    from pipeline.checkpoint import save_checkpoint
+
+    cfg = tiny_cfg()
+    policy = tiny_policy(cfg, dim=DIM)
+    save_checkpoint(tmp_path / "ck" / "resume.pt", policy, lifelong={"memory_ids": ids[1:3]})
+    assert run_memory_ids(tmp_path / "ck" / "stage_00.pt") == sorted(ids[1:3])
+    assert run_memory_ids(tmp_path / "elsewhere" / "stage_00.pt") is None
