@@ -45,11 +45,13 @@ from pipeline.experts.primitives import (
     Pose,
     ScriptedExpert,
     aabb,
+    current_yaw,
     geom_corners,
     hold,
     move_to,
+    nearest_equivalent_yaw,
     rotation_error,
-    set_gripper,
+    top_down_rotation,
 )
 
 #: Fingertip reach below the grip site along the approach axis (measured on LIBERO's Panda).
@@ -425,7 +427,7 @@ class DrawerExpert(ScriptedExpert):
 
     def push_closed(self) -> Iterator[np.ndarray]:
         ctx = self.ctx
-        rot = self.rot(0.25 + 0.5 * (self._tilt - self.tilt))
+        rot = self.rot(self._tilt)
 
         def tip_at_front(gap: float, dz: float = 0.0) -> Pose:
             lo, hi = self.bar_box()
@@ -436,10 +438,10 @@ class DrawerExpert(ScriptedExpert):
             return Pose(grip_for_tip(tip, rot), rot)
 
         def above() -> Pose:
-            return tip_at_front(self._stand_off, 0.07)
+            return tip_at_front(self._stand_off * 0.4, 0.07)
 
         def pre() -> Pose:
-            return tip_at_front(self._stand_off * 0.6)
+            return tip_at_front(self._stand_off * 0.3)
 
         def push() -> Pose:
             return tip_at_front(-self.carrot)
@@ -514,7 +516,19 @@ class DrawerThenPlaceExpert(ScriptedExpert):
             )
             while not drawer.finished:
                 yield drawer.act()
+            yield from self.clear_drawer(drawer)
         yield from self.place.script()
+
+    def clear_drawer(self, drawer: "DrawerExpert") -> Iterator[np.ndarray]:
+        """Rise well above the pulled-out drawer and turn the hand back to top-down, so the way to
+        the object does not sweep the palm across the handle bar (that pushes the drawer back)."""
+        ctx = self.ctx
+        st = ctx.state()
+        lo, hi = drawer.bar_box()
+        up = max(st.ee_pos[2], hi[2] + 0.12 + 0.02 * float(ctx.rng.random()))
+        rot = top_down_rotation(nearest_equivalent_yaw(current_yaw(st.ee_rot), current_yaw(st.ee_rot)))
+        target = Pose(np.array([st.ee_pos[0], st.ee_pos[1], up]) + drawer.outward * 0.03, rot)
+        yield from move_to(ctx, target, GRIPPER_OPEN, tol=0.015, rot_tol=0.15, max_steps=30, max_speed=0.6)
 
     def post_success_script(self) -> Iterator[np.ndarray]:
         yield from self.place.post_success_script()
@@ -530,3 +544,220 @@ def _claims_in_drawer(env, pred: GoalPredicate) -> bool:
 @register_expert("drawer_then_place", claims=_claims_in_drawer, priority=10)
 def build_drawer_then_place(env, pred: GoalPredicate, ctx: ExpertContext, **kwargs) -> DrawerThenPlaceExpert:
     return DrawerThenPlaceExpert(env, pred, ctx, **kwargs)
+
+
+# ------------------------------------------------------------------------------------------------
+# Hinged fixtures: doors and knobs
+# ------------------------------------------------------------------------------------------------
+
+
+@dataclass
+class BodyPoint:
+    """A point (and optionally a hand orientation) fixed in a moving body's frame."""
+
+    body_id: int
+    local: np.ndarray  #: (3,) in the body frame
+    local_rot: np.ndarray | None = None  #: (3, 3) hand rotation in the body frame
+
+    @classmethod
+    def at(cls, env, body_id: int, world: np.ndarray, rot: np.ndarray | None = None) -> "BodyPoint":
+        data = env.sim.data._data
+        r = np.array(data.xmat[body_id]).reshape(3, 3)
+        x = np.array(data.xpos[body_id])
+        return cls(body_id, r.T @ (np.asarray(world) - x), None if rot is None else r.T @ np.asarray(rot))
+
+    def world(self, env) -> tuple[np.ndarray, np.ndarray | None]:
+        data = env.sim.data._data
+        r = np.array(data.xmat[self.body_id]).reshape(3, 3)
+        x = np.array(data.xpos[self.body_id])
+        return x + r @ self.local, None if self.local_rot is None else r @ self.local_rot
+
+
+class HingeExpert(ScriptedExpert):
+    """Turn a hinged body (door, knob) to the goal: push it along its arc with the fingertips, or,
+    to open a closed door, pinch its handle and carry it along the arc turning the hand with it."""
+
+    max_attempts = 4
+    #: where along the body (fraction of its reach from the hinge) a push is applied
+    push_radius = 0.75
+    #: carrot ahead of the contact along the arc (metres of arc)
+    carrot = 0.03
+
+    def __init__(self, env, art: Articulation, act: bool, ctx: ExpertContext, *, grasp: bool, **kwargs) -> None:
+        super().__init__(env, ctx.rng, ctx.cfg, ctx=ctx, **kwargs)
+        self.art = art
+        self.grasp_handle = grasp
+        lo, hi = (art.act_threshold, art.act_limit) if act else (art.rest_threshold, art.rest_limit)
+        self.target_q = lo + (hi - lo) * float(ctx.rng.uniform(0.1, 0.3) if act else ctx.rng.uniform(0.4, 0.8))
+        self.direction = art.sign if act else -art.sign
+        self._radius_jitter = float(ctx.rng.uniform(-0.05, 0.05))
+        self._stand_off = 0.035 + float(ctx.rng.uniform(0.0, 0.015))
+
+    def q(self) -> float:
+        return joint_qpos(self.env, self.art)
+
+    def reached(self) -> bool:
+        return beyond(self.q(), self.target_q, self.direction)
+
+    # -- geometry ---------------------------------------------------------------------------------
+    def hinge(self) -> tuple[np.ndarray, np.ndarray]:
+        anchor, axis = joint_anchor_axis(self.env, self.art)
+        return anchor, axis / np.linalg.norm(axis)
+
+    def tangent(self, point: np.ndarray) -> np.ndarray:
+        """Unit direction ``point`` moves in as the joint turns toward the goal."""
+        anchor, axis = self.hinge()
+        t = np.cross(axis, np.asarray(point) - anchor) * self.direction
+        return t / np.linalg.norm(t)
+
+    def plan_push(self) -> tuple[BodyPoint, np.ndarray]:
+        """Contact point on the face the push acts on, at ``push_radius`` of the body's reach, and
+        the body's vertical extent there."""
+        anchor, axis = self.hinge()
+        per_geom = geom_corners(self.env, moving_geoms(self.env, self.art))  # (G, 8, 3)
+        corners = per_geom.reshape(-1, 3)
+        rel = corners - anchor
+        radial = rel - np.outer(rel @ axis, axis)
+        dist = np.linalg.norm(radial, axis=1)
+        u = radial[int(np.argmax(dist))] / dist.max()
+        r = float(dist.max()) * (self.push_radius + self._radius_jitter)
+        point = anchor + u * r
+        t = self.tangent(point)
+        # geoms spanning that radius: the face behind them (against the push direction)
+        along = (per_geom - anchor) @ u  # (G, 8)
+        spans = (along.min(axis=1) <= r + 0.01) & (along.max(axis=1) >= r - 0.01)
+        near = per_geom[spans].reshape(-1, 3)
+        face = float(((near - point) @ t).min())
+        z_lo, z_hi = float(near[:, 2].min()), float(near[:, 2].max())
+        contact = point + t * face
+        contact[2] = max(z_lo + 0.012, z_hi - 0.025)
+        return BodyPoint.at(self.env, self.art.body_id, contact), np.array([z_lo, z_hi])
+
+    def hand_rot(self, contact: np.ndarray) -> np.ndarray:
+        """Top-down, fingers along the radius (the closed fingertips' thin side pushes)."""
+        anchor, axis = self.hinge()
+        radial = np.asarray(contact) - anchor
+        radial = radial - axis * float(radial @ axis)
+        approach = np.array([0.0, 0.0, -1.0])
+        finger = closer_finger_sign(radial, approach, self.ctx.state().ee_rot)
+        return grip_frame(approach, finger)
+
+    # -- the script -------------------------------------------------------------------------------
+    def script(self) -> Iterator[np.ndarray]:
+        for _ in range(self.max_attempts):
+            if self.grasp_handle and not beyond(self.q(), self.art.rest_threshold, -self.direction):
+                # a door that is already ajar: pushing from behind its free edge is easier
+                self.grasp_handle = False
+            if self.grasp_handle:
+                yield from self.carry_handle()
+            else:
+                yield from self.push_along_arc()
+            for _ in range(self.ctx.steps(4)):
+                yield self.ctx.action_to(self.ctx.hold_pose())
+            if self.reached():
+                yield from hold_forever(self.ctx)
+            st = self.ctx.state()
+            yield from back_off(self.ctx, -self.tangent(st.ee_pos), up=0.05, out=0.03)
+
+    def push_along_arc(self) -> Iterator[np.ndarray]:
+        ctx = self.ctx
+        contact, _ = self.plan_push()
+        anchor, axis = self.hinge()
+        r = float(np.linalg.norm((contact.world(self.env)[0] - anchor) - axis * ((contact.world(self.env)[0] - anchor) @ axis)))
+        carrot_angle = self.carrot / max(r, 0.02)
+
+        def tip_pose(back: float, up: float = 0.0, ahead: float = 0.0) -> Pose:
+            p, _ = contact.world(self.env)
+            a, k = self.hinge()
+            if ahead:
+                p = rotate_about_axis(p, a, k, self.direction * ahead)
+            t = self.tangent(p)
+            tip = p - t * (TIP_HALF + back) + np.array([0.0, 0.0, up])
+            rot = self.hand_rot(p)
+            return Pose(grip_for_tip(tip, rot), rot)
+
+        above = lambda: tip_pose(self._stand_off, 0.07)  # noqa: E731
+        pre = lambda: tip_pose(self._stand_off)  # noqa: E731
+        yield from ramp_gripper_moving(ctx, close=True, n=6, target=above)
+        yield from move_to(ctx, above, GRIPPER_CLOSE, tol=0.012, rot_tol=0.15, max_steps=70)
+        yield from move_to(ctx, pre, GRIPPER_CLOSE, tol=0.007, rot_tol=0.1, max_steps=40, max_speed=0.4)
+        yield from hold(ctx, 2, pre)
+        stalled, q_last = 0, self.q()
+        for _ in range(200):
+            if self.reached():
+                return
+            yield ctx.action_to(tip_pose(0.0, ahead=carrot_angle), GRIPPER_CLOSE, max_speed=0.35)
+            q = self.q()
+            stalled = stalled + 1 if abs(q - q_last) < 1e-3 else 0
+            q_last = q
+            st = ctx.state()
+            p, _ = contact.world(self.env)
+            # lost contact: the hand passed the body (slipped over or around it)
+            if float((st.ee_pos - p) @ self.tangent(p)) > 0.03 or stalled > 15:
+                return
+
+    def carry_handle(self) -> Iterator[np.ndarray]:
+        ctx = self.ctx
+        probe = self.tangent(self.plan_push()[0].world(self.env)[0])  # the way the handle side moves
+        bar = handle_geom(self.env, self.art, probe)
+        lo, hi = geom_bounds(self.env, bar)
+        centre = (lo + hi) / 2
+        grip = np.array([centre[0], centre[1], hi[2] - 0.011 - 0.004 * float(ctx.rng.random())])
+        rot = self.hand_rot(grip)
+        handle = BodyPoint.at(self.env, self.art.body_id, grip, rot)
+
+        def at_handle(back: float = 0.0, up: float = 0.0, ahead: float = 0.0) -> Pose:
+            p, r = handle.world(self.env)
+            a, k = self.hinge()
+            if ahead:
+                turn = rotation_about_axis(k, self.direction * ahead)
+                p = a + turn @ (p - a)
+                r = turn @ r
+            t = self.tangent(p)
+            return Pose(p + t * back + np.array([0.0, 0.0, up]), r)
+
+        above = lambda: at_handle(0.0, 0.07)  # noqa: E731
+        at = lambda: at_handle()  # noqa: E731
+        if ctx.gripper > GRIPPER_OPEN or ctx.state().gripper_width < 0.06:
+            yield from ramp_gripper_moving(ctx, close=False, n=4, target=above)
+        yield from move_to(ctx, above, GRIPPER_OPEN, tol=0.01, rot_tol=0.12, max_steps=70)
+        yield from move_to(ctx, at, GRIPPER_OPEN, tol=0.005, rot_tol=0.08, max_steps=40, max_speed=0.3)
+        yield from hold(ctx, 2, at)
+        yield from ramp_gripper_moving(ctx, close=True, n=6, target=at)
+        for _ in range(ctx.steps(4)):
+            yield ctx.action_to(at(), GRIPPER_CLOSE)
+        anchor, axis = self.hinge()
+        p0, _ = handle.world(self.env)
+        r = float(np.linalg.norm((p0 - anchor) - axis * ((p0 - anchor) @ axis)))
+        carrot_angle = self.carrot / max(r, 0.02)
+        stalled, q_last = 0, self.q()
+        for _ in range(220):
+            if self.reached():
+                return
+            yield ctx.action_to(at_handle(ahead=carrot_angle), GRIPPER_CLOSE, max_speed=0.35)
+            q = self.q()
+            stalled = stalled + 1 if abs(q - q_last) < 1e-3 else 0
+            q_last = q
+            p, _ = handle.world(self.env)
+            if float(np.linalg.norm(ctx.state().ee_pos - p)) > 0.04 or stalled > 15:
+                return  # the handle slipped out of the hand
+
+    def post_success_script(self) -> Iterator[np.ndarray]:
+        st = self.ctx.state()
+        yield from back_off(self.ctx, -self.tangent(st.ee_pos), up=0.05 + 0.02 * self.rng.random(), out=0.04)
+        yield from hold_forever(self.ctx)
+
+
+def _claims_hinge(env, pred: GoalPredicate) -> bool:
+    if pred.name not in ("open", "close", "turnon", "turnoff"):
+        return False
+    _, joints = articulation_joints(env, pred.subject)
+    return bool(joints) and joint_kind(env, joints[0]) == "hinge"
+
+
+@register_expert("hinge", claims=_claims_hinge, priority=10)
+def build_hinge(env, pred: GoalPredicate, ctx: ExpertContext, **kwargs) -> HingeExpert:
+    act = pred.name in ("open", "turnon")
+    art = articulation(env, pred.subject, pred.name)
+    # a closed door is opened by its handle; knobs and closing are pushes
+    return HingeExpert(env, art, act, ctx, grasp=pred.name == "open", **kwargs)
