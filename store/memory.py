@@ -845,6 +845,9 @@ class MemoryStore:
             raise StoreError(f"the memory M of {self.uri!r} is empty; call add_to_memory first")
         k = min(k, m)
         if exact is None:
+            # Past index_threshold demos the ANN index is built once (then used); below, exact.
+            if len(self) > self.index_threshold:
+                self.ensure_index()
             exact = not self.has_index()
         columns = [(col, q, a) for col, q, a in (("scene_key", scene_q, alpha_v), ("language_emb", lang_q, alpha_l))
                    if a > 0]

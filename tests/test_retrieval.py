@@ -218,6 +218,7 @@ def test_ann_index_recall(tmp_path):
     store.add_to_memory(store.demo_ids(), 400, seed=0)
     assert not store.has_index()
     assert store.ensure_index(num_partitions=8, num_sub_vectors=4) and store.has_index()
+    assert MemoryStore.open(tmp_path / "small", index_threshold=300).ensure_index() is False
     queries = rng.normal(size=(4, DV)).astype(np.float32) * 3
     recall = store.index_recall(queries, rng.normal(size=(4, DL)), k=8, alpha_v=1.0, alpha_l=0.5)
     assert 0.5 <= recall <= 1.0

@@ -370,3 +370,14 @@ def test_add_demos_batch(store):
     with pytest.raises(ValidationError):
         store.add_demos([make_encoded_demo(8), bad])  # one invalid demo: none written
     assert len(store.demo_ids()) == 4
+
+
+def test_object_store_uri(tmp_path):
+    """A non-local URI (Lance's in-process object store) goes through the same code paths."""
+    store = MemoryStore.open("memory://store-test")
+    assert store.add_demos([make_encoded_demo(i) for i in range(3)]) == [True] * 3
+    store.add_to_memory(store.demo_ids(), 2, seed=0)
+    stats = store.stats()
+    assert stats["demos"] == 3 and stats["memory"] == 2 and stats["bytes_on_disk"]["frames"] > 0
+    assert len(store.load_frames(store.demo_ids())) == 15
+    assert store.sql("SELECT count(*) AS n FROM frames")["n"][0] == 15
