@@ -406,6 +406,7 @@ class SyntheticRecorder:
     def record(self, init: int, seed: int):
         with open(self.log, "a") as handle:
             handle.write(f"{self.task.index} {init}\n")
+        time.sleep(float(os.environ.get("SYNTHETIC_RECORD_SECONDS", "0")))  # to be killed midway
         rng = np.random.default_rng(seed)
         n = 3 + init % 5
         rollout = Rollout(states=rng.normal(size=(n, 5)), actions=np.zeros((n, 7)), executed_actions=np.zeros((n, 7)),
@@ -472,6 +473,48 @@ def test_generation_resumes_and_never_uses_deployment_init_states(tmp_path):
     cfg.demos.n_demos_per_task = 20
     short = generate_demos(SUITE, [0], cfg, progress=False, recorder_factory=SyntheticRecorder).tasks[0]
     assert not short.complete and (short.n_demos, short.failed) == (8, 2)  # 10 train states, 2 fail
+
+
+GENERATE_SCRIPT = textwrap.dedent(
+    """
+    import sys
+    sys.path.insert(0, {tests!r})
+    from test_demos import SyntheticRecorder, generation_cfg
+    from pipeline.demos import generate_demos
+    from pathlib import Path
+    if __name__ == "__main__":
+        generate_demos({suite!r}, [0], generation_cfg(Path({out!r}), n_demos=5), progress=False,
+                       recorder_factory=SyntheticRecorder)
+    """
+)
+
+
+def test_generation_killed_midway_resumes_without_redoing_demos(tmp_path):
+    script = GENERATE_SCRIPT.format(tests=str(Path(__file__).parent), suite=SUITE, out=str(tmp_path))
+    env = dict(os.environ, SYNTHETIC_RECORD_SECONDS="0.3")
+    proc = subprocess.Popen([sys.executable, "-c", script], cwd=REPO, env=env)
+    shard_dir = tmp_path / SUITE / ".parts" / TASK_NAME
+    try:
+        deadline = time.time() + 120
+        while len(list(shard_dir.glob("init_*.hdf5"))) < 2 and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        proc.send_signal(signal.SIGKILL)
+        proc.wait(timeout=30)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    shards = sorted(int(p.name.split("_")[1].split(".")[0]) for p in shard_dir.glob("init_*.hdf5"))
+    assert len(shards) >= 2 and not demo_file_path(tmp_path, SUITE, TASK_NAME).exists()  # killed before the merge
+    for shard in shard_dir.glob("init_*.hdf5"):
+        assert len(read_demo_file(shard)) == 1  # every shard on disk is complete
+    report = generate_demos(SUITE, [0], generation_cfg(tmp_path, n_demos=5), progress=False,
+                            recorder_factory=SyntheticRecorder).tasks[0]
+    assert report.n_demos == 5 and report.skipped == len(shards) and report.written == 5 - len(shards)
+    this_run = (tmp_path / f"requests_{os.getpid()}.txt").read_text().split()[1::2]
+    redone = [int(init) for init in this_run if int(init) in shards]
+    assert not redone  # the killed run's demos were kept, not recorded again
+    inits = [e.init_state_index for e in read_demo_index(report.path)]
+    assert inits == sorted(inits) and len(set(inits)) == 5
 
 
 def test_generation_refuses_to_mix_settings(tmp_path):
