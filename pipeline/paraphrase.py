@@ -567,7 +567,7 @@ class LocalLMParaphraser:
 
     def __init__(
         self,
-        model_dir: str | Path,
+        model_dir: str | Path | None = None,
         *,
         seed: int = 0,
         pool_size: int = 20,
@@ -576,6 +576,11 @@ class LocalLMParaphraser:
         top_p: float = 0.95,
         num_threads: int = 2,
     ) -> None:
+        if model_dir is None:
+            raise CheckpointError(
+                "the local-lm paraphraser needs model_dir (StoreConfig.paraphraser_model_dir): a directory "
+                "written by transformers' save_pretrained() with a causal LM and its tokenizer"
+            )
         path = Path(model_dir)
         if not (path / "config.json").is_file():
             raise CheckpointError(

@@ -96,6 +96,8 @@ def test_registry_names_and_errors(tmp_path):
     assert PARAPHRASERS.names() == ["local-lm", "template"]
     with pytest.raises(UnknownNameError, match="template"):
         get_paraphraser("phi3")
+    with pytest.raises(CheckpointError, match="needs model_dir"):
+        demo_description("open the microwave", "demo_0", 0, paraphraser="local-lm")
     with pytest.raises(CheckpointError, match=str(tmp_path / "phi3")):
         get_paraphraser("local-lm", model_dir=tmp_path / "phi3")
     with pytest.raises(ValidationError, match="only"):
