@@ -119,10 +119,14 @@ def bench_real_ingest(root: Path, n_demos: int, T: int) -> dict | None:
     language_encoder = get_language_encoder(num_threads=threads)
     image_encoder.encode(demos[0].agentview_rgb[:2])  # warm-up
     store = MemoryStore.open(root / "real-ingest")
+    cpu0 = time.process_time()
     report = ingest_demo_files([path], store, image_encoder, language_encoder, stage=0, progress=False)
+    cpu_s = time.process_time() - cpu0
     return {
         "demos": report.demos_added, "frames": report.frames_added, "torch_threads": threads,
         "frames_per_s": report.frames_per_s,
+        # CPU seconds of this process: robust to other jobs sharing the cores.
+        "cpu_s": cpu_s, "frames_per_cpu_s": report.frames_added / cpu_s if cpu_s else 0.0,
         "encode_s": report.encode_seconds, "write_s": report.write_seconds, "total_s": report.seconds,
         "image_encoder_id": image_encoder.encoder_id,
     }
@@ -259,7 +263,8 @@ def main(argv: list[str] | None = None) -> int:
             r = bench_real_ingest(root, args.real_demos, args.demo_length)
             results["real_ingest"] = r
             if r and "error" not in r:
-                print(f"ingest with real encoders: {r['frames_per_s']:.1f} frames/s ({r['frames']} frames, "
+                print(f"ingest with real encoders: {r['frames_per_s']:.1f} frames/s wall, "
+                      f"{r['frames_per_cpu_s']:.1f} frames per CPU-second ({r['frames']} frames, "
                       f"encode {r['encode_s']:.1f} s, write {r['write_s']:.2f} s, torch threads {r['torch_threads']}); "
                       f"write-only is {b['float32']['write_frames_per_s'] / r['frames_per_s']:.0f}x faster")
             else:

@@ -28,6 +28,9 @@ class Retrieved:
     language_distance: float  #: L2 between the query and the demo description embeddings
 
 
+_BLOCK_ROWS = 2048
+
+
 def l2_distances(vectors: np.ndarray, query: np.ndarray) -> np.ndarray:
     """Euclidean distance of each row of ``vectors`` (N, D) to ``query`` (D,), in float64.
 
@@ -40,8 +43,13 @@ def l2_distances(vectors: np.ndarray, query: np.ndarray) -> np.ndarray:
         raise ValidationError(
             f"l2_distances needs vectors (N, D) and a query (D,); got {vectors.shape} and {query.shape}"
         )
-    diff = np.ascontiguousarray(vectors, dtype=np.float64) - query.astype(np.float64)
-    return np.sqrt(np.einsum("ij,ij->i", diff, diff))
+    q64 = query.astype(np.float64)
+    out = np.empty(len(vectors), np.float64)
+    # Blocks of rows keep the float64 copy in cache; each row's arithmetic is unchanged.
+    for start in range(0, len(vectors), _BLOCK_ROWS):
+        diff = vectors[start:start + _BLOCK_ROWS].astype(np.float64) - q64
+        out[start:start + _BLOCK_ROWS] = np.einsum("ij,ij->i", diff, diff)
+    return np.sqrt(out)
 
 
 def retrieval_distance(
