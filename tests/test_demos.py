@@ -34,7 +34,7 @@ from pipeline.demos import (
     read_demo_index,
     write_demo_file,
 )
-from pipeline.demos_hdf5 import DemoFileMeta, iter_demo_file, merge_demo_files, open_demo_file
+from pipeline.demos_hdf5 import iter_demo_file, merge_demo_files, open_demo_file
 from pipeline.errors import (
     DemoFileError,
     InitStateOutOfRangeError,
