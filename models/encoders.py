@@ -32,6 +32,7 @@ import contextlib
 import functools
 import hashlib
 import os
+import threading
 from pathlib import Path
 from typing import Callable, Iterator, Protocol, runtime_checkable
 
@@ -69,17 +70,23 @@ IMAGE_ENCODERS: Registry[ImageEncoderFactory] = Registry("image encoder")
 # --------------------------------------------------------------------------------------------
 
 
+#: torch's thread count is process-global: encoders called from several Python threads (a thread
+#: pool task runner) take turns, so one caller cannot change the count under another.
+_TORCH_THREADS_LOCK = threading.RLock()
+
+
 @contextlib.contextmanager
 def torch_threads(n: int) -> Iterator[None]:
     """Run a block with ``n`` intra-op threads and restore the previous count afterwards."""
     if n < 1:
         raise ValueError(f"num_threads must be >= 1; got {n}")
-    previous = torch.get_num_threads()
-    torch.set_num_threads(n)
-    try:
-        yield
-    finally:
-        torch.set_num_threads(previous)
+    with _TORCH_THREADS_LOCK:
+        previous = torch.get_num_threads()
+        torch.set_num_threads(n)
+        try:
+            yield
+        finally:
+            torch.set_num_threads(previous)
 
 
 @contextlib.contextmanager

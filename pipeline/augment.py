@@ -93,7 +93,7 @@ def color_jitter(
         raise ValueError("jitter strengths must be >= 0 and hue <= 0.5")
     out = np.empty_like(images)
     for i in range(len(images)):
-        img = images[i].astype(np.float64) / 255.0
+        img = images[i].astype(np.float32) / np.float32(255.0)
         factors = {
             "brightness": rng.uniform(1 - brightness, 1 + brightness),
             "contrast": rng.uniform(1 - contrast, 1 + contrast),

@@ -299,3 +299,16 @@ def test_minilm_deterministic_and_validates_input(minilm):
 def test_unknown_language_encoder():
     with pytest.raises(UnknownNameError, match="all-MiniLM-L6-v2"):
         get_language_encoder("clip")
+
+
+def test_encode_restores_thread_count_and_is_safe_from_several_threads(effnet):
+    from concurrent.futures import ThreadPoolExecutor
+
+    x = _scene_images(4, seed=6)
+    expected = effnet.encode(x)
+    before = torch.get_num_threads()
+    with ThreadPoolExecutor(max_workers=3) as pool:
+        results = list(pool.map(lambda _: effnet.encode(x), range(3)))
+    assert torch.get_num_threads() == before
+    for r in results:
+        np.testing.assert_allclose(r, expected, rtol=1e-5, atol=1e-5)
