@@ -595,7 +595,8 @@ class LocalLMParaphraser:
         self.temperature = temperature
         self.top_p = top_p
         self.num_threads = num_threads
-        self.paraphraser_id = f"local-lm:{path.name}/t{temperature}/p{top_p}/pool{pool_size}"
+        config_digest = hashlib.sha256((path / "config.json").read_bytes()).hexdigest()[:8]
+        self.paraphraser_id = f"local-lm:{path.name}@{config_digest}/t{temperature}/p{top_p}/pool{pool_size}"
         self._pools: dict[str, list[str]] = {}
         self._model = None
         self._tokenizer = None
