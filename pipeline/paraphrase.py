@@ -316,7 +316,7 @@ _RELATION_STATE: dict[str, tuple[str, ...]] = {
     "on top of": ("on top of", "atop"),
     "to the left of": ("to the left of", "on the left side of"),
     "to the right of": ("to the right of", "on the right side of"),
-    "to the front of": ("in front of", "at the front of"),
+    "to the front of": ("in front of", "right in front of"),
     "in front of": ("in front of",),
 }
 
