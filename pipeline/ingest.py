@@ -60,18 +60,10 @@ def _stable_seed(*parts: object) -> int:
 
 
 def default_augmenter() -> Augmenter:
-    """``pipeline.augment``'s image augmentation (translation + colour jitter, as the paper trains)."""
-    try:
-        from pipeline import augment
-    except ImportError as err:
-        raise ValidationError(
-            f"store n_aug > 0 needs pipeline/augment.py (image augmentation); it is not importable: {err}"
-        ) from None
-    for name in ("augment_images", "augment"):
-        fn = getattr(augment, name, None)
-        if callable(fn):
-            return fn
-    raise ValidationError("pipeline.augment has no augment_images(images, rng) function")
+    """``pipeline.augment.augment_images``: translation + colour jitter, as the paper trains."""
+    from pipeline.augment import augment_images
+
+    return augment_images
 
 
 def encode_demo(
