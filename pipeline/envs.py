@@ -134,7 +134,7 @@ class LiberoEnv:
         *,
         cameras: bool = True,
         camera_size: int = 128,
-        msaa_samples: int = 0,
+        msaa_samples: int | None = 0,
         settle_steps: int = 10,
         shadows: bool = True,
         reflections: bool = True,
@@ -142,7 +142,7 @@ class LiberoEnv:
         self.task: TaskInfo = get_task(suite, task)
         if camera_size <= 0:
             raise ValueError(f"camera_size must be positive; got {camera_size}")
-        if msaa_samples < 0:
+        if msaa_samples is not None and msaa_samples < 0:
             raise ValueError(f"msaa_samples must be >= 0; got {msaa_samples}")
         if settle_steps < 0:
             raise ValueError(f"settle_steps must be >= 0; got {settle_steps}")
@@ -181,15 +181,17 @@ class LiberoEnv:
         if self.cameras:
             self._render_context().gl_ctx.make_current()
 
-    def _configure_renderer(self, msaa_samples: int, shadows: bool, reflections: bool) -> None:
+    def _configure_renderer(self, msaa_samples: int | None, shadows: bool, reflections: bool) -> None:
+        """``msaa_samples=None`` keeps the model's own setting (MuJoCo's default: 4 samples)."""
         import mujoco
 
         ctx = self._render_context()
         ctx.gl_ctx.make_current()
         model = self.raw.env.sim.model._model
-        if model.vis.quality.offsamples != msaa_samples:
+        self.msaa_samples = int(model.vis.quality.offsamples if msaa_samples is None else msaa_samples)
+        if model.vis.quality.offsamples != self.msaa_samples:
             # The offscreen framebuffer's sample count is fixed when the MjrContext is made.
-            model.vis.quality.offsamples = msaa_samples
+            model.vis.quality.offsamples = self.msaa_samples
             ctx.con.free()
             ctx._set_mujoco_context_and_buffers()
         ctx.scn.flags[mujoco.mjtRndFlag.mjRND_SHADOW] = int(shadows)

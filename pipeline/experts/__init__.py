@@ -61,6 +61,7 @@ def register_expert(name: str, *, claims: Callable[[object, GoalPredicate], bool
 
 def entry_for(env, pred: GoalPredicate) -> ExpertEntry:
     """The highest-priority registered expert that claims ``pred`` in this env's scene."""
+    _load_expert_modules()
     candidates = [EXPERTS.get(n) for n in EXPERTS.names()]
     claiming = [e for e in candidates if e.claims(env, pred)]
     if not claiming:

@@ -67,6 +67,20 @@ class GraspPlan:
     yaw: float
     rim: bool  #: grasped on a rim (release moves toward the centre)
     centre: np.ndarray  #: object centre (3,), for release
+    phi: float = 0.0  #: rim grasps: direction from the centre to the grasped wall
+    radius: float = 0.0  #: rim grasps: wall radius
+    depth: float = 0.0  #: solid grasps: grip point below the object's top
+
+
+def rim_top(corners: np.ndarray, centre: np.ndarray, phi: float, radius: float) -> float:
+    """Height of a hollow object's wall top in direction ``phi`` (it may be tilted)."""
+    pc = corners.mean(axis=1)
+    rel = pc[:, :2] - centre[:2]
+    ang = np.arctan2(rel[:, 1], rel[:, 0])
+    dang = np.abs((ang - phi + np.pi) % (2 * np.pi) - np.pi)
+    near = (dang < 0.45) & (np.linalg.norm(rel, axis=1) > 0.5 * radius)
+    tops = corners[..., 2].max(axis=1)
+    return float(tops[near].max()) if near.any() else float(tops.max())
 
 
 def _candidate_cost(obstacles, grip: np.ndarray, u: np.ndarray, opening: float) -> float:
@@ -179,18 +193,18 @@ class PickPlaceExpert(ScriptedExpert):
             piece_centres = rim_pieces.mean(axis=1)
             radii = np.linalg.norm(piece_centres[:, :2] - centre[:2], axis=1)
             radius = float(np.median(radii)) if len(radii) else 0.5 * min(hi[0] - lo[0], hi[1] - lo[1]) - 0.01
-            z = hi[2] - 0.012
             for k in range(16):
                 phi = 2 * math.pi * k / 16
                 d = np.array([math.cos(phi), math.sin(phi), 0.0])
+                z = rim_top(corners, centre, phi, radius) - 0.012
                 grip = np.array([centre[0], centre[1], z]) + d * radius
                 cost = _candidate_cost(obstacles, grip, d, 0.05) * 1e5
                 # prefer the side facing the robot (base at -x) and a small turn from now
-                cost += 0.3 * (1 + math.cos(phi)) * 0 + 0.15 * (1 - (-d[0]))
+                cost += 0.15 * (1 - (-d[0]))
                 yaw = nearest_equivalent_yaw(yaw_of_finger_axis(d), cur)
                 cost += 0.05 * abs(yaw - cur)
                 if best is None or cost < best[0]:
-                    best = (cost, GraspPlan(grip, yaw, True, centre))
+                    best = (cost, GraspPlan(grip, yaw, True, centre, phi=phi, radius=radius))
             assert best is not None
             return best[1]
         depth = float(np.clip(0.5 * height, 0.008, 0.03))
@@ -204,7 +218,7 @@ class PickPlaceExpert(ScriptedExpert):
             yaw_c = nearest_equivalent_yaw(yaw, cur)
             cost += 0.02 * abs(yaw_c - cur)
             if best is None or cost < best[0]:
-                best = (cost, GraspPlan(grip_centre, yaw_c, False, centre))
+                best = (cost, GraspPlan(grip_centre, yaw_c, False, centre, depth=depth))
         assert best is not None
         plan = best[1]
         u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
@@ -238,9 +252,23 @@ class PickPlaceExpert(ScriptedExpert):
         return None if best is None else best[1]
 
     # ------------------------------------------------------------------ place planning
+    def _under_point(self) -> np.ndarray | None:
+        """For ``(On obj site)``: a point where LIBERO's ``under`` test wants the object's origin:
+        a few cm above the site's top face along the site's own z axis (some regions, like a wine
+        rack's slots, are tilted)."""
+        t = self.target
+        if t.kind != "site" or self.pred.name != "on" or t.half_size is None:
+            return None
+        rot = site_rot(self.env, t.name)
+        # LIBERO evaluates ``rot @ (p - site)``, so the valid set is ``site + rot^T q``
+        return site_pos(self.env, t.name) + rot.T @ np.array([0.0, 0.0, t.half_size[2] + 0.03])
+
     def place_xy(self) -> np.ndarray:
         t = self.target
-        if t.kind == "site":
+        under = self._under_point()
+        if under is not None:
+            p = under
+        elif t.kind == "site":
             p = site_pos(self.env, t.name)
         else:
             p = body_pos(self.env, t.name)
@@ -252,11 +280,10 @@ class PickPlaceExpert(ScriptedExpert):
         if support is None:
             support = 0.9
         z = support + 0.012
-        t = self.target
-        if t.kind == "site" and self.pred.name == "on" and t.half_size is not None:
-            # ``under`` regions want the object's origin a little above the site's top face
-            top = site_pos(self.env, t.name)[2] + t.half_size[2]
-            z = max(z, top + 0.005)
+        under = self._under_point()
+        if under is not None:
+            origin_above_bottom = body_pos(self.env, self.obj)[2] - self.obj_bounds()[0][2]
+            z = max(z, under[2] - origin_above_bottom)
         return z
 
     def clear_height(self, start_xy: np.ndarray, goal_xy: np.ndarray, margin: float) -> float:
@@ -326,12 +353,23 @@ class PickPlaceExpert(ScriptedExpert):
         return True
 
     def plan_grasp_tracked(self) -> GraspPlan:
-        """The grasp plan moved with the object (it may be nudged while the hand approaches)."""
-        assert self.plan is not None
-        lo, hi = self.obj_bounds()
+        """The grasp plan moved with the object (it may settle, tilt or be nudged while the hand
+        approaches): same yaw and grasp side, grip point recomputed from the current geometry."""
+        plan = self.plan
+        assert plan is not None
+        corners = self.obj_corners()
+        lo, hi = aabb(corners)
         centre = (lo + hi) / 2
-        shift = centre - self.plan.centre
-        return GraspPlan(self.plan.pos + shift, self.plan.yaw, self.plan.rim, centre)
+        if plan.rim:
+            d = np.array([math.cos(plan.phi), math.sin(plan.phi), 0.0])
+            z = rim_top(corners, centre, plan.phi, plan.radius) - 0.012
+            pos = np.array([centre[0], centre[1], z]) + d * plan.radius
+        else:
+            shift = centre - plan.centre
+            pos = plan.pos + shift
+            if plan.depth > 0:
+                pos[2] = hi[2] - plan.depth
+        return GraspPlan(pos, plan.yaw, plan.rim, centre, plan.phi, plan.radius, plan.depth)
 
     def transport_and_place(self) -> Iterator[np.ndarray]:
         ctx = self.ctx

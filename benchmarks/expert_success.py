@@ -1,0 +1,166 @@
+"""Success table of the scripted experts over package init states (no cameras).
+
+    .venv/bin/python benchmarks/expert_success.py --suite libero_object --inits 0-9 --workers 2 \
+        --out docs/expert_success_object.md
+
+Per task: success rate, mean and max episode length (steps including the post-success phase)
+against the suite's step cap (``EnvConfig.step_caps``).  An episode succeeds when the expert
+reports success and the env's own goal check holds at its last step.  ``--json`` also writes the
+per-episode records.  At most 2 worker processes (one env per task per process).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import sys
+import time
+from dataclasses import asdict, dataclass
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+import numpy as np  # noqa: E402
+
+from pipeline.config import DemoConfig, EnvConfig  # noqa: E402
+from pipeline.suites import SUITES, list_tasks  # noqa: E402
+
+
+@dataclass
+class EpisodeRecord:
+    suite: str
+    task: int
+    task_name: str
+    init_state: int
+    success: bool
+    length: int
+    first_success_step: int | None
+    seconds: float
+    expert: str
+
+
+def parse_range(text: str) -> list[int]:
+    """'0-9' -> [0..9]; '1,4,7' -> [1, 4, 7]; '3' -> [3]."""
+    out: list[int] = []
+    for part in text.split(","):
+        part = part.strip()
+        if "-" in part:
+            a, b = part.split("-")
+            out.extend(range(int(a), int(b) + 1))
+        elif part:
+            out.append(int(part))
+    return out
+
+
+def run_task(job: tuple[str, int, list[int], int]) -> list[EpisodeRecord]:
+    """All requested init states of one task in one bare env (no cameras)."""
+    suite, task, inits, seed = job
+    from pipeline.envs import LiberoEnv
+    from pipeline.experts import make_expert
+
+    env_cfg, demo_cfg = EnvConfig(), DemoConfig()
+    cap = env_cfg.step_cap(suite)
+    env = LiberoEnv(suite, task, cameras=False, settle_steps=env_cfg.settle_steps)
+    records = []
+    for init in inits:
+        t0 = time.time()
+        env.reset(init)
+        expert = make_expert(env, np.random.default_rng([seed, task, init]), demo_cfg, max_steps=cap)
+        first = None
+        while not expert.finished:
+            env.step(expert.act())
+            if first is None and env.success():
+                first = expert.n_steps
+        ok = bool(getattr(expert, "succeeded", True)) and env.success()
+        records.append(
+            EpisodeRecord(suite, task, env.task.name, init, ok, expert.n_steps, first, time.time() - t0, type(expert).__name__)
+        )
+    env.close()
+    return records
+
+
+def summarise(records: list[EpisodeRecord]) -> list[dict]:
+    caps = EnvConfig().step_caps
+    rows = []
+    keys = sorted({(r.suite, r.task) for r in records}, key=lambda k: (SUITES.index(k[0]), k[1]))
+    for suite, task in keys:
+        rs = [r for r in records if r.suite == suite and r.task == task]
+        lengths = [r.length for r in rs if r.success]
+        rows.append(
+            dict(
+                suite=suite,
+                task=task,
+                name=rs[0].task_name,
+                n=len(rs),
+                success_rate=sum(r.success for r in rs) / len(rs),
+                mean_length=float(np.mean(lengths)) if lengths else float("nan"),
+                max_length=int(max(lengths)) if lengths else 0,
+                cap=caps[suite],
+                failed_inits=[r.init_state for r in rs if not r.success],
+                seconds_per_episode=float(np.mean([r.seconds for r in rs])),
+            )
+        )
+    return rows
+
+
+def markdown_table(rows: list[dict]) -> str:
+    lines = [
+        "| suite | task | name | inits | success | mean len | max len | cap | failed inits |",
+        "|---|---|---|---|---|---|---|---|---|",
+    ]
+    for r in rows:
+        lines.append(
+            f"| {r['suite']} | {r['task']} | {r['name']} | {r['n']} | {100 * r['success_rate']:.0f}% | "
+            f"{r['mean_length']:.0f} | {r['max_length']} | {r['cap']} | {r['failed_inits'] or ''} |"
+        )
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suite", action="append", required=True, choices=SUITES, help="repeatable")
+    ap.add_argument("--tasks", default=None, help="task indices, e.g. '0-9' or '1,2,4' (default: all)")
+    ap.add_argument("--inits", default="0-9", help="init-state indices, e.g. '0-49'")
+    ap.add_argument("--workers", type=int, default=2)
+    ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--out", default=None, help="write the markdown table here")
+    ap.add_argument("--json", default=None, help="write per-episode records here")
+    args = ap.parse_args(argv)
+    workers = max(1, min(2, args.workers))
+    inits = parse_range(args.inits)
+    jobs = []
+    for suite in args.suite:
+        n = len(list_tasks(suite))
+        tasks = parse_range(args.tasks) if args.tasks else list(range(n))
+        jobs.extend((suite, t, inits, args.seed) for t in tasks if t < n)
+    from tqdm import tqdm
+
+    records: list[EpisodeRecord] = []
+    t0 = time.time()
+    if workers == 1:
+        for job in tqdm(jobs, desc="tasks"):
+            records.extend(run_task(job))
+    else:
+        with mp.get_context("spawn").Pool(workers) as pool:
+            for res in tqdm(pool.imap_unordered(run_task, jobs), total=len(jobs), desc="tasks"):
+                records.extend(res)
+                r = summarise(res)[0]
+                tqdm.write(f"{r['suite']}/{r['task']} {r['name']}: {100 * r['success_rate']:.0f}% mean {r['mean_length']:.0f}")
+    rows = summarise(records)
+    table = markdown_table(rows)
+    print(table)
+    print(f"{len(records)} episodes in {time.time() - t0:.0f} s with {workers} worker(s)")
+    if args.out:
+        Path(args.out).parent.mkdir(parents=True, exist_ok=True)
+        cmd = "python benchmarks/expert_success.py " + " ".join(argv if argv is not None else sys.argv[1:])
+        Path(args.out).write_text(f"Command: `{cmd}`\n\n{table}\n")
+    if args.json:
+        Path(args.json).write_text(json.dumps([asdict(r) for r in records], indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
