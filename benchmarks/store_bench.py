@@ -180,9 +180,12 @@ def write_memory(uri: Path, keys: np.ndarray, langs: np.ndarray) -> MemoryStore:
     return MemoryStore.open(uri, index_threshold=n + 1)
 
 
-def _pct(samples: list[float]) -> dict:
+def _pct(samples: list[float], cpu: list[float] | None = None) -> dict:
     ms = np.asarray(samples) * 1e3
-    return {"p50_ms": float(np.percentile(ms, 50)), "p95_ms": float(np.percentile(ms, 95))}
+    out = {"p50_ms": float(np.percentile(ms, 50)), "p95_ms": float(np.percentile(ms, 95))}
+    if cpu is not None:  # CPU seconds of all this process's threads: robust to other jobs' load
+        out["cpu_ms_mean"] = float(np.mean(cpu) * 1e3)
+    return out
 
 
 def bench_retrieval(root: Path, n: int, n_queries: int, k: int, alphas: tuple[float, float], ann: bool) -> dict:
@@ -200,34 +203,37 @@ def bench_retrieval(root: Path, n: int, n_queries: int, k: int, alphas: tuple[fl
     out: dict = {"rows": n, "frame_equivalent": n * MEAN_DEMO_LENGTH, "write_s": write_s, "k": k,
                  "alphas": alphas, "queries": n_queries}
 
-    brute, lance_exact, truth = [], [], []
+    brute, lance_exact, truth, brute_cpu, lance_cpu = [], [], [], [], []
     store.retrieve(scene_q[0], lang_q[0], k, a_v, a_l, exact=True)  # warm-up (opens files)
     for q in range(n_queries):
-        t = time.perf_counter()
+        t, c = time.perf_counter(), time.process_time()
         ref = brute_force_top_k(ids, keys, langs, scene_q[q], lang_q[q], k, a_v, a_l)
         brute.append(time.perf_counter() - t)
-        t = time.perf_counter()
+        brute_cpu.append(time.process_time() - c)
+        t, c = time.perf_counter(), time.process_time()
         got = store.retrieve(scene_q[q], lang_q[q], k, a_v, a_l, exact=True)
         lance_exact.append(time.perf_counter() - t)
+        lance_cpu.append(time.process_time() - c)
         if got != ref:
             raise AssertionError(f"exact LanceDB retrieval differs from brute force at n={n}, query {q}")
         truth.append([r.demo_id for r in ref])
-    out["numpy_brute_force"] = _pct(brute)
-    out["lancedb_exact"] = _pct(lance_exact) | {"equals_brute_force": True}
+    out["numpy_brute_force"] = _pct(brute, brute_cpu)
+    out["lancedb_exact"] = _pct(lance_exact, lance_cpu) | {"equals_brute_force": True}
     if ann:
         t = time.perf_counter()
         store.ensure_index(force=True)
         out["index_build_s"] = time.perf_counter() - t
         for nprobes, refine in ((20, 10), (50, 20)):
-            lat, recalls = [], []
+            lat, recalls, cpu = [], [], []
             store.retrieve(scene_q[0], lang_q[0], k, a_v, a_l, exact=False, nprobes=nprobes, refine_factor=refine)
             for q in range(n_queries):
-                t = time.perf_counter()
+                t, c = time.perf_counter(), time.process_time()
                 got = store.retrieve(scene_q[q], lang_q[q], k, a_v, a_l, exact=False,
                                      nprobes=nprobes, refine_factor=refine)
                 lat.append(time.perf_counter() - t)
+                cpu.append(time.process_time() - c)
                 recalls.append(recall_at_k([r.demo_id for r in got], truth[q]))
-            out[f"ivf_pq_nprobes{nprobes}_refine{refine}"] = _pct(lat) | {"recall_at_k": float(np.mean(recalls))}
+            out[f"ivf_pq_nprobes{nprobes}_refine{refine}"] = _pct(lat, cpu) | {"recall_at_k": float(np.mean(recalls))}
     out["disk_bytes"] = _du(root / f"retrieval-{n}")
     del keys, langs
     return out
@@ -274,13 +280,16 @@ def main(argv: list[str] | None = None) -> int:
             r = bench_retrieval(root, n, args.queries, args.k, (1.0, 0.5), ann=n >= args.ann_min)
             results["retrieval"].append(r)
             line = (f"retrieval n={n} rows (~{r['frame_equivalent']:.0e} frames): numpy brute force "
-                    f"p50 {r['numpy_brute_force']['p50_ms']:.1f} / p95 {r['numpy_brute_force']['p95_ms']:.1f} ms; "
+                    f"p50 {r['numpy_brute_force']['p50_ms']:.1f} / p95 {r['numpy_brute_force']['p95_ms']:.1f} ms "
+                    f"(CPU {r['numpy_brute_force']['cpu_ms_mean']:.1f} ms); "
                     f"LanceDB exact p50 {r['lancedb_exact']['p50_ms']:.1f} / p95 {r['lancedb_exact']['p95_ms']:.1f} ms "
+                    f"(CPU {r['lancedb_exact']['cpu_ms_mean']:.1f} ms) "
                     f"(== brute force on all {args.queries} queries; ratio "
                     f"{r['lancedb_exact']['p50_ms'] / r['numpy_brute_force']['p50_ms']:.2f}x)")
             for key, v in r.items():
                 if key.startswith("ivf_pq"):
-                    line += (f"; {key} p50 {v['p50_ms']:.1f} / p95 {v['p95_ms']:.1f} ms, recall@{args.k} "
+                    line += (f"; {key} p50 {v['p50_ms']:.1f} / p95 {v['p95_ms']:.1f} ms "
+                             f"(CPU {v['cpu_ms_mean']:.1f} ms), recall@{args.k} "
                              f"{v['recall_at_k']:.3f} (index build {r['index_build_s']:.0f} s)")
             print(line, flush=True)
             shutil.rmtree(root / f"retrieval-{n}", ignore_errors=True)

@@ -302,12 +302,16 @@ def ingest_from_config(
     from models.encoders import get_image_encoder, get_language_encoder
     from store.memory import MemoryStore
 
-    store = store or MemoryStore.from_config(cfg.store)
-    image_encoder = image_encoder or get_image_encoder(
-        cfg.encoder.image_encoder, checkpoint=cfg.encoder.image_checkpoint,
-        num_threads=cfg.encoder.num_threads, batch_size=cfg.encoder.batch_size)
-    language_encoder = language_encoder or get_language_encoder(
-        cfg.encoder.language_encoder, num_threads=cfg.encoder.num_threads, batch_size=cfg.encoder.batch_size)
+    if store is None:
+        store = MemoryStore.from_config(cfg.store)
+    if image_encoder is None:
+        image_encoder = get_image_encoder(
+            cfg.encoder.image_encoder, checkpoint=cfg.encoder.image_checkpoint,
+            num_threads=cfg.encoder.num_threads, batch_size=cfg.encoder.batch_size)
+    if language_encoder is None:
+        language_encoder = get_language_encoder(
+            cfg.encoder.language_encoder, num_threads=cfg.encoder.num_threads,
+            batch_size=cfg.encoder.batch_size)
     return ingest_demo_files(paths, store, image_encoder, language_encoder, stage=stage,
                              seed=cfg.store.description_seed, paraphraser=paraphraser_from_config(cfg),
                              progress=progress)

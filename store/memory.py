@@ -622,7 +622,11 @@ class MemoryStore:
     # -- reading ---------------------------------------------------------------------------------
 
     def __len__(self) -> int:
+        """Committed demos."""
         return self._demos().count_rows() if self._has_tables() else 0
+
+    def __bool__(self) -> bool:  # an empty store is still a store (``store or default`` must not open another)
+        return True
 
     def demo_ids(self, *, stage: int | None = None, in_memory: bool | None = None) -> list[str]:
         """Committed demo ids (sorted), optionally of one arrival stage and/or of the memory M."""
