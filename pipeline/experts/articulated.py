@@ -130,6 +130,12 @@ def closer_finger_sign(finger: np.ndarray, approach: np.ndarray, current_rot: np
     return best
 
 
+#: Horizontal distances (m) from the robot's base beyond which the hand leans its fingertips away
+#: from the robot, up to ``REACH_TILT`` rad at ``REACH_MAX`` (the Panda's wrist reaches ~0.8 m).
+REACH_EASY, REACH_MAX, REACH_TILT = 0.70, 0.84, 0.6
+#: Fraction of the way to the open threshold a door is carried by its handle before pushing.
+CARRY_FRACTION = 0.7
+
 # ------------------------------------------------------------------------------------------------
 # Reading articulations from the sim
 # ------------------------------------------------------------------------------------------------
@@ -217,6 +223,12 @@ def articulation(env, name: str, action: str) -> Articulation:
         rest_threshold=float(rest_threshold),
         rest_limit=float(rest_limit),
     )
+
+
+def robot_base(env) -> np.ndarray:
+    """World position of the robot's base (its reach is measured from here)."""
+    robot = env.raw.env.robots[0]
+    return np.array(env.sim.data.body_xpos[env.sim.model.body_name2id(robot.robot_model.root_body)])
 
 
 def joint_qpos(env, art: Articulation) -> float:
@@ -615,6 +627,10 @@ class HingeExpert(ScriptedExpert):
         the body's vertical extent there."""
         anchor, axis = self.hinge()
         per_geom = geom_corners(self.env, moving_geoms(self.env, self.art))  # (G, 8, 3)
+        # only the parts reaching (nearly) the body's top can be caught by a fingertip: a knob's
+        # grip ridge, not its low round rim (pushing a round rim along its tangent turns nothing)
+        tops = per_geom[..., 2].max(axis=1)
+        per_geom = per_geom[tops >= tops.max() - 0.012]
         corners = per_geom.reshape(-1, 3)
         rel = corners - anchor
         radial = rel - np.outer(rel @ axis, axis)
@@ -633,12 +649,21 @@ class HingeExpert(ScriptedExpert):
         contact[2] = max(z_lo + 0.012, z_hi - 0.025)
         return BodyPoint.at(self.env, self.art.body_id, contact), np.array([z_lo, z_hi])
 
-    def hand_rot(self, contact: np.ndarray) -> np.ndarray:
-        """Top-down, fingers along the radius (the closed fingertips' thin side pushes)."""
+    def hand_rot(self, contact: np.ndarray, *, lean: bool = False) -> np.ndarray:
+        """Fingers along the radius (the closed fingertips' thin side pushes), pointing down, or,
+        with ``lean``, leaning away from the robot where the contact is near the arm's reach (the
+        fingertips then reach ~10 cm beyond the wrist)."""
         anchor, axis = self.hinge()
         radial = np.asarray(contact) - anchor
         radial = radial - axis * float(radial @ axis)
         approach = np.array([0.0, 0.0, -1.0])
+        if lean:
+            out = np.asarray(contact) - robot_base(self.env)
+            out[2] = 0.0
+            reach = float(np.linalg.norm(out))
+            tilt = REACH_TILT * float(np.clip((reach - REACH_EASY) / (REACH_MAX - REACH_EASY), 0.0, 1.0))
+            if tilt > 0:
+                approach = tilted_approach(out, tilt)
         finger = closer_finger_sign(radial, approach, self.ctx.state().ee_rot)
         return grip_frame(approach, finger)
 
@@ -656,8 +681,7 @@ class HingeExpert(ScriptedExpert):
                 yield self.ctx.action_to(self.ctx.hold_pose())
             if self.reached():
                 yield from hold_forever(self.ctx)
-            st = self.ctx.state()
-            yield from back_off(self.ctx, -self.tangent(st.ee_pos), up=0.05, out=0.03)
+            yield from back_off(self.ctx, self.away(), up=0.05, out=0.03)
 
     def push_along_arc(self) -> Iterator[np.ndarray]:
         ctx = self.ctx
@@ -673,10 +697,14 @@ class HingeExpert(ScriptedExpert):
                 p = rotate_about_axis(p, a, k, self.direction * ahead)
             t = self.tangent(p)
             tip = p - t * (TIP_HALF + back) + np.array([0.0, 0.0, up])
-            rot = self.hand_rot(p)
+            rot = self.hand_rot(p, lean=True)
             return Pose(grip_for_tip(tip, rot), rot)
 
-        above = lambda: tip_pose(self._stand_off, 0.07)  # noqa: E731
+        # near the edge of the arm's reach (a leaning hand) come in low: a high hover is out of reach
+        p0, _ = contact.world(self.env)
+        far = float(np.linalg.norm((p0 - robot_base(self.env))[:2])) > REACH_EASY
+        hover = 0.03 if far else 0.07
+        above = lambda: tip_pose(self._stand_off, hover)  # noqa: E731
         pre = lambda: tip_pose(self._stand_off)  # noqa: E731
         yield from ramp_gripper_moving(ctx, close=True, n=6, target=above)
         yield from move_to(ctx, above, GRIPPER_CLOSE, tol=0.012, rot_tol=0.15, max_steps=70)
@@ -688,12 +716,14 @@ class HingeExpert(ScriptedExpert):
                 return
             yield ctx.action_to(tip_pose(0.0, ahead=carrot_angle), GRIPPER_CLOSE, max_speed=0.35)
             q = self.q()
-            stalled = stalled + 1 if abs(q - q_last) < 1e-3 else 0
-            q_last = q
             st = ctx.state()
             p, _ = contact.world(self.env)
+            gap = float((st.ee_pos - p) @ self.tangent(p)) + TIP_HALF
+            # stalled only counts once the fingertips are at the face (not while closing in)
+            stalled = stalled + 1 if abs(q - q_last) < 1e-3 and gap > -0.006 else 0
+            q_last = q
             # lost contact: the hand passed the body (slipped over or around it)
-            if float((st.ee_pos - p) @ self.tangent(p)) > 0.03 or stalled > 15:
+            if gap > 0.03 or stalled > 15:
                 return
 
     def carry_handle(self) -> Iterator[np.ndarray]:
@@ -702,7 +732,7 @@ class HingeExpert(ScriptedExpert):
         bar = handle_geom(self.env, self.art, probe)
         lo, hi = geom_bounds(self.env, bar)
         centre = (lo + hi) / 2
-        grip = np.array([centre[0], centre[1], hi[2] - 0.011 - 0.004 * float(ctx.rng.random())])
+        grip = np.array([centre[0], centre[1], hi[2] - 0.015 - 0.004 * float(ctx.rng.random())])
         rot = self.hand_rot(grip)
         handle = BodyPoint.at(self.env, self.art.body_id, grip, rot)
 
@@ -731,8 +761,11 @@ class HingeExpert(ScriptedExpert):
         r = float(np.linalg.norm((p0 - anchor) - axis * ((p0 - anchor) @ axis)))
         carrot_angle = self.carrot / max(r, 0.02)
         stalled, q_last = 0, self.q()
+        # carry only part of the way: a door handle swings out of the arm's reach well before a
+        # door is open; the rest is a push on the door's inner face (``push_along_arc``)
+        carry_q = self.art.rest_limit + CARRY_FRACTION * (self.art.act_threshold - self.art.rest_limit)
         for _ in range(220):
-            if self.reached():
+            if self.reached() or beyond(self.q(), carry_q, self.direction):
                 return
             yield ctx.action_to(at_handle(ahead=carrot_angle), GRIPPER_CLOSE, max_speed=0.35)
             q = self.q()
@@ -742,9 +775,14 @@ class HingeExpert(ScriptedExpert):
             if float(np.linalg.norm(ctx.state().ee_pos - p)) > 0.04 or stalled > 15:
                 return  # the handle slipped out of the hand
 
+    def away(self) -> np.ndarray:
+        """Direction that leaves the body alone: behind a pushed face (against the push), but in
+        front of a carried handle (it sticks out on the side the door moves toward)."""
+        t = self.tangent(self.ctx.state().ee_pos)
+        return t if self.grasp_handle else -t
+
     def post_success_script(self) -> Iterator[np.ndarray]:
-        st = self.ctx.state()
-        yield from back_off(self.ctx, -self.tangent(st.ee_pos), up=0.05 + 0.02 * self.rng.random(), out=0.04)
+        yield from back_off(self.ctx, self.away(), up=0.05 + 0.02 * self.rng.random(), out=0.04)
         yield from hold_forever(self.ctx)
 
 
