@@ -43,13 +43,15 @@ generator would otherwise mix a 2-demo smoke file into a 30-demo paper run).
 
 ``smoke``  (seconds to a few minutes, for CI and the flow tests)
     One task, 2 demos, 1 epoch of a 1-layer policy, 1 review rollout, 1 test episode, 1 seed, and
-    a short step cap (40) so that an untrained policy's episode ends in a few seconds.  Numbers from
-    it mean nothing; it exercises every code path.
+    64x64 cameras (rendering cost scales with pixels; the encoders resize).  Step caps stay at the
+    paper's values because the scripted experts need them (demo generation stops an expert at the
+    cap); tests that only roll out pass a shorter ``env.step_caps`` override.  Numbers from it mean
+    nothing; it exercises every code path.
 
 ``quickstart``  (the ``lifelong/quickstart`` deployment: minutes on a laptop CPU)
     Two libero_object tasks, 3 demos each, 3 epochs per stage, then a review of one scenario with
-    2 review rollouts and 2 test episodes, step cap 120 (long enough for a scripted demo of a
-    libero_object task, ~100-130 steps).  Shows the whole pipeline end to end.
+    2 review rollouts and 2 test episodes (6 episodes of up to 280 steps, ~3 minutes here).  Shows
+    the whole pipeline end to end.
 """
 
 from __future__ import annotations
@@ -102,7 +104,7 @@ def cpu(suite: str, root: str | Path = ".") -> RunConfig:
     return cfg
 
 
-def _tiny(cfg: RunConfig, *, step_cap: int) -> RunConfig:
+def _tiny(cfg: RunConfig) -> RunConfig:
     """Counts shared by smoke and quickstart: a small policy, no evaluation during training."""
     cfg.seeds = [1]
     cfg.seed = 1
@@ -121,13 +123,14 @@ def _tiny(cfg: RunConfig, *, step_cap: int) -> RunConfig:
     cfg.store.n_memory_per_stage = 2
     cfg.review.k = 2
     cfg.review.max_failed_rollouts = 2
-    cfg.env.step_caps = {s: step_cap for s in cfg.env.step_caps}
+    cfg.review.n_workers = 1
     return cfg
 
 
 @PROTOCOLS.register("smoke")
 def smoke(suite: str, root: str | Path = ".") -> RunConfig:
-    cfg = _tiny(_base("smoke", suite, root), step_cap=40)
+    cfg = _tiny(_base("smoke", suite, root))
+    cfg.env.camera_size = 64
     cfg.tasks = [0]
     cfg.demos.n_demos_per_task = 2
     cfg.train.n_epochs = 1
@@ -139,7 +142,7 @@ def smoke(suite: str, root: str | Path = ".") -> RunConfig:
 
 @PROTOCOLS.register("quickstart")
 def quickstart(suite: str = "libero_object", root: str | Path = ".") -> RunConfig:
-    cfg = _tiny(_base("quickstart", suite, root), step_cap=120)
+    cfg = _tiny(_base("quickstart", suite, root))
     cfg.tasks = [0, 1]
     cfg.demos.n_demos_per_task = 3
     cfg.train.n_epochs = 3

@@ -1,0 +1,228 @@
+"""What every flow shares: config resolution, content-keyed caching, retries, artifacts, progress.
+
+Flows pass only small, JSON-able values between tasks (paths, table names, run ids, config dicts);
+the science stays in plain functions of ``pipeline/``, ``store/`` and ``models/``.
+"""
+
+from __future__ import annotations
+
+import base64
+import hashlib
+import json
+import os
+from pathlib import Path
+from typing import Any, Callable, Iterable, Sequence
+
+from pipeline.config import RunConfig
+from pipeline.errors import LifelongError
+from pipeline.protocols import resolve_config
+
+# ------------------------------------------------------------------------------------------------
+# Config
+# ------------------------------------------------------------------------------------------------
+
+
+def flow_config(
+    suite: str,
+    protocol: str,
+    overrides: dict[str, Any] | None = None,
+    config_file: str | None = None,
+    root: str = ".",
+) -> RunConfig:
+    """The run config a flow works on (the same function the CLI uses)."""
+    return resolve_config(protocol, suite, overrides, config_file=config_file, root=root)
+
+
+def cfg_of(cfg: RunConfig | dict[str, Any]) -> RunConfig:
+    """Tasks receive configs as dicts (cheap to pass and to hash); turn one back into a RunConfig."""
+    return cfg if isinstance(cfg, RunConfig) else RunConfig.from_dict(cfg)
+
+
+# ------------------------------------------------------------------------------------------------
+# Content-keyed caching: a cache keyed on a path goes stale the moment the file changes
+# ------------------------------------------------------------------------------------------------
+
+
+def file_digest(path: str | os.PathLike, chunk: int = 1 << 20) -> str:
+    """sha256 of a file's bytes, or of a directory's files (relative names + bytes, sorted)."""
+    p = Path(path)
+    h = hashlib.sha256()
+    if p.is_dir():
+        for f in sorted(q for q in p.rglob("*") if q.is_file()):
+            h.update(str(f.relative_to(p)).encode())
+            h.update(b"\0")
+            h.update(file_digest(f).encode())
+        return h.hexdigest()
+    if not p.exists():
+        # No digest for a missing file: the task itself must fail with its own clear error.
+        return f"missing:{p}"
+    with open(p, "rb") as fh:
+        while block := fh.read(chunk):
+            h.update(block)
+    return h.hexdigest()
+
+
+def content_cache_key(*file_params: str) -> Callable[[Any, dict[str, Any]], str]:
+    """A Prefect ``cache_key_fn`` hashing the *contents* of the files named by ``file_params``
+    (parameters holding a path or a list of paths) together with every other parameter (JSON).
+
+    Use it only on tasks whose result is self-contained (numbers, small dicts): a cached result that
+    points at files would survive the files' deletion.
+    """
+
+    def key(_context: Any, parameters: dict[str, Any]) -> str:
+        h = hashlib.sha256()
+        rest = {}
+        for name, value in sorted(parameters.items()):
+            if name in file_params:
+                paths = value if isinstance(value, (list, tuple)) else [value]
+                for path in paths:
+                    h.update(file_digest(path).encode())
+            else:
+                rest[name] = value
+        h.update(json.dumps(rest, sort_keys=True, default=str).encode())
+        return h.hexdigest()
+
+    return key
+
+
+# ------------------------------------------------------------------------------------------------
+# Retries: only for failures that can go away (sim / GL start-up), never for bad input
+# ------------------------------------------------------------------------------------------------
+
+
+def retry_unless_our_error(_task: Any, _task_run: Any, state: Any) -> bool:
+    """Retry condition: retry anything except the project's own errors.
+
+    ``LifelongError``s (bad suite, missing file, wrong encoder, ...) are deterministic, so a retry
+    would only delay the Failed state and its clear message; a crashed renderer or an EGL/MuJoCo
+    start-up error is retried.
+    """
+    try:
+        state.result()
+    except LifelongError:
+        return False
+    except Exception:  # noqa: BLE001 - anything else may be transient
+        return True
+    return False
+
+
+#: Task options for anything that starts a simulator (rendering contexts occasionally fail to start).
+SIM_RETRIES: dict[str, Any] = {"retries": 2, "retry_delay_seconds": 5, "retry_condition_fn": retry_unless_our_error}
+
+
+# ------------------------------------------------------------------------------------------------
+# Artifacts and progress
+# ------------------------------------------------------------------------------------------------
+
+
+def markdown_table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = None) -> str:
+    """A GitHub-markdown table of ``rows`` (floats with 3 decimals)."""
+    if not rows:
+        return "_(no rows)_"
+    cols = list(columns or rows[0].keys())
+
+    def fmt(v: Any) -> str:
+        if isinstance(v, float):
+            return f"{v:.3f}"
+        return str(v).replace("|", "\\|")
+
+    lines = ["| " + " | ".join(cols) + " |", "|" + "---|" * len(cols)]
+    lines += ["| " + " | ".join(fmt(r.get(c, "")) for c in cols) + " |" for r in rows]
+    return "\n".join(lines)
+
+
+def artifact_key(*parts: str) -> str:
+    """Prefect artifact keys allow lowercase letters, digits and dashes only."""
+    raw = "-".join(parts).lower()
+    return "".join(c if c.isalnum() else "-" for c in raw).strip("-")[:100]
+
+
+def publish_markdown(key: str, markdown: str, description: str | None = None) -> None:
+    from prefect.artifacts import create_markdown_artifact
+
+    create_markdown_artifact(markdown=markdown, key=artifact_key(key), description=description)
+
+
+def publish_table(key: str, rows: Sequence[dict[str, Any]], description: str | None = None) -> None:
+    from prefect.artifacts import create_table_artifact
+
+    create_table_artifact(table=[dict(r) for r in rows], key=artifact_key(key), description=description)
+
+
+def publish_image(key: str, png_path: str | os.PathLike, description: str | None = None) -> None:
+    """An image artifact of a local PNG (embedded as a data URL: the UI cannot read local files)."""
+    from prefect.artifacts import create_image_artifact
+
+    data = base64.b64encode(Path(png_path).read_bytes()).decode()
+    create_image_artifact(image_url=f"data:image/png;base64,{data}", key=artifact_key(key), description=description)
+
+
+def publish_files(key: str, title: str, paths: Iterable[str | os.PathLike]) -> None:
+    """A markdown artifact listing result files (tables inline for small .md/.csv reports)."""
+    parts = [f"# {title}"]
+    for path in paths:
+        p = Path(path)
+        parts.append(f"\n## `{p}`\n")
+        if p.suffix == ".md" and p.stat().st_size < 50_000:
+            parts.append(p.read_text())
+    publish_markdown(key, "\n".join(parts), description=title)
+
+
+class Progress:
+    """A progress artifact (visible on the flow run's page) advanced as work units finish."""
+
+    def __init__(self, total: int, description: str) -> None:
+        from prefect.artifacts import create_progress_artifact
+
+        self.total = max(int(total), 1)
+        self.done = 0
+        self.description = description
+        self.id = create_progress_artifact(progress=0.0, description=description)
+
+    def advance(self, n: int = 1) -> None:
+        from prefect.artifacts import update_progress_artifact
+
+        self.done = min(self.total, self.done + n)
+        update_progress_artifact(artifact_id=self.id, progress=100.0 * self.done / self.total, description=self.description)
+
+
+def write_json(path: str | os.PathLike, payload: Any) -> str:
+    """Write JSON atomically (temp + rename); returns the path as a string."""
+    p = Path(path)
+    p.parent.mkdir(parents=True, exist_ok=True)
+    tmp = p.with_suffix(p.suffix + ".tmp")
+    tmp.write_text(json.dumps(payload, indent=2, sort_keys=True, default=str))
+    os.replace(tmp, p)
+    return str(p)
+
+
+
+# ------------------------------------------------------------------------------------------------
+# Where a lifelong run leaves its base policy (read by review and monitor)
+# ------------------------------------------------------------------------------------------------
+
+
+def base_run_dir(cfg: RunConfig, algorithm: str, seed: int) -> str:
+    """``<run_dir>/<algorithm>/seed<seed>``: one lifelong run's directory."""
+    return str(Path(cfg.run_dir) / algorithm / f"seed{seed}")
+
+
+BASE_POINTER = "base.json"
+
+
+def write_base_pointer(run_dir: str, payload: dict[str, Any]) -> str:
+    """Record a finished lifelong run (checkpoint path, its digest, store URI, config)."""
+    return write_json(Path(run_dir) / BASE_POINTER, payload)
+
+
+def read_base_pointer(run_dir: str) -> dict[str, Any]:
+    from pipeline.errors import CheckpointError
+
+    path = Path(run_dir) / BASE_POINTER
+    if not path.exists():
+        raise CheckpointError(
+            f"no finished lifelong run in {run_dir!r} (no {BASE_POINTER}); run the lifelong flow first "
+            "or pass checkpoint=PATH"
+        )
+    return json.loads(path.read_text())

@@ -1,0 +1,136 @@
+"""Flow ``review``: RWLA review + test of deployment scenarios against a stored base checkpoint.
+
+Each scenario (a task of the suite, on its deployment init states) is one Prefect task, mapped
+over the chosen task runner (``flows.runners``: a local process pool by default, Dask for a
+cluster), each calling ``pipeline.review.review_run`` for its task: review rollouts, retrieval from
+M, selective weighting, local adaptation of a copy of theta, tests.  Results are written by the
+review code under ``<base run dir>/review/...``; the flow then writes the report files
+(``pipeline.report``) and publishes them as artifacts.
+"""
+
+from __future__ import annotations
+
+import re
+from pathlib import Path
+from typing import Any
+
+from prefect import flow, get_run_logger, task
+
+from flows.common import (
+    SIM_RETRIES,
+    Progress,
+    artifact_key,
+    base_run_dir,
+    cfg_of,
+    flow_config,
+    publish_image,
+    publish_markdown,
+    publish_table,
+    read_base_pointer,
+)
+from flows.generate import json_safe, task_indices
+from flows.runners import make_task_runner, run_mapped
+
+#: Columns of the per-scenario table artifact (ReviewResult summary fields).
+SUMMARY_COLUMNS = ("task", "task_name", "method", "base_method", "seed", "base_asr", "adapted_asr",
+                   "retrieval_accuracy", "n_failed_used", "adapt_epochs")
+
+
+@task(name="review-scenario", tags=["sim", "review"], **SIM_RETRIES)
+def review_scenario_task(checkpoint: str, cfg: dict[str, Any], task_index: int, sweep: str) -> list[dict[str, Any]]:
+    """Review one scenario; returns the JSON summaries of its results (one per variant)."""
+    import torch
+
+    from pipeline.review import review_run, variant_dir
+    from store.memory import MemoryStore
+
+    run_cfg = cfg_of(cfg)
+    torch.set_num_threads(run_cfg.train.num_threads)
+    store = MemoryStore.open(run_cfg.store.uri, create=False)
+    results = review_run(checkpoint, store, run_cfg, tasks=[task_index], sweep=sweep, progress=False)
+    return [
+        json_safe({**r.summary(), "result_dir": str(variant_dir(run_cfg.run_dir, r, sweep))}) for r in results
+    ]
+
+
+def resolve_checkpoint(cfg, algorithm: str, seed: int, checkpoint: str | None) -> tuple[str, str]:
+    """(checkpoint path, run dir): the given checkpoint, or the lifelong run's recorded one."""
+    from pipeline.errors import CheckpointError
+
+    run_dir = base_run_dir(cfg, algorithm, seed)
+    path = checkpoint or read_base_pointer(run_dir)["checkpoint"]
+    if not Path(path).is_file():
+        raise CheckpointError(f"base checkpoint {path!r} does not exist")
+    return str(path), run_dir
+
+
+@flow(name="review-scenarios")
+def review_scenarios(checkpoint: str, cfg: dict[str, Any], tasks: list[int], sweep: str,
+                     inline: bool = False) -> list[dict[str, Any]]:
+    """Map ``review_scenario_task`` over ``tasks`` on this subflow's task runner (or inline)."""
+    progress = Progress(len(tasks), f"review of {len(tasks)} scenario(s)")
+    rows = run_mapped(review_scenario_task, [(checkpoint, cfg, t, sweep) for t in tasks], inline, progress,
+                      names=[f"review-task-{t}" for t in tasks])
+    return [row for per_task in rows for row in per_task]
+
+
+@flow(name="review", log_prints=True)
+def review_flow(
+    suite: str = "libero_object",
+    protocol: str = "smoke",
+    overrides: dict[str, Any] | None = None,
+    tasks: list[int] | None = None,
+    checkpoint: str | None = None,
+    algorithm: str = "er",
+    seed: int | None = None,
+    sweep: str = "none",
+    task_runner: str = "process",
+    max_workers: int | None = None,
+    dask_address: str | None = None,
+) -> dict[str, Any]:
+    """Review + test ``tasks`` (default: the protocol's) of ``suite`` with a base checkpoint.
+
+    ``checkpoint=None`` uses the base checkpoint the lifelong flow recorded for
+    (protocol, suite, algorithm, seed).  ``sweep``: none / rula / epochs / sensitivity.
+    """
+    logger = get_run_logger()
+    cfg = flow_config(suite, protocol, overrides)
+    seed = cfg.seeds[0] if seed is None else int(seed)
+    cfg.seed = seed
+    ckpt, run_dir = resolve_checkpoint(cfg, algorithm, seed, checkpoint)
+    cfg.run_dir = run_dir
+    scenario_tasks = list(tasks) if tasks is not None else task_indices(cfg)
+    runner = make_task_runner(task_runner, max_workers=max_workers, address=dask_address)
+    if len(scenario_tasks) > 1:
+        # Scenarios already run in parallel; each one's rollouts stay in its own process.
+        cfg.review.n_workers = 1
+    logger.info("reviewing %s scenarios %s with %s (%s)", suite, scenario_tasks, ckpt, task_runner)
+    mapper = review_scenarios if runner is None else review_scenarios.with_options(task_runner=runner)
+    rows = mapper(ckpt, cfg.to_dict(), scenario_tasks, sweep, inline=runner is None)
+    table = [{c: r.get(c) for c in SUMMARY_COLUMNS} for r in rows]
+    report_files = write_report_files(run_dir, cfg)
+    key = f"review-{suite}-{protocol}-seed{seed}"
+    publish_table(key, table, description=f"review of {suite} ({protocol}, seed {seed}): one row per scenario")
+    publish_report(key + "-report", report_files, title=f"Review of {suite} ({protocol}, seed {seed}), base `{ckpt}`")
+    return {"checkpoint": ckpt, "run_dir": run_dir, "results": rows, "report_files": report_files}
+
+
+def write_report_files(run_dir: str, cfg) -> list[str]:
+    """``pipeline.report.write_report`` over the run's review results: report.md + its tables and plots."""
+    from pipeline.report import write_report
+
+    report = write_report(run_dir, cfg.review)
+    return [str(report)] + sorted(str(p) for p in report.parent.iterdir() if p != report and p.is_file())
+
+
+def publish_report(key: str, report_files: list[str], title: str) -> None:
+    """report.md as a markdown artifact (images referenced by name become image artifacts)."""
+    report = Path(report_files[0])
+    text = report.read_text()
+    for png in (Path(f) for f in report_files if f.endswith(".png")):
+        # The UI cannot read local files: each plot is its own image artifact, named in the text.
+        publish_image(f"{key}-{png.stem}", png, description=f"{title}: {png.stem}")
+        text = re.sub(rf"!\[([^\]]*)\]\({re.escape(png.name)}\)",
+                      lambda m, s=png.stem: f"_{m.group(1)}: image artifact `{artifact_key(key, s)}`_", text)
+    files = "\n".join(f"- `{f}`" for f in report_files)
+    publish_markdown(key, f"# {title}\n\n{text}\n\n## Files\n\n{files}\n", description=title)

@@ -1,0 +1,221 @@
+"""Every flow under the Prefect test harness on the smoke protocol, asserting on what it wrote.
+
+Demo files here are written by the project's own HDF5 writer from real init states of two
+libero_object tasks with synthetic images (generating real demos costs ~1 min per demo on this
+box; the real-sim ``generate-demos`` flow runs in the slow tests).  Everything downstream is real:
+encoders, LanceDB, training, rollouts in the simulator (with a short step cap), the report.
+"""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from flows.common import read_base_pointer
+from flows.ingest import ingest_flow
+from flows.lifelong import lifelong_flow
+from flows.monitor import monitor_flow
+from flows.review import review_flow
+
+SUITE = "libero_object"
+TASKS = [0, 1]
+FRAMES = 24
+
+
+def smoke_overrides(root: Path, **extra) -> dict:
+    """Smoke protocol, everything written under ``root``, short rollouts."""
+    out = {
+        "tasks": TASKS,
+        "run_dir": str(root / "runs"),
+        "demos": {"out_dir": str(root / "demos")},
+        "store": {"uri": str(root / "memory")},
+        # Rollouts of an untrained policy run to the cap: 8 steps keep an episode to seconds.
+        "env": {"step_caps": {SUITE: 8}},
+    }
+    out.update(extra)
+    return out
+
+
+def synthetic_demo_files(root: Path) -> list[str]:
+    """Two demos per task, with the tasks' real init states and instructions, 64x64 noise images."""
+    from pipeline.demos_hdf5 import Demo, write_demo_file
+    from pipeline.suites import get_task, load_init_states
+
+    paths = []
+    for task in TASKS:
+        info = get_task(SUITE, task)
+        state = load_init_states(info)[0]
+        demos = []
+        for i in range(2):
+            rng = np.random.default_rng(100 * task + i)
+            t = np.linspace(0, 1, FRAMES)[:, None]
+            demos.append(Demo(
+                agentview_rgb=rng.integers(0, 255, (FRAMES, 64, 64, 3), dtype=np.uint8),
+                eye_in_hand_rgb=rng.integers(0, 255, (FRAMES, 64, 64, 3), dtype=np.uint8),
+                joint_states=np.sin(t * np.arange(1, 8)) + 0.01 * rng.normal(size=(FRAMES, 7)),
+                gripper_states=np.hstack([t, -t]) * 0.04,
+                ee_pos=np.hstack([t, t, t]) * 0.1,
+                ee_ori=np.zeros((FRAMES, 3)),
+                actions=np.clip(rng.normal(scale=0.3, size=(FRAMES, 7)), -1, 1),
+                states=np.repeat(state[None], FRAMES, axis=0),
+                language=info.language, suite=SUITE, task_name=info.name, init_state_index=i,
+            ))
+        path = root / "official" / f"{info.name}_demo.hdf5"
+        write_demo_file(path, demos)
+        paths.append(str(path))
+    return paths
+
+
+@pytest.fixture(scope="module")
+def trained(tmp_path_factory):
+    """One lifelong run (ingest + ER training, 2 stages) that the review and monitor tests share."""
+    root = tmp_path_factory.mktemp("flows")
+    files = synthetic_demo_files(root)
+    overrides = smoke_overrides(root)
+    out = lifelong_flow(suite=SUITE, protocol="smoke", algorithm="er", overrides=overrides, demo_files=files)
+    return root, files, overrides, out
+
+
+def store_stats(uri: str) -> dict:
+    from store.memory import MemoryStore
+
+    return MemoryStore.open(uri, create=False).stats()
+
+
+def artifacts_with_key_prefix(prefix: str) -> list:
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import ArtifactFilter, ArtifactFilterKey
+
+    with get_client(sync_client=True) as client:
+        return client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(like_=prefix)))
+
+
+def task_run_states(name: str) -> list[str]:
+    """State names of the task runs called ``name``, oldest first."""
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import TaskRunFilter, TaskRunFilterName
+    from prefect.client.schemas.sorting import TaskRunSort
+
+    with get_client(sync_client=True) as client:
+        runs = client.read_task_runs(task_run_filter=TaskRunFilter(name=TaskRunFilterName(any_=[name])),
+                                     sort=TaskRunSort.EXPECTED_START_TIME_ASC)
+    return [r.state.name for r in runs]
+
+
+def test_lifelong_flow_ends_with_base_checkpoint_and_memory(trained):
+    root, files, overrides, out = trained
+    (run,) = out["runs"]
+    assert Path(run["checkpoint"]).is_file() and run["stages"] == [0, 1]
+    pointer = read_base_pointer(run["run_dir"])
+    assert pointer["checkpoint"] == run["checkpoint"] and pointer["seed"] == 1
+    stats = store_stats(overrides["store"]["uri"])
+    assert stats["demos"] == 4 and stats["frames"] == 4 * FRAMES and stats["demos_per_stage"] == {0: 2, 1: 2}
+    # smoke keeps 2 demos per stage in M: every demo of these 2-demo stages
+    assert stats["memory_per_stage"] == {0: 2, 1: 2} and len(run["memory_ids"]) == 4
+    assert (Path(run["run_dir"]) / "loss_curve.png").is_file()
+    assert artifacts_with_key_prefix("lifelong-libero-object-smoke-er-seed1%")
+    assert artifacts_with_key_prefix("ingest-libero-object-smoke%")
+
+
+def test_ingest_and_lifelong_twice_duplicate_nothing(trained):
+    root, files, overrides, out = trained
+    before = store_stats(overrides["store"]["uri"])
+    again = ingest_flow(suite=SUITE, protocol="smoke", overrides=overrides, paths=files)
+    assert [r["demos_skipped"] for r in again["reports"]] == [2, 2]
+    assert [r["demos_added"] for r in again["reports"]] == [0, 0]
+    rerun = lifelong_flow(suite=SUITE, protocol="smoke", algorithm="er", overrides=overrides, demo_files=files)
+    after = store_stats(overrides["store"]["uri"])
+    for key in ("demos", "frames", "frame_rows", "memory"):
+        assert after[key] == before[key], key
+    assert rerun["runs"][0]["checkpoint_sha256"] == out["runs"][0]["checkpoint_sha256"]
+
+
+@pytest.mark.sim
+def test_review_flow_writes_results_and_report(trained):
+    root, files, overrides, out = trained
+    result = review_flow(suite=SUITE, protocol="smoke", overrides=overrides, tasks=[0], task_runner="inline")
+    (row,) = result["results"]
+    assert row["task"] == 0 and row["method"] == "ER-RWLA"
+    assert len(row["adapted_successes"]) == 1 and row["base_successes"] is not None
+    assert Path(row["result_dir"], f"{row['task_name']}.json").is_file()
+    report = Path(result["report_files"][0])
+    assert report.name == "report.md" and "ER-RWLA" in report.read_text()
+    assert artifacts_with_key_prefix("review-libero-object-smoke-seed1-report%")
+
+
+@pytest.mark.sim
+def test_monitor_flow_reviews_dropped_scenarios_and_caches_on_checkpoint_content(trained):
+    root, files, overrides, out = trained
+    ckpt = root / "deployed.pt"
+    stage_0, stage_1 = out["runs"][0]["checkpoints"]
+    ckpt.write_bytes(Path(stage_1).read_bytes())
+    args = dict(suite=SUITE, protocol="smoke", overrides=overrides, tasks=[1], checkpoint=str(ckpt), n_episodes=1,
+                task_runner="inline")
+    # threshold above 1: the scenario counts as dropped, so a review must follow
+    first = monitor_flow(threshold=1.01, **args)
+    assert first["dropped"] == [1] and first["review"]["subflow"] == "review"
+    record = json.loads(Path(first["record_file"]).read_text())
+    assert record["results"][0]["task"] == 1 and len(record["results"][0]["successes"]) == 1
+    assert any(Path(p).name == "report.md" for p in first["review"]["report_files"])
+    # same checkpoint content: the evaluation comes from the cache, and nothing is below 0
+    quiet = monitor_flow(threshold=0.0, **args)
+    assert quiet["review"] == {} and quiet["results"] == first["results"]
+    # new weights under the same path: evaluated again, never a stale cached result; this time the
+    # review is triggered as a run of the served review deployment
+    from prefect.client.orchestration import get_client
+
+    from flows.serve import build_deployments
+
+    (review_deployment,) = [d for d in build_deployments(suites=[SUITE]) if d.flow_name == "review"]
+    review_deployment.apply()
+    ckpt.write_bytes(Path(stage_0).read_bytes())
+    third = monitor_flow(threshold=1.01, review_deployment=f"review/{SUITE}", **args)
+    assert task_run_states("evaluate-task-1")[-3:] == ["Completed", "Cached", "Completed"]
+    with get_client(sync_client=True) as client:
+        run = client.read_flow_run(third["review"]["flow_run_id"])
+        deployment = client.read_deployment(run.deployment_id)
+    assert deployment.name == SUITE and run.parameters["tasks"] == [1]
+    assert run.parameters["checkpoint"] == str(ckpt) and run.state.is_scheduled()
+
+
+def test_failing_input_gives_a_failed_state_with_a_clear_message(tmp_path):
+    missing = tmp_path / "nowhere.pt"
+    state = review_flow(suite=SUITE, protocol="smoke", overrides=smoke_overrides(tmp_path), checkpoint=str(missing),
+                        tasks=[0], task_runner="inline", return_state=True)
+    assert state.is_failed()
+    with pytest.raises(Exception, match="nowhere.pt.*does not exist"):
+        state.result()
+    no_run = review_flow(suite=SUITE, protocol="smoke", overrides=smoke_overrides(tmp_path), return_state=True)
+    assert no_run.is_failed()
+    with pytest.raises(Exception, match="no finished lifelong run"):
+        no_run.result()
+    bad_protocol = lifelong_flow(suite=SUITE, protocol="gpu", return_state=True)
+    assert bad_protocol.is_failed()
+    with pytest.raises(Exception, match="unknown protocol 'gpu'"):
+        bad_protocol.result()
+
+
+def test_review_schedule_is_registered_through_the_client():
+    from prefect.client.orchestration import get_client
+
+    from flows.serve import build_deployments
+
+    deployments = {f"{d.flow_name}/{d.name}": d for d in
+                   build_deployments(suites=[SUITE], review_cron="30 5 * * 1", monitor_cron="0 6 * * *")}
+    assert set(deployments) == {f"lifelong/{SUITE}", "lifelong/quickstart", f"review/{SUITE}", f"monitor/{SUITE}"}
+    for name in (f"review/{SUITE}", f"monitor/{SUITE}", "lifelong/quickstart"):
+        deployments[name].apply()
+    with get_client(sync_client=True) as client:
+        review = client.read_deployment_by_name(f"review/{SUITE}")
+        monitor = client.read_deployment_by_name(f"monitor/{SUITE}")
+        quick = client.read_deployment_by_name("lifelong/quickstart")
+    (schedule,) = review.schedules
+    assert schedule.schedule.cron == "30 5 * * 1" and schedule.schedule.timezone == "UTC"
+    assert schedule.active is False, "schedules are off unless --schedules-active"
+    assert monitor.schedules[0].schedule.cron == "0 6 * * *"
+    assert review.parameters["suite"] == SUITE and review.parameters["protocol"] == "paper"
+    assert quick.parameters["protocol"] == "quickstart" and quick.parameters["review"] is True
+    assert not quick.schedules
