@@ -105,6 +105,8 @@ class Rollout:
     success: bool  #: goal predicate holds after the last action
     success_step: int | None  #: first step after which the predicate held
     finished: bool  #: the expert said it was done (success + post-success steps, or gave up)
+    model_body_pos: np.ndarray | None = None  #: (B, 3) body poses of the model during the episode
+    model_body_quat: np.ndarray | None = None  #: (B, 4)
 
     @property
     def kept(self) -> bool:
@@ -145,6 +147,27 @@ class ActionSource(Protocol):
     def finished(self) -> bool: ...
 
 
+def model_layout(env) -> tuple[np.ndarray, np.ndarray]:
+    """The model's body positions and quaternions (copies).  LIBERO's reset writes fixture poses,
+    sampled at random within their regions, into ``model.body_pos/body_quat``: two envs of one
+    task (or two resets of one env) differ there by ~1 cm even at the same sim state."""
+    model = env.sim.model
+    return np.array(model.body_pos, dtype=np.float64), np.array(model.body_quat, dtype=np.float64)
+
+
+def apply_model_layout(env, body_pos: np.ndarray, body_quat: np.ndarray) -> None:
+    """Give ``env``'s model the body poses of another (same task) env, e.g. the one that recorded."""
+    model = env.sim.model
+    if model.body_pos.shape != np.shape(body_pos) or model.body_quat.shape != np.shape(body_quat):
+        raise ValidationError(
+            f"{env.task.name}: model has body_pos {model.body_pos.shape}, body_quat {model.body_quat.shape}; "
+            f"got {np.shape(body_pos)}, {np.shape(body_quat)}"
+        )
+    model.body_pos[:] = body_pos
+    model.body_quat[:] = body_quat
+    env.sim.forward()
+
+
 def run_rollout(
     env,
     init_state_index: int,
@@ -156,6 +179,7 @@ def run_rollout(
     """Reset ``env`` (a ``LiberoEnv``) to an init state and let an actor act until it finishes or
     ``step_cap`` actions have been taken, recording the state before every action."""
     env.reset(init_state_index)
+    body_pos, body_quat = model_layout(env)
     actor = make_actor(env)
     states, actions, executed = [], [], []
     success_step: int | None = None
@@ -181,6 +205,8 @@ def run_rollout(
         success=success,
         success_step=success_step,
         finished=bool(actor.finished),
+        model_body_pos=body_pos,
+        model_body_quat=body_quat,
     )
 
 
@@ -251,7 +277,10 @@ class DemoRecorder:
         """Pass 2: render both cameras (and the low-dim obs) from the recorded states."""
         # A reset first: robosuite hides the gripper's visualisation sites only in reset(), so an
         # env that never was reset renders a green/red marker line no live rollout ever shows.
+        # Then the recording env's fixture layout, which this reset re-sampled differently.
         self.render_env.reset(init_state_index)
+        if rollout.model_body_pos is not None:
+            apply_model_layout(self.render_env, rollout.model_body_pos, rollout.model_body_quat)
         obs = render_states(self.render_env, rollout.states)
         return Demo(
             **obs,
@@ -264,6 +293,8 @@ class DemoRecorder:
             init_state_index=init_state_index,
             expert_seed=seed,
             dart_noise_std=self.cfg.demos.dart_noise_std,
+            model_body_pos=rollout.model_body_pos,
+            model_body_quat=rollout.model_body_quat,
         )
 
     def record(self, init_state_index: int, seed: int) -> tuple[Demo | None, Rollout]:
@@ -352,6 +383,12 @@ def compare_replay_to_live(
     obs = live_env.reset(demo.init_state_index)
     if render_env is not None:
         render_env.reset(demo.init_state_index)  # hides the gripper sites, as in to_demo
+    if demo.model_body_pos is not None:
+        # Same fixture layout as the recording, and its exact post-settle start state (the
+        # settle steps above ran with this reset's own layout).
+        for env in (live_env, render_env) if render_env is not None else (live_env,):
+            apply_model_layout(env, demo.model_body_pos, demo.model_body_quat)
+        obs = live_env.set_sim_state(demo.states[0])
     for t in range(len(demo)):
         if t in wanted:
             state = live_env.get_sim_state()

@@ -15,6 +15,8 @@ One file holds the demos of one task (``<task_name>_demo.hdf5``, as LIBERO names
     data/demo_<i>/rewards        (T,)    uint8, 1 on the last step (LIBERO's convention)
     data/demo_<i>/dones          (T,)    uint8, 1 on the last step
     data/demo_<i>/executed_actions (T, 7) ours: the action actually executed (clean + DART noise)
+    data/demo_<i>/model_body_pos (B, 3), model_body_quat (B, 4)  ours: the model's body poses
+                                 (LIBERO re-samples fixture poses into the model at each reset)
     data/demo_<i>/obs/agentview_rgb, eye_in_hand_rgb   (T, H, W, 3) uint8, raw render orientation
     data/demo_<i>/obs/joint_states (T, 7), gripper_states (T, 2), ee_pos (T, 3), ee_ori (T, 3),
                      ee_states (T, 6) = [ee_pos, ee_ori]                         float64
@@ -89,6 +91,12 @@ class Demo:
     executed_actions: np.ndarray | None = None
     expert_seed: int | None = None
     dart_noise_std: float | None = None
+    #: (B, 3) / (B, 4) the MuJoCo model's body positions and quaternions during the demo.  LIBERO
+    #: places fixtures (cabinets, stoves, racks) by writing ``model.body_pos`` at every reset, at
+    #: random within their regions (~1 cm); that layout is not part of ``states``, so replaying the
+    #: states needs it too.  None if unknown (official LIBERO files keep it in ``model_file``).
+    model_body_pos: np.ndarray | None = None
+    model_body_quat: np.ndarray | None = None
     #: The demo's key in the file it was read from (``demo_3``); None for a demo not yet stored.
     key: str | None = None
     #: Anything else worth keeping (e.g. the source file for imported demos).
@@ -154,6 +162,13 @@ class Demo:
         wrong = {name: n for name, n in lengths.items() if n != n_steps}
         if wrong:
             raise ValidationError(f"{where}: fields have lengths {wrong} but 'actions' has {n_steps} steps")
+        for name, width in (("model_body_pos", 3), ("model_body_quat", 4)):
+            if getattr(self, name) is not None:
+                setattr(self, name, _float_array(where, name, getattr(self, name), width=width))
+        if (self.model_body_pos is None) != (self.model_body_quat is None) or (
+            self.model_body_pos is not None and len(self.model_body_pos) != len(self.model_body_quat)
+        ):
+            raise ValidationError(f"{where}: fields 'model_body_pos' and 'model_body_quat' must come together, one row per body")
         if self.dart_noise_std is not None:
             self.dart_noise_std = float(self.dart_noise_std)
         if self.expert_seed is not None:
@@ -354,6 +369,9 @@ def _write_demo_group(group, demo: Demo, compression: str | None) -> None:
     group.create_dataset("dones", data=demo.dones if demo.dones is not None else last_step, fletcher32=True)
     if demo.executed_actions is not None:
         group.create_dataset("executed_actions", data=demo.executed_actions, fletcher32=True)
+    if demo.model_body_pos is not None:
+        group.create_dataset("model_body_pos", data=demo.model_body_pos, fletcher32=True)
+        group.create_dataset("model_body_quat", data=demo.model_body_quat, fletcher32=True)
     group.attrs["num_samples"] = n_steps
     group.attrs["init_state"] = demo.states[0]
     group.attrs["suite"] = demo.suite
@@ -529,6 +547,8 @@ class DemoFileReader:
                 rewards=optional("rewards"),
                 dones=optional("dones"),
                 executed_actions=optional("executed_actions"),
+                model_body_pos=optional("model_body_pos"),
+                model_body_quat=optional("model_body_quat"),
                 language=_str_attr(attrs.get("language", "")) or self.meta.language,
                 suite=_str_attr(attrs.get("suite", "")) or self.meta.suite,
                 task_name=_str_attr(attrs.get("task_name", "")) or self.meta.task_name,

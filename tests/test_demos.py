@@ -579,17 +579,22 @@ class FixedReach:
 
 @pytest.mark.sim
 def test_replayed_observations_equal_a_live_camera_run(tmp_path):
-    """Pass 1 without cameras + pass 2 replay rendering == stepping a camera env live, bit for bit."""
-    from pipeline.demos import compare_replay_to_live, run_rollout
+    """Pass 1 without cameras + pass 2 replay rendering == stepping a camera env live, bit for bit.
+
+    libero_goal: its fixtures (cabinet, stove, rack) are placed at random into the model at every
+    reset, so this also checks that the recording's layout travels with the demo."""
+    from pipeline.demos import compare_replay_to_live, model_layout, run_rollout
 
     cfg = RunConfig()
-    with DemoRecorder(SUITE, 0, cfg) as recorder:
-        rollout = run_rollout(recorder.sim_env, 3, lambda env: FixedReach(10), cfg.env.step_cap(SUITE),
+    suite = "libero_goal"
+    with DemoRecorder(suite, 0, cfg) as recorder:
+        rollout = run_rollout(recorder.sim_env, 5, lambda env: FixedReach(10), cfg.env.step_cap(suite),
                               dart_noise_std=0.2, noise_rng=np.random.default_rng(0))
         assert len(rollout.actions) == 10 and rollout.finished and not rollout.kept  # no success, rejected
         assert not np.allclose(rollout.actions, rollout.executed_actions)  # noise was executed ...
         np.testing.assert_array_equal(rollout.actions[0], FixedReach(10).act())  # ... the label is clean
-        demo = recorder.to_demo(rollout, 3, seed=0)
+        demo = recorder.to_demo(rollout, 5, seed=0)
+        np.testing.assert_array_equal(demo.model_body_pos, model_layout(recorder.sim_env)[0])
         assert demo.agentview_rgb.shape == (10, 128, 128, 3) and demo.agentview_rgb.std() > 10
         assert demo.eye_in_hand_rgb.std() > 10
         comparison = compare_replay_to_live(demo, recorder.render_env)  # the camera env, stepped live
@@ -600,6 +605,7 @@ def test_replayed_observations_equal_a_live_camera_run(tmp_path):
     assert summary["n_steps_compared"] == 10
     back = read_demo_file(write_demo_file(tmp_path / "real.hdf5", [demo]))[0]
     assert_same_demo(back, demo)
+    np.testing.assert_array_equal(back.model_body_quat, demo.model_body_quat)
 
 
 @pytest.mark.sim
