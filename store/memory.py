@@ -528,8 +528,9 @@ class MemoryStore:
         self._ensure_tables(todo[0])
         self._validate_batch(todo)  # widths of freshly created tables (maybe by a concurrent creator)
         write_ids = {d.content_hash: uuid.uuid4().hex for d in todo}
-        # Frames left by earlier crashed attempts at these same demos: invisible, now replaced.
-        self._frames().delete(_in_list("demo_id", [d.demo_id for d in todo]))
+        # Frames of earlier crashed attempts at these demos stay invisible (other write ids) until
+        # clean_orphans removes them.  Deleting them here by demo_id would race a concurrent writer
+        # of the same demo and could delete the frames its commit names.
         self._write_frames(todo, write_ids)
         self._commit_demo_rows(todo, write_ids)
         committed = set(self._demo_rows([d.demo_id for d in todo], ["write_id"])["write_id"].to_pylist())

@@ -235,15 +235,18 @@ def test_crash_before_commit_is_invisible_and_cleaned(tmp_path, monkeypatch):
     assert len(cleaner.load_frames([crashing.demo_id])) == 7
 
 
-def test_retry_after_crash_without_cleanup_does_not_duplicate(tmp_path, monkeypatch):
+def test_retry_after_crash_reads_only_the_committed_copy(tmp_path, monkeypatch):
     store = MemoryStore.open(tmp_path / "m")
     demo = make_encoded_demo(0, T=4)
     monkeypatch.setattr(MemoryStore, "_commit_demo_rows", lambda *a: (_ for _ in ()).throw(RuntimeError("crash")))
     with pytest.raises(RuntimeError):
         store.add_demo(demo)
     monkeypatch.undo()
-    assert store.add_demo(demo) is True  # the retry replaces its own earlier frames
-    assert _count_frame_rows(store) == 4
+    assert store.add_demo(demo) is True
+    assert _count_frame_rows(store) == 8  # the crashed attempt's frames are still on disk ...
+    assert len(store.load_frames([demo.demo_id])) == 4  # ... but only the committed copy is read
+    assert store.stats()["frames"] == 4
+    assert store.clean_orphans(grace_s=0) == 4 and _count_frame_rows(store) == 4
     assert len(store.load_frames([demo.demo_id])) == 4
 
 
@@ -381,3 +384,38 @@ def test_object_store_uri(tmp_path):
     assert stats["demos"] == 3 and stats["memory"] == 2 and stats["bytes_on_disk"]["frames"] > 0
     assert len(store.load_frames(store.demo_ids())) == 15
     assert store.sql("SELECT count(*) AS n FROM frames")["n"][0] == 15
+
+
+CONCURRENT_WRITER = """
+import sys
+sys.path[:0] = [{tests!r}, {repo!r}]
+from test_store import make_encoded_demo
+from store.memory import MemoryStore
+store = MemoryStore.open({uri!r})
+written = []
+for i in range(8):  # demo i is written by both processes, demo offset + i by this one only
+    written += store.add_demos([make_encoded_demo(i), make_encoded_demo({offset} + i)])
+print(sum(written))
+"""
+
+
+def test_two_processes_writing_the_same_demos(tmp_path):
+    """Concurrent writers: every demo once, every committed demo with all its frames."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    uri = str(tmp_path / "m")
+    MemoryStore.open(uri).add_demo(make_encoded_demo(999))  # create the tables first
+    tests = str(Path(__file__).resolve().parent)
+    procs = [subprocess.Popen([sys.executable, "-c", CONCURRENT_WRITER.format(
+        tests=tests, repo=str(Path(tests).parent), uri=uri, offset=offset)],
+        stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True) for offset in (100, 200)]
+    outs = [p.communicate(timeout=120) for p in procs]
+    assert all(p.returncode == 0 for p in procs), [o[1][-2000:] for o in outs]
+    assert sum(int(o[0].strip().splitlines()[-1]) for o in outs) == 8 + 16  # shared once, own all
+    store = MemoryStore.open(uri)
+    stats = store.stats()
+    assert stats["demos"] == 1 + 8 + 16 and stats["frames"] == 5 * 25
+    assert len(store.load_frames(store.demo_ids())) == 5 * 25  # no committed demo lost frames
+    assert store.sql("SELECT count(DISTINCT content_hash) AS n FROM demos")["n"][0] == 25
