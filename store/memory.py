@@ -286,12 +286,15 @@ class MemoryStore:
         read_consistency_interval: float | None = 0.0,
         orphan_grace_s: float = ORPHAN_GRACE_S,
         storage_options: dict[str, str] | None = None,
+        clean: bool = True,
     ) -> "MemoryStore":
         """Open (or with ``create`` make) the store at ``uri`` (a directory or an object-store URI).
 
         ``dtype``/``n_aug`` default to the existing tables' (float32 / 0 for a new store); an
         explicit value that contradicts existing tables is an error.  ``read_consistency_interval``
         (seconds; None = only on ``refresh()``) is how soon reads see other processes' commits.
+        ``clean`` deletes orphan frames of crashed writes older than ``orphan_grace_s`` (pass False
+        for a reader without write access).
         """
         uri = str(uri)
         if dtype is not None:
@@ -309,7 +312,8 @@ class MemoryStore:
             raise StoreError(f"memory store at {uri!r} has no {FRAMES_TABLE!r}/{DEMOS_TABLE!r} tables")
         if store._has_tables():
             store._check_requested_layout()
-            store.clean_orphans()
+            if clean:
+                store.clean_orphans()
         return store
 
     @classmethod

@@ -229,6 +229,7 @@ def test_crash_before_commit_is_invisible_and_cleaned(tmp_path, monkeypatch):
     assert reader.sql("SELECT count(*) AS n FROM frames")["n"][0] == 5
     assert len(reader.arrow_table("frames", ["demo_id"])) == 5
     # Opening after the grace period removes the orphans; the demo can then be written whole.
+    assert _count_frame_rows(MemoryStore.open(uri, orphan_grace_s=0, clean=False)) == 12
     cleaner = MemoryStore.open(uri, orphan_grace_s=0)
     assert _count_frame_rows(cleaner) == 5
     assert cleaner.add_demo(crashing) is True
