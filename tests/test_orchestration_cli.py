@@ -1,0 +1,57 @@
+"""The ``lifelong`` console script: every module's commands are wired, --help works, errors are clean."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from pipeline.cli import COMMAND_MODULES, build_parser, main
+
+COMMANDS = {"generate", "ingest", "train", "review", "report", "memory", "protocols"}
+
+
+def subcommands(parser) -> dict:
+    action = next(a for a in parser._actions if a.__class__.__name__ == "_SubParsersAction")
+    return action.choices
+
+
+def test_every_command_module_is_wired():
+    parser, missing = build_parser()
+    assert missing == [], f"modules without add_cli: {missing}"
+    assert set(subcommands(parser)) == COMMANDS
+    assert set(subcommands(subcommands(parser)["memory"])) == {"sql", "stats"}
+    assert len(COMMAND_MODULES) == 6
+
+
+@pytest.mark.parametrize("argv", [[c] for c in sorted(COMMANDS)] + [["memory", "sql"], ["memory", "stats"]])
+def test_help_of_each_command_explains_its_options(argv, capsys):
+    with pytest.raises(SystemExit) as exit_info:
+        main([*argv, "--help"])
+    assert exit_info.value.code == 0
+    out = capsys.readouterr().out
+    assert out.startswith(f"usage: lifelong {' '.join(argv)}") and "-h, --help" in out
+    if argv[0] not in ("memory", "generate") or len(argv) > 1:
+        assert "--" in out.split("options:")[-1]
+
+
+def test_protocols_command_prints_the_config_the_flows_use(capsys):
+    from flows.common import flow_config
+
+    assert main(["protocols", "--protocol", "cpu", "--suite", "libero_goal", "--set", "train.n_epochs=3"]) == 0
+    from pipeline.config import RunConfig
+
+    printed = RunConfig.from_dict(json.loads(capsys.readouterr().out))
+    assert printed == flow_config("libero_goal", "cpu", {"train": {"n_epochs": 3}})
+    assert printed.train.n_epochs == 3 and printed.suite == "libero_goal" and printed.protocol == "cpu"
+
+
+def test_project_errors_are_printed_without_a_traceback(tmp_path, capsys):
+    status = main(["memory", "stats", "--store", str(tmp_path / "absent")])
+    err = capsys.readouterr().err
+    assert status == 1 and "absent" in err and "Traceback" not in err
+
+
+def test_no_command_prints_help(capsys):
+    assert main([]) == 2
+    assert "COMMAND" in capsys.readouterr().out
