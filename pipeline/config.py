@@ -191,6 +191,9 @@ class ReviewConfig:
     low_frac: float = 1 / 8
     high_frac: float = 1 / 3
     pad: int = 15
+    #: What the band fractions are of: "max" = the smoothed EDC's maximum (the paper), "range" =
+    #: min + frac * (max - min), for encoders whose EDC never approaches 0 (docs/review.md).
+    band_reference: str = "max"
     seg_bonus: float = 0.3
     clip_max: float = 2.0
     adapt_epochs: int = 20

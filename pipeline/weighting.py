@@ -97,15 +97,20 @@ def smooth(curve: np.ndarray, window: int) -> np.ndarray:
     return (csum[hi] - csum[lo]) / (hi - lo)
 
 
+BAND_REFERENCES = ("max", "range")
+
+
 def separation_segment(
-    edc_smoothed: np.ndarray, low_frac: float, high_frac: float, pad: int
+    edc_smoothed: np.ndarray, low_frac: float, high_frac: float, pad: int, reference: str = "max"
 ) -> Segment | None:
     """The padded separation segment as a half-open range ``[start, stop)`` of demo frames.
 
     The block is the last maximal run of consecutive frames t with
-    ``low_frac * max <= edc_smoothed[t] <= high_frac * max`` (max over the whole smoothed curve).
+    ``low_frac * max <= edc_smoothed[t] <= high_frac * max`` (max over the whole smoothed curve;
+    the paper).  With ``reference="range"`` the band is ``min + frac * (max - min)`` instead, i.e.
+    fractions of the curve's rise, for encoders whose EDC never comes near 0.
     It is widened by ``pad`` frames on each side and clipped to ``[0, len)``.  Returns None when no
-    frame lies in the band (including an all-zero curve: the rollout saw every demo frame).
+    frame lies in the band (including a flat curve: e.g. the rollout saw every demo frame).
     """
     edc = np.asarray(edc_smoothed, dtype=np.float64)
     if edc.ndim != 1 or len(edc) == 0:
@@ -114,10 +119,14 @@ def separation_segment(
         raise ValidationError(f"need 0 <= low_frac <= high_frac; got {low_frac}, {high_frac}")
     if pad < 0:
         raise ValidationError(f"pad must be >= 0; got {pad}")
+    if reference not in BAND_REFERENCES:
+        raise ValidationError(f"unknown band reference {reference!r}; known: {BAND_REFERENCES}")
     peak = float(edc.max())
-    if peak <= 0.0:
+    floor = float(edc.min()) if reference == "range" else 0.0
+    if peak - floor <= 0.0:
         return None
-    in_band = (edc >= low_frac * peak) & (edc <= high_frac * peak)
+    lo, hi = floor + low_frac * (peak - floor), floor + high_frac * (peak - floor)
+    in_band = (edc >= lo) & (edc <= hi)
     if not in_band.any():
         return None
     last = int(np.flatnonzero(in_band)[-1])
@@ -170,7 +179,7 @@ def selective_weighting(
     result = WeightingResult(weights=raw)
     for rollout_emb in list(failed_rollout_embs)[: cfg.max_failed_rollouts]:
         edc = smooth(embedding_distance_curve(embedding_distance_matrix(demo, rollout_emb)), cfg.smooth_window)
-        segment = separation_segment(edc, cfg.low_frac, cfg.high_frac, cfg.pad)
+        segment = separation_segment(edc, cfg.low_frac, cfg.high_frac, cfg.pad, cfg.band_reference)
         result.edcs.append(edc)
         result.segments.append(segment)
         result.n_failed_used += 1

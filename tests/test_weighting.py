@@ -176,3 +176,24 @@ def test_invalid_inputs_name_the_problem():
         embedding_distance_matrix(np.full((2, 3), np.nan), np.zeros((2, 3)))
     with pytest.raises(ValidationError, match="low_frac"):
         separation_segment(np.ones(3), 0.5, 0.2, 0)
+
+
+def test_range_band_reference_measures_the_rise_above_the_floor():
+    # A curve that never comes near 0 (floor 10, rising to 22): no band of the max, a band of the rise.
+    curve = np.concatenate([np.full(30, 10.0), np.linspace(10.0, 22.0, 40)])
+    assert separation_segment(curve, 1 / 8, 1 / 3, 0) is None
+    seg = separation_segment(curve, 1 / 8, 1 / 3, 0, reference="range")
+    assert seg is not None
+    rise = (curve - 10.0) / 12.0
+    inside = np.flatnonzero((rise >= 1 / 8) & (rise <= 1 / 3))
+    assert seg == (inside[0], inside[-1] + 1)
+    # On a curve starting at 0, "range" and "max" agree.
+    zero_start = np.concatenate([np.zeros(10), np.linspace(0, 9, 30)])
+    assert separation_segment(zero_start, 1 / 8, 1 / 3, 5, "range") == separation_segment(zero_start, 1 / 8, 1 / 3, 5)
+    with pytest.raises(ValidationError, match="band reference"):
+        separation_segment(curve, 1 / 8, 1 / 3, 0, reference="median")
+    cfg = dataclasses.replace(ReviewConfig(), band_reference="range")
+    demo = _demo(100)
+    offset = _failed_rollout(demo, 40, 120) + np.eye(DIM)[5] * 30.0  # a constant scene difference > max/3
+    assert demo_weighting(demo, [offset], ReviewConfig()).n_no_band == 1
+    assert demo_weighting(demo, [offset], cfg).n_no_band == 0
