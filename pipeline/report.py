@@ -46,6 +46,7 @@ def is_default_variant(result: dict[str, Any], defaults: ReviewConfig) -> bool:
         and math.isclose(float(result.get("low_frac", defaults.low_frac)), defaults.low_frac)
         and math.isclose(float(result.get("high_frac", defaults.high_frac)), defaults.high_frac)
         and int(result.get("pad", defaults.pad)) == defaults.pad
+        and result.get("band_reference", "max") == defaults.band_reference
     )
 
 
@@ -56,6 +57,7 @@ def result_rows(results: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     for r in results:
         common = {k: r[k] for k in ("suite", "task", "task_name", "seed")}
         variant = {k: r.get(k) for k in ("weighting", "adapt_epochs", "low_frac", "high_frac", "pad")}
+        variant["band_reference"] = r.get("band_reference", "max")
         rows.append({**common, **variant, "method": r["method"], "asr": 100.0 * float(r["adapted_asr"]),
                      "kind": "adapted", "retrieval_accuracy": r.get("retrieval_accuracy")})  # fmt: skip
         if r.get("base_asr") is not None:
@@ -179,14 +181,14 @@ def retrieval_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> T
 def sensitivity_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
     picked = [r for r in rows if r["kind"] == "adapted" and r.get("weighting") == "rwla"
               and r.get("adapt_epochs") == defaults.adapt_epochs]  # fmt: skip
-    stats = seed_means(picked, ("suite", "method", "low_frac", "high_frac", "pad"))
+    stats = seed_means(picked, ("suite", "method", "band_reference", "low_frac", "high_frac", "pad"))
     cells, records = [], []
-    for (suite, method, lo, hi, pad), vals in sorted(stats.items()):
+    for (suite, method, ref, lo, hi, pad), vals in sorted(stats.items()):
         mu, sd, n = mean_std(vals)
-        cells.append([suite, method, f"{lo:.4f}", f"{hi:.4f}", str(pad), format_cell(mu, sd, n)])
-        records.append({"suite": suite, "method": method, "low_frac": lo, "high_frac": hi, "pad": pad,
-                        "asr_mean": mu, "asr_std": sd, "n_seeds": n})  # fmt: skip
-    return ["suite", "method", "low_frac", "high_frac", "pad", "ASR (%)"], cells, records
+        cells.append([suite, method, ref, f"{lo:.4f}", f"{hi:.4f}", str(pad), format_cell(mu, sd, n)])
+        records.append({"suite": suite, "method": method, "band_reference": ref, "low_frac": lo, "high_frac": hi,
+                        "pad": pad, "asr_mean": mu, "asr_std": sd, "n_seeds": n})  # fmt: skip
+    return ["suite", "method", "band of", "low_frac", "high_frac", "pad", "ASR (%)"], cells, records
 
 
 def markdown_table(header: Sequence[str], cells: Sequence[Sequence[str]]) -> str:
@@ -225,7 +227,7 @@ def plot_edm(edm: np.ndarray, cfg: ReviewConfig, path: Path, title: str = "") ->
 
     plt = _pyplot()
     edc = smooth(embedding_distance_curve(edm), cfg.smooth_window)
-    seg = separation_segment(edc, cfg.low_frac, cfg.high_frac, cfg.pad)
+    seg = separation_segment(edc, cfg.low_frac, cfg.high_frac, cfg.pad, cfg.band_reference)
     fig, (ax0, ax1) = plt.subplots(1, 2, figsize=(11, 4.5), gridspec_kw={"width_ratios": [1.3, 1]})
     im = ax0.imshow(edm, aspect="auto", origin="lower", cmap="viridis")
     ax0.set_xlabel("failed rollout frame")
@@ -236,8 +238,10 @@ def plot_edm(edm: np.ndarray, cfg: ReviewConfig, path: Path, title: str = "") ->
     ax1.plot(frames, embedding_distance_curve(edm), color="0.6", lw=1, label="EDC (row min)")
     ax1.plot(frames, edc, color="C0", lw=2, label=f"EDC smoothed (w={cfg.smooth_window})")
     peak = edc.max()
-    ax1.axhline(cfg.low_frac * peak, color="C2", ls="--", lw=1, label=f"{cfg.low_frac:.3f} x max")
-    ax1.axhline(cfg.high_frac * peak, color="C3", ls="--", lw=1, label=f"{cfg.high_frac:.3f} x max")
+    floor = edc.min() if cfg.band_reference == "range" else 0.0
+    what = "rise" if cfg.band_reference == "range" else "max"
+    ax1.axhline(floor + cfg.low_frac * (peak - floor), color="C2", ls="--", lw=1, label=f"{cfg.low_frac:.3f} x {what}")
+    ax1.axhline(floor + cfg.high_frac * (peak - floor), color="C3", ls="--", lw=1, label=f"{cfg.high_frac:.3f} x {what}")
     if seg is not None:
         ax1.axvspan(seg[0], seg[1] - 1, color="C1", alpha=0.25, label=f"segment [{seg[0]}, {seg[1]}) incl. pad {cfg.pad}")
         for y in (seg[0], seg[1] - 1):

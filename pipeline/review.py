@@ -134,6 +134,7 @@ class ReviewResult:
     adapted_asr: float
     base_asr: float | None
     start_digest: str  #: digest of the weights adaptation started from (= theta's, every scenario)
+    band_reference: str = "max"
     adapt_losses: list[float] = field(default_factory=list)
     wall_s: dict[str, float] = field(default_factory=dict)
     #: For plots (not in the JSON summary): demo id -> weights, and one demo/rollout EDM example.
@@ -383,6 +384,7 @@ def adapt_and_test(
         adapted_asr=success_rate(tests),
         base_asr=success_rate(data.base_tests) if data.base_tests is not None else None,
         start_digest=start_digest,
+        band_reference=cfg.review.band_reference,
         adapt_losses=losses,
         wall_s={
             "review_and_base_tests": data.wall_s,
@@ -484,6 +486,8 @@ def variant_configs(cfg: RunConfig, sweep: str) -> list[RunConfig]:
 def variant_dir(run_dir: str | os.PathLike, result: ReviewResult, sweep: str) -> Path:
     """Where a result goes: ``<run_dir>/review/<sweep>/<method>/e<epochs>_lo.._hi.._pad../seed<seed>``."""
     tag = f"e{result.adapt_epochs}_lo{result.low_frac:.4f}_hi{result.high_frac:.4f}_pad{result.pad}"
+    if result.band_reference != "max":
+        tag += f"_{result.band_reference}"
     return Path(run_dir) / "review" / sweep / result.method / tag / f"seed{result.seed}"
 
 
