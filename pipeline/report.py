@@ -379,6 +379,39 @@ def write_report(run_dir: str | os.PathLike, defaults: ReviewConfig | None = Non
     return report
 
 
+def band_statistics(embs: dict[str, np.ndarray], labels: dict[str, str], cfg: ReviewConfig) -> dict[str, Any]:
+    """How often the separation band exists between demos of the same task (a proxy for a rollout
+    that followed the demo), with the paper's ``max`` reference and with ``range``.
+
+    ``labels`` are metrics-only ground-truth tasks.  Returns counts and the median EDC min/max ratio.
+    """
+    import itertools
+
+    from pipeline.weighting import embedding_distance_curve, embedding_distance_matrix, separation_segment, smooth
+
+    n = found_max = found_range = 0
+    ratios = []
+    for a, b in itertools.permutations(sorted(embs), 2):
+        if labels[a] != labels[b]:
+            continue
+        edc = smooth(embedding_distance_curve(embedding_distance_matrix(embs[a], embs[b])), cfg.smooth_window)
+        n += 1
+        found_max += separation_segment(edc, cfg.low_frac, cfg.high_frac, cfg.pad, "max") is not None
+        found_range += separation_segment(edc, cfg.low_frac, cfg.high_frac, cfg.pad, "range") is not None
+        ratios.append(float(edc.min() / edc.max()) if edc.max() > 0 else float("nan"))
+    return {"pairs": n, "band_max": found_max, "band_range": found_range,
+            "median_min_over_max": float(np.nanmedian(ratios)) if ratios else float("nan")}  # fmt: skip
+
+
+def store_band_statistics(store, cfg: ReviewConfig, max_demos: int = 40) -> dict[str, Any]:
+    """``band_statistics`` over (up to ``max_demos`` of) a store's demos."""
+    from pipeline.review import per_demo_embeddings
+
+    ids = store.demo_ids()[:max_demos]
+    labels = dict(zip(ids, store.gt_tasks_for_metrics(ids)))
+    return band_statistics(per_demo_embeddings(store.load_frames(ids), ids), labels, cfg)
+
+
 def add_cli(subparsers) -> argparse.ArgumentParser:
     """``lifelong report``: tables (markdown + CSV) and plots (PNG) of a run's review results."""
     from pipeline.protocols import add_config_arguments
@@ -386,6 +419,8 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     parser = subparsers.add_parser("report", help="write the run's result tables and plots")
     add_config_arguments(parser)
     parser.add_argument("--run-dir", default=None, help="run directory (default: the config's run_dir)")
+    parser.add_argument("--band-stats", metavar="STORE", default=None,
+                        help="instead: how often the separation band exists between same-task demos of a store")  # fmt: skip
     parser.set_defaults(func=_cli_report)
     return parser
 
@@ -394,6 +429,14 @@ def _cli_report(args: argparse.Namespace) -> int:
     from pipeline.protocols import config_from_args
 
     cfg = config_from_args(args)
+    if args.band_stats:
+        import json
+
+        from store.memory import MemoryStore
+
+        stats = store_band_statistics(MemoryStore.open(args.band_stats, create=False), cfg.review)
+        print(json.dumps(stats, indent=2))
+        return 0
     path = write_report(args.run_dir or cfg.run_dir, cfg.review)
     print(path.read_text())
     print(f"written: {path.parent}")

@@ -84,3 +84,18 @@ def test_report_tables_and_plots(tmp_path):
 def test_report_without_results_is_an_error(tmp_path):
     with pytest.raises(Exception, match="no review results"):
         write_report(tmp_path)
+
+
+def test_band_statistics_counts_same_task_pairs():
+    from pipeline.report import band_statistics
+
+    demo = _demo(100)
+    follows = _failed_rollout(demo, 99, 100)  # the same path: EDC ~0 everywhere -> no band
+    diverges = _failed_rollout(demo, 40, 100)
+    shifted = demo + np.eye(demo.shape[1])[5] * 300.0  # a different scene: a floor far above max/3
+    embs = {"a": demo, "b": diverges, "c": shifted, "d": follows}
+    labels = {"a": "t0", "b": "t0", "c": "t0", "d": "t1"}
+    stats = band_statistics(embs, labels, ReviewConfig())
+    assert stats["pairs"] == 6
+    assert stats["band_range"] >= stats["band_max"] >= 1
+    assert stats["band_max"] < stats["pairs"]
