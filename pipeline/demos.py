@@ -8,8 +8,10 @@ cameras costs ~10x a bare sim step:
    while the recorded label is the expert's clean action.  Only episodes in which the expert
    finished within the suite's step cap with the goal predicate holding at the end are kept;
 2. both cameras are rendered by replaying the recorded sim states in an env with cameras
-   (``LiberoEnv.set_sim_state``), exactly as LIBERO's own ``create_dataset.py`` renders its datasets.
-   ``compare_replay_to_live`` measures how this equals a live rollout with cameras (docs/demos.md).
+   (``LiberoEnv.set_sim_state``), exactly as LIBERO's own ``create_dataset.py`` renders its datasets,
+   after giving that env the recording env's fixture layout (LIBERO samples fixture poses into the
+   model at every reset; they are not in the sim state).  ``compare_replay_to_live`` checks that
+   this equals a live rollout with cameras: bit for bit (docs/demos.md).
 
 Generation (``generate_demos``, the ``lifelong generate`` command) writes one file per task,
 ``<out_dir>/<suite>/<task_name>_demo.hdf5`` (LIBERO's layout, ``pipeline.demos_hdf5``), in
