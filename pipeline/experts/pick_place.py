@@ -46,6 +46,7 @@ from pipeline.experts.primitives import (
     set_gripper,
     site_pos,
     site_rot,
+    rotz,
     top_down_rotation,
     width_along,
     yaw_of_finger_axis,
@@ -70,6 +71,7 @@ class GraspPlan:
     phi: float = 0.0  #: rim grasps: direction from the centre to the grasped wall
     radius: float = 0.0  #: rim grasps: wall radius
     depth: float = 0.0  #: solid grasps: grip point below the object's top
+    cost: float = 0.0  #: planning cost (collision overlap * 1e5 + preferences)
 
 
 def rim_top(corners: np.ndarray, centre: np.ndarray, phi: float, radius: float) -> float:
@@ -133,6 +135,8 @@ class PickPlaceExpert(ScriptedExpert):
         self.plan: GraspPlan | None = None
         self._finger_geoms = self._gripper_geoms()
         self._place_jitter = ctx.jitter_xy()
+        #: yaws (solid) / rim directions (hollow) of grasps that failed, avoided on the next try
+        self._failed_yaws: list[float] = []
 
     # ------------------------------------------------------------------ state
     def _gripper_geoms(self) -> set[int]:
@@ -178,6 +182,7 @@ class PickPlaceExpert(ScriptedExpert):
         height = hi[2] - lo[2]
         obstacles = obstacle_corners(self.env, exclude=[self.obj])
         cur = current_yaw(self.ctx.state().ee_rot)
+        bad = self._failed_yaws
         surface = surface_height(self.env, centre[:2], hi[2] + 0.05, set())
         hollow = (
             surface is not None
@@ -186,23 +191,40 @@ class PickPlaceExpert(ScriptedExpert):
             and min(hi[0] - lo[0], hi[1] - lo[1]) > 0.05
         )
         best: tuple[float, GraspPlan] | None = None
+        wide = max(hi[0] - lo[0], hi[1] - lo[1]) > 0.16
+        if hollow and wide:
+            # too wide for a bowl-like rim grasp (a pan): take its handle if the hand fits there
+            plan = self._thin_part_grasp(corners, obstacles, cur)
+            if plan is not None and plan.cost < 1.0:
+                return plan
         if hollow:
-            # rim: pieces whose top is near the object's top; wall radius from their centres
+            # rim: pieces whose top is near the top of the body; wall radius from their centres
             tops = corners[..., 2].max(axis=1)
-            rim_pieces = corners[tops > hi[2] - 0.015]
+            if wide:  # centre on the body's origin (a handle skews the bounding box)
+                origin = body_pos(self.env, self.obj)
+                centre = np.array([origin[0], origin[1], centre[2]])
+                near = np.linalg.norm(corners.mean(axis=1)[:, :2] - centre[:2], axis=1) < 0.13
+                rim_pieces = corners[near & (tops > tops[near].max() - 0.015)]
+            else:
+                rim_pieces = corners[tops > hi[2] - 0.015]
             piece_centres = rim_pieces.mean(axis=1)
             radii = np.linalg.norm(piece_centres[:, :2] - centre[:2], axis=1)
             radius = float(np.median(radii)) if len(radii) else 0.5 * min(hi[0] - lo[0], hi[1] - lo[1]) - 0.01
+            # the object's own parts outside the wall (a mug's handle) are obstacles for the fingers
+            all_centres = corners.mean(axis=1)
+            outside = np.linalg.norm(all_centres[:, :2] - centre[:2], axis=1) > radius + 0.015
+            rim_obstacles = np.concatenate([obstacles, corners[outside]]) if outside.any() else obstacles
             for k in range(16):
                 phi = 2 * math.pi * k / 16
                 d = np.array([math.cos(phi), math.sin(phi), 0.0])
                 z = rim_top(corners, centre, phi, radius) - 0.012
                 grip = np.array([centre[0], centre[1], z]) + d * radius
-                cost = _candidate_cost(obstacles, grip, d, 0.05) * 1e5
+                cost = _candidate_cost(rim_obstacles, grip, d, 0.05) * 1e5
                 # prefer the side facing the robot (base at -x) and a small turn from now
                 cost += 0.15 * (1 - (-d[0]))
                 yaw = nearest_equivalent_yaw(yaw_of_finger_axis(d), cur)
                 cost += 0.05 * abs(yaw - cur)
+                cost += sum(1.0 for b in bad if abs(math.remainder(phi - b, 2 * math.pi)) < 0.5)
                 if best is None or cost < best[0]:
                     best = (cost, GraspPlan(grip, yaw, True, centre, phi=phi, radius=radius))
             assert best is not None
@@ -217,6 +239,7 @@ class PickPlaceExpert(ScriptedExpert):
             cost += max(0.0, width - GRASPABLE_WIDTH) * 100 + 0.5 * width
             yaw_c = nearest_equivalent_yaw(yaw, cur)
             cost += 0.02 * abs(yaw_c - cur)
+            cost += sum(1.0 for b in bad if abs(math.remainder(yaw - b, math.pi)) < 0.3)
             if best is None or cost < best[0]:
                 best = (cost, GraspPlan(grip_centre, yaw_c, False, centre, depth=depth))
         assert best is not None
@@ -227,10 +250,11 @@ class PickPlaceExpert(ScriptedExpert):
         return plan
 
     def _thin_part_grasp(self, corners, obstacles, cur: float) -> GraspPlan | None:
-        """For objects wider than the hand: grasp the geom piece that is thin across some axis and
-        farthest from the bulk (a pan's handle), near its outer end's inner part."""
+        """For objects wider than the hand: grasp the longest thin piece that sticks out of the
+        bulk (a pan's handle), a little toward the bulk from the piece's middle."""
         lo, hi = aabb(corners)
         centre = (lo + hi) / 2
+        origin = body_pos(self.env, self.obj)
         best = None
         for piece in corners:
             plo, phi_ = aabb(piece)
@@ -239,16 +263,22 @@ class PickPlaceExpert(ScriptedExpert):
                 yaw = math.pi * k / 12 - math.pi / 2
                 u = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
                 width = width_along(piece, u)
-                if width > GRASPABLE_WIDTH - 0.01:
+                length = width_along(piece, np.array([-u[1], u[0], 0.0]))
+                if width > GRASPABLE_WIDTH - 0.015 or length < 0.05:
                     continue
-                grip = np.array([pc[0], pc[1], phi_[2] - float(np.clip(0.5 * (phi_[2] - plo[2]), 0.008, 0.025))])
-                cost = _candidate_cost(obstacles, grip, u, width + 0.02) * 1e5
-                # prefer pieces far from the object's centre (handles) and reachable heights
-                cost -= 0.5 * float(np.linalg.norm(pc[:2] - centre[:2]))
+                along = np.array([-u[1], u[0], 0.0])
+                if (origin - pc)[:2] @ along[:2] < 0:
+                    along = -along
+                xy = pc[:2] + along[:2] * 0.2 * length
+                grip = np.array([xy[0], xy[1], phi_[2] - float(np.clip(0.5 * (phi_[2] - plo[2]), 0.008, 0.02))])
+                cost = _candidate_cost(obstacles, grip, u, width + 0.03) * 1e5
+                # prefer long pieces far from the bulk (handles), then a small turn
+                cost -= 1.0 * float(np.linalg.norm(pc[:2] - origin[:2])) + 0.5 * length
                 yaw_c = nearest_equivalent_yaw(yaw, cur)
                 cost += 0.02 * abs(yaw_c - cur)
                 if best is None or cost < best[0]:
-                    best = (cost, GraspPlan(grip, yaw_c, False, centre))
+                    overlap = _candidate_cost(obstacles, grip, u, width + 0.03) * 1e5
+                    best = (cost, GraspPlan(grip, yaw_c, False, centre, cost=overlap))
         return None if best is None else best[1]
 
     # ------------------------------------------------------------------ place planning
@@ -285,6 +315,24 @@ class PickPlaceExpert(ScriptedExpert):
             origin_above_bottom = body_pos(self.env, self.obj)[2] - self.obj_bounds()[0][2]
             z = max(z, under[2] - origin_above_bottom)
         return z
+
+    def fit_yaw_change(self) -> float:
+        """Yaw turn (rad) of the held object that fits its footprint into a narrow ``In`` region
+        (a book into a caddy compartment); 0 when it fits as it is or the target is not a region."""
+        t = self.target
+        if t.kind != "site" or self.pred.name != "in" or t.half_size is None:
+            return 0.0
+        half = np.abs(site_rot(self.env, t.name) @ t.half_size)  # LIBERO's own world extent
+        corners = self.obj_corners()
+        angles = np.linspace(0, math.pi, 36, endpoint=False)
+        widths = [width_along(corners, np.array([math.cos(a), math.sin(a), 0.0])) for a in angles]
+        thin = float(angles[int(np.argmin(widths))])
+        narrow_axis = 0.0 if half[0] < half[1] else math.pi / 2
+        w_x = width_along(corners, np.array([1.0, 0.0, 0.0]))
+        w_y = width_along(corners, np.array([0.0, 1.0, 0.0]))
+        if w_x < 2 * half[0] and w_y < 2 * half[1]:
+            return 0.0
+        return math.remainder(narrow_axis - thin, math.pi)
 
     def clear_height(self, start_xy: np.ndarray, goal_xy: np.ndarray, margin: float) -> float:
         """Highest obstacle top in the corridor between two points (xy) of half-width ``margin``."""
@@ -336,10 +384,14 @@ class PickPlaceExpert(ScriptedExpert):
             return Pose(plan.pos + jitter, top_down_rotation(plan.yaw))
 
         yield from move_to(ctx, above, GRIPPER_OPEN, tol=0.02, rot_tol=0.2, max_steps=60)
-        yield from move_to(ctx, at, GRIPPER_OPEN, tol=0.006, rot_tol=0.1, max_steps=50, max_speed=0.6)
+        reached = yield from move_to(ctx, at, GRIPPER_OPEN, tol=0.006, rot_tol=0.1, max_steps=50, max_speed=0.6)
+        if not reached and float(np.linalg.norm(at().pos - ctx.state().ee_pos)) > 0.012:
+            self._note_failed_grasp()  # blocked on the way down (a finger on the object or a neighbour)
+            return False
         yield from hold(ctx, 2, at)
         yield from set_gripper(ctx, close=True, n=5, target=at)
         if ctx.state().gripper_width < 0.004:
+            self._note_failed_grasp()
             return False  # closed on nothing
         # lift a little and check the object came along
         z0 = self.obj_bounds()[0][2]
@@ -348,9 +400,14 @@ class PickPlaceExpert(ScriptedExpert):
         yield from move_to(ctx, lift_target, GRIPPER_CLOSE, tol=0.01, max_steps=15, max_speed=0.4)
         rose = self.obj_bounds()[0][2] - z0
         if rose < 0.025 or not self.holding():
+            self._note_failed_grasp()
             yield from set_gripper(ctx, close=False, n=3, settle=6)
             return False
         return True
+
+    def _note_failed_grasp(self) -> None:
+        if self.plan is not None:
+            self._failed_yaws.append(self.plan.phi if self.plan.rim else self.plan.yaw)
 
     def plan_grasp_tracked(self) -> GraspPlan:
         """The grasp plan moved with the object (it may settle, tilt or be nudged while the hand
@@ -361,6 +418,10 @@ class PickPlaceExpert(ScriptedExpert):
         lo, hi = aabb(corners)
         centre = (lo + hi) / 2
         if plan.rim:
+            if float(np.linalg.norm(plan.centre[:2] - ((plan.centre[:2] * 0) + (lo + hi)[:2] / 2))) > 0.02:
+                # planned around the body origin (wide object): keep tracking the origin
+                origin = body_pos(self.env, self.obj)
+                centre = np.array([origin[0], origin[1], centre[2]])
             d = np.array([math.cos(plan.phi), math.sin(plan.phi), 0.0])
             z = rim_top(corners, centre, plan.phi, plan.radius) - 0.012
             pos = np.array([centre[0], centre[1], z]) + d * plan.radius
@@ -373,8 +434,8 @@ class PickPlaceExpert(ScriptedExpert):
 
     def transport_and_place(self) -> Iterator[np.ndarray]:
         ctx = self.ctx
-        rot = ctx.state().ee_rot.copy()
         lo, hi = self.obj_bounds()
+        rot = rotz(self.fit_yaw_change()) @ ctx.state().ee_rot
         radius = 0.5 * float(max(hi[0] - lo[0], hi[1] - lo[1]))
 
         def offset() -> float:  # grip site above the object's bottom
@@ -384,9 +445,8 @@ class PickPlaceExpert(ScriptedExpert):
         goal_obj_xy = self.place_xy()
         # grip site offset from the object's centre (xy) so that the object lands on the target
         def hand_xy() -> np.ndarray:
-            olo, ohi = self.obj_bounds()
-            ocentre = (olo + ohi) / 2
-            return self.place_xy() + (ctx.state().ee_pos[:2] - ocentre[:2])
+            # LIBERO's predicates test the object's body origin, not its bounding box
+            return self.place_xy() + (ctx.state().ee_pos[:2] - body_pos(self.env, self.obj)[:2])
 
         carry_bottom = max(self.clear_height(start_xy, goal_obj_xy, radius + 0.04), self.place_bottom_z(goal_obj_xy, 1.6)) + 0.05
         carry_bottom = min(carry_bottom, 1.35)

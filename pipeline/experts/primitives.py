@@ -425,8 +425,11 @@ def move_to(
     rot_tol: float = 0.08,
     max_steps: int = 80,
     max_speed: float | None = None,
+    stall_steps: int = 10,
 ) -> Iterator[np.ndarray]:
-    """Move until within ``tol`` metres (and ``rot_tol`` rad) of the target; returns whether it got there."""
+    """Move until within ``tol`` metres (and ``rot_tol`` rad) of the target; returns whether it got
+    there.  Gives up early (returns False) when the hand has been blocked for ``stall_steps``."""
+    best, since_best = float("inf"), 0
     for _ in range(max_steps):
         pose = _resolve(target)
         st = ctx.state()
@@ -434,6 +437,12 @@ def move_to(
         rot_err = 0.0 if pose.rot is None else float(np.linalg.norm(rotation_error(pose.rot, st.ee_rot)))
         if pos_err < tol and rot_err < rot_tol:
             return True
+        if pos_err < best - 1e-3:
+            best, since_best = pos_err, 0
+        else:
+            since_best += 1
+            if since_best >= stall_steps:
+                return False
         yield ctx.action_to(pose, gripper, max_speed)
     return False
 
