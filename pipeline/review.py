@@ -8,7 +8,8 @@ policy theta with its memory M (issue 5, section 1):
 2. Retrieve ``k`` demos from M with D_R: the scene key is the scenario's initial agentview
    embedding (the first frame of the first review rollout, i.e. what the robot sees at deployment,
    encoded exactly like a demo's scene key), the language key is the description's MiniLM
-   embedding; ``(alpha_v, alpha_l) = cfg.review.alphas(suite)``.
+   embedding; ``(alpha_v, alpha_l) = cfg.review.alphas(suite)``; M is the reviewed run's own
+   memory (``retrieve_from_memory``).
 3. Weights of every retrieved demo from up to ``max_failed_rollouts`` failed rollouts
    (``pipeline.weighting``; ``weighting="rula"`` = uniform).
 4. Local adaptation: a deep copy of theta is fine-tuned for ``adapt_epochs`` on the retrieved
@@ -100,6 +101,7 @@ class ReviewData:
     retrieval_accuracy: float
     gt_tasks: dict[str, str]  #: metric only: demo id -> ground-truth task
     base_tests: list[EpisodeResult] | None = None
+    retrieval_path: str = "store"  #: "store" (LanceDB search of the store's M) or "run-memory"
     wall_s: float = 0.0
 
     @property
@@ -135,6 +137,7 @@ class ReviewResult:
     base_asr: float | None
     start_digest: str  #: digest of the weights adaptation started from (= theta's, every scenario)
     band_reference: str = "max"
+    retrieval_path: str = "store"
     adapt_losses: list[float] = field(default_factory=list)
     wall_s: dict[str, float] = field(default_factory=dict)
     #: For plots (not in the JSON summary): demo id -> weights, and one demo/rollout EDM example.
@@ -287,7 +290,8 @@ def method_names(meta: dict[str, Any], cfg: RunConfig) -> tuple[str, str]:
 
 
 def collect_review(
-    base: PolicySource, store, scenario: Scenario, cfg: RunConfig, pool: RolloutPool, progress: bool = True
+    base: PolicySource, store, scenario: Scenario, cfg: RunConfig, pool: RolloutPool, progress: bool = True,
+    memory_ids: Sequence[str] | None = None,
 ) -> ReviewData:
     """Steps 1-2 (and the base-policy tests of step 5): everything that does not depend on the variant."""
     start = time.perf_counter()
@@ -301,7 +305,7 @@ def collect_review(
         raise ValidationError(f"{scenario.task_name}: n_review_rollouts must be >= 1 to get a scene key")
     scene_emb = episodes[0].agentview_emb[0]
     alpha_v, alpha_l = cfg.review.alphas(scenario.suite)
-    retrieved = store.retrieve(scene_emb, lang_emb, k=cfg.review.k, alpha_v=alpha_v, alpha_l=alpha_l)
+    retrieved, retrieval_path = retrieve_from_memory(store, memory_ids, scene_emb, lang_emb, cfg.review.k, alpha_v, alpha_l)
     if not retrieved:
         raise StoreError(f"retrieval for {scenario.task_name} returned no demos: the memory M is empty")
     ids = [r.demo_id for r in retrieved]
@@ -324,6 +328,7 @@ def collect_review(
         retrieval_accuracy=retrieval_accuracy([gt[d] for d in ids], scenario.suite, scenario.task_name),
         gt_tasks=gt,
         base_tests=base_tests,
+        retrieval_path=retrieval_path,
         wall_s=time.perf_counter() - start,
     )
 
@@ -385,6 +390,7 @@ def adapt_and_test(
         base_asr=success_rate(data.base_tests) if data.base_tests is not None else None,
         start_digest=start_digest,
         band_reference=cfg.review.band_reference,
+        retrieval_path=data.retrieval_path,
         adapt_losses=losses,
         wall_s={
             "review_and_base_tests": data.wall_s,
@@ -408,6 +414,7 @@ def review_variants(
     *,
     pool: RolloutPool | None = None,
     progress: bool = True,
+    memory_ids: Sequence[str] | None = None,
 ) -> list[ReviewResult]:
     """Review one scenario under several variant configs that share rollouts, retrieval and base tests.
 
@@ -425,7 +432,7 @@ def review_variants(
     pool = pool or RolloutPool(cfg.review.n_workers)
     try:
         with tempfile.TemporaryDirectory(prefix="rwla-review-") as scratch:
-            data = collect_review(source, store, scenario, cfg, pool, progress)
+            data = collect_review(source, store, scenario, cfg, pool, progress, memory_ids=memory_ids)
             return [adapt_and_test(base_policy, meta, data, v, pool, scratch, progress) for v in variants]
     finally:
         if own_pool:
@@ -503,27 +510,30 @@ def run_memory_ids(checkpoint: str | os.PathLike) -> list[str] | None:
     return sorted(str(d) for d in ids) if ids is not None else None
 
 
-def sync_store_memory(store, memory_ids: Sequence[str] | None, *, sync: bool = True) -> bool:
-    """Make the store's ``in_memory`` flags equal the run's M before retrieving.
+def retrieve_from_memory(store, memory_ids: Sequence[str] | None, scene_emb: np.ndarray, lang_emb: np.ndarray,
+                         k: int, alpha_v: float, alpha_l: float) -> tuple[list[Any], str]:  # fmt: skip
+    """The k demos of the reviewed run's M with the smallest D_R, and which path found them.
 
-    Several lifelong runs (seeds, algorithms) can share one store and each flags its own M there;
-    retrieval must search the reviewed run's M only.  Returns True if the flags were changed.
-    With ``sync=False`` a mismatch is an error instead.
+    Several lifelong runs (seeds, algorithms) can share one store, and each flags its own M in the
+    ``in_memory`` column.  When the run's M (``memory_ids``, from its ``resume.pt``) equals the
+    store's flags, the store's LanceDB search answers (``"store"``); otherwise the exact numpy D_R
+    over the run's M does (``"run-memory"``: ``pipeline.retrieval.brute_force_top_k``, the
+    reference the store's search is tested to equal).  The store is never modified.
     """
-    if memory_ids is None:
-        return False
-    wanted = sorted(set(memory_ids))
-    current = store.demo_ids(in_memory=True)
-    if current == wanted:
-        return False
-    if not sync:
-        raise StoreError(
-            f"the store's memory M ({len(current)} demos) is not the reviewed run's M ({len(wanted)} demos); "
-            "review with memory sync enabled or use the run's own store"
-        )
-    store.clear_memory()
-    store.add_to_memory(wanted, n_per_stage=len(wanted))
-    return True
+    from pipeline.retrieval import brute_force_top_k
+
+    if memory_ids is None or sorted(set(memory_ids)) == store.demo_ids(in_memory=True):
+        return store.retrieve(scene_emb, lang_emb, k=k, alpha_v=alpha_v, alpha_l=alpha_l), "store"
+    wanted = set(memory_ids)
+    frame = store.demos_frame(columns=["demo_id", "scene_key", "language_emb"])
+    frame = frame[frame["demo_id"].isin(wanted)]
+    missing = sorted(wanted - set(frame["demo_id"]))
+    if missing:
+        raise StoreError(f"the reviewed run's memory M names demos not in the store: {missing[:5]}")
+    scene_keys = np.stack(frame["scene_key"].to_numpy()).astype(np.float32)
+    lang_embs = np.stack(frame["language_emb"].to_numpy()).astype(np.float32)
+    found = brute_force_top_k(list(frame["demo_id"]), scene_keys, lang_embs, scene_emb, lang_emb, k, alpha_v, alpha_l)
+    return found, "run-memory"
 
 
 def review_run(
@@ -534,22 +544,22 @@ def review_run(
     tasks: Sequence[int] | None = None,
     sweep: str = "none",
     progress: bool = True,
-    sync_memory: bool = True,
 ) -> list[ReviewResult]:
     """Review every task of ``cfg.tasks`` (or ``tasks``) as a deployment scenario; write the results.
 
-    The store's M is first set to the reviewed run's M (``sync_store_memory``) when the run recorded it.
+    Retrieval searches the reviewed run's own M when it recorded one (``retrieve_from_memory``).
     """
     from pipeline.suites import list_tasks
 
     task_ids = list(tasks if tasks is not None else (cfg.tasks if cfg.tasks is not None else range(len(list_tasks(cfg.suite)))))
     variants = variant_configs(cfg, sweep)
-    sync_store_memory(store, run_memory_ids(base_checkpoint), sync=sync_memory)
+    memory_ids = run_memory_ids(base_checkpoint) if not isinstance(base_checkpoint, PolicySource) else None
     results: list[ReviewResult] = []
     with RolloutPool(cfg.review.n_workers) as pool:
         for task in task_ids:
             scenario = make_scenario(cfg.suite, task, cfg)
-            for res in review_variants(base_checkpoint, store, scenario, cfg, variants, pool=pool, progress=progress):
+            for res in review_variants(base_checkpoint, store, scenario, cfg, variants, pool=pool, progress=progress,
+                                       memory_ids=memory_ids):  # fmt: skip
                 res.write(variant_dir(cfg.run_dir, res, sweep))
                 results.append(res)
     return results
@@ -571,8 +581,6 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--tasks", type=int, nargs="*", default=None, help="task indices (default: the config's tasks)")
     parser.add_argument("--sweep", default="none", choices=["none", "rula", "epochs", "sensitivity"])
     parser.add_argument("--no-progress", action="store_true")
-    parser.add_argument("--no-sync-memory", action="store_true",
-                        help="fail instead of setting the store's memory flags to the run's M")  # fmt: skip
     parser.set_defaults(func=_cli_review)
     return parser
 
@@ -586,8 +594,7 @@ def _cli_review(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     torch.set_num_threads(cfg.train.num_threads)
     store = MemoryStore.open(args.store or cfg.store.uri, create=False)
-    results = review_run(args.checkpoint, store, cfg, tasks=args.tasks, sweep=args.sweep,
-                         progress=not args.no_progress, sync_memory=not args.no_sync_memory)  # fmt: skip
+    results = review_run(args.checkpoint, store, cfg, tasks=args.tasks, sweep=args.sweep, progress=not args.no_progress)
     for r in results:
         base = "n/a" if r.base_asr is None else f"{r.base_asr:.2f}"
         print(

@@ -271,14 +271,15 @@ def test_lora_starts_from_the_pretrained_function_and_trains_only_adapters_and_h
         torch.testing.assert_close(tuned2(batch).means, merge_lora(tuned2)(batch).means, rtol=1e-4, atol=1e-5)
 
 
-def test_store_memory_is_synced_to_the_reviewed_runs_memory(tmp_path):
+def test_retrieval_searches_the_reviewed_runs_memory(tmp_path):
     from pipeline.errors import StoreError
-    from pipeline.review import run_memory_ids, sync_store_memory
+    from pipeline.retrieval import brute_force_top_k
+    from pipeline.review import retrieve_from_memory, run_memory_ids
     from store.memory import EncodedDemo, MemoryStore
 
     rng = np.random.default_rng(0)
     store = MemoryStore.open(str(tmp_path / "mem"))
-    for i in range(4):
+    for i in range(6):
         t = 5
         store.add_demo(EncodedDemo(
             content_hash=hashlib.sha256(str(i).encode()).hexdigest(), description="d",
@@ -290,18 +291,27 @@ def test_store_memory_is_synced_to_the_reviewed_runs_memory(tmp_path):
             suite="libero_object", gt_task="libero_object/t", image_encoder_id="e", language_encoder_id="l",
         ))  # fmt: skip
     ids = store.demo_ids()
-    store.add_to_memory(ids[:2], n_per_stage=2)  # another run's M
-    assert sync_store_memory(store, None) is False
-    with pytest.raises(StoreError, match="not the reviewed run's M"):
-        sync_store_memory(store, ids[2:], sync=False)
-    assert sync_store_memory(store, ids[2:]) is True
-    assert store.demo_ids(in_memory=True) == sorted(ids[2:])
-    assert sync_store_memory(store, ids[2:]) is False
+    store.add_to_memory(ids[:3], n_per_stage=3)  # the store's flags: another run's M
+    scene, lang = rng.standard_normal(DIM).astype(np.float32), rng.standard_normal(384).astype(np.float32)
+    # The run's M equals the flags (or is unknown): the store's LanceDB search answers.
+    same, path = retrieve_from_memory(store, ids[:3], scene, lang, 2, 1.0, 0.5)
+    assert path == "store" and same == store.retrieve(scene, lang, k=2, alpha_v=1.0, alpha_l=0.5)
+    assert retrieve_from_memory(store, None, scene, lang, 2, 1.0, 0.5)[1] == "store"
+    # Another M: exact numpy D_R over exactly that M; the store's flags are untouched.
+    run_m = ids[2:]
+    found, path = retrieve_from_memory(store, run_m, scene, lang, 2, 1.0, 0.5)
+    assert path == "run-memory" and {r.demo_id for r in found} <= set(run_m)
+    frames = store.load_frames(run_m)
+    keys = np.stack([frames.agentview[frames.demo_id == d][0] for d in run_m])
+    langs = np.stack([frames.language[d] for d in run_m])
+    assert [r.demo_id for r in found] == [r.demo_id for r in brute_force_top_k(run_m, keys, langs, scene, lang, 2, 1.0, 0.5)]
+    assert store.demo_ids(in_memory=True) == ids[:3]
+    with pytest.raises(StoreError, match="not in the store"):
+        retrieve_from_memory(store, ["demo-nope"], scene, lang, 2, 1.0, 0.5)
     # The run's M is read from the resume checkpoint next to a stage checkpoint.
     from pipeline.checkpoint import save_checkpoint
 
     cfg = tiny_cfg()
-    policy = tiny_policy(cfg, dim=DIM)
-    save_checkpoint(tmp_path / "ck" / "resume.pt", policy, lifelong={"memory_ids": ids[1:3]})
+    save_checkpoint(tmp_path / "ck" / "resume.pt", tiny_policy(cfg, dim=DIM), lifelong={"memory_ids": ids[1:3]})
     assert run_memory_ids(tmp_path / "ck" / "stage_00.pt") == sorted(ids[1:3])
     assert run_memory_ids(tmp_path / "elsewhere" / "stage_00.pt") is None
