@@ -8,7 +8,7 @@ Deployments (``prefect deployment run FLOW/DEPLOYMENT``):
 - ``lifelong/<suite>`` for the four suites: the full lifelong phase (protocol ``paper`` by default;
   ``--param protocol=cpu`` or ``smoke`` selects another), ER, the protocol's seeds.
 - ``lifelong/quickstart``: the embedded tiny default (protocol ``quickstart``: two libero_object
-  tasks, 3 demos each, 3 epochs, then a review), minutes on a laptop CPU.
+  tasks, 3 demos each, 3 epochs, then a review of both), minutes on a laptop CPU.
 - ``review/<suite>``: review + test of the suite's deployment scenarios against the recorded base
   checkpoint, on a cron schedule (default weekly, Sunday 04:00 UTC, *inactive* unless
   ``--schedules-active``: a scheduled review of a suite that was never trained would only fail).
@@ -62,7 +62,7 @@ def build_deployments(
         parameters={"suite": "libero_object", "protocol": "quickstart", "algorithm": "er", "review": True,
                     **runner_params},
         tags=["lifelong", "libero_object", "quickstart"],
-        description="Tiny end-to-end run (2 libero_object tasks, 3 demos each, 3 epochs, one review): minutes on a CPU.",
+        description="Tiny end-to-end run (2 libero_object tasks, 3 demos each, 3 epochs, a review of both): minutes on a CPU.",
     ))
     for suite in suites:
         deployments.append(review_flow.to_deployment(

@@ -49,9 +49,9 @@ generator would otherwise mix a 2-demo smoke file into a 30-demo paper run).
     nothing; it exercises every code path.
 
 ``quickstart``  (the ``lifelong/quickstart`` deployment: minutes on a laptop CPU)
-    Two libero_object tasks, 3 demos each, 3 epochs per stage, then a review of one scenario with
-    2 review rollouts and 2 test episodes (6 episodes of up to 280 steps, ~3 minutes here).  Shows
-    the whole pipeline end to end.
+    Two libero_object tasks, 3 demos each, 3 epochs per stage, then a review of both scenarios with
+    2 review rollouts and 2 + 2 test episodes each (12 episodes of up to 280 steps, two at a time:
+    ~3-4 minutes on an idle 2-core box).  Shows the whole pipeline end to end.
 """
 
 from __future__ import annotations
