@@ -91,6 +91,7 @@ def write_demo_files(directory: Path, n_files: int, demos_per_file: int, seed: i
 class ChildExit:
     exit: int | None
     signal: int | None
+    error: str | None = None  #: the child's traceback when its ingest raised
 
 
 class IngestWorker:
@@ -118,9 +119,11 @@ class IngestWorker:
         return int(self._ask({"cmd": "spawn", "uri": str(uri), "files": [str(f) for f in files], "stage": stage,
                               "write_batch": write_batch})["pid"])
 
-    def reap(self, pid: int) -> ChildExit:
+    def reap(self, pid: int, uri: str | Path | None = None) -> ChildExit:
         reply = self._ask({"cmd": "reap", "pid": pid})
-        return ChildExit(reply["exit"], reply["signal"])
+        error = Path(f"{uri}.pid{pid}.error") if uri is not None else None
+        return ChildExit(reply["exit"], reply["signal"],
+                         error.read_text() if error is not None and error.exists() else None)
 
     def kill(self, pid: int) -> None:
         try:
@@ -131,7 +134,7 @@ class IngestWorker:
     def run(self, uri, files, **kwargs) -> tuple[ChildExit, float]:
         """One uninterrupted ingest; (exit, seconds)."""
         start = time.perf_counter()
-        exit_ = self.reap(self.spawn(uri, files, **kwargs))
+        exit_ = self.reap(self.spawn(uri, files, **kwargs), uri)
         return exit_, time.perf_counter() - start
 
     def close(self) -> None:

@@ -10,7 +10,8 @@ Protocol: one JSON object per line on stdin, one JSON reply per line on stdout.
   {"cmd": "spawn", "uri": ..., "files": [...], "stage": 0, "write_batch": 2} -> {"pid": child}
   {"cmd": "reap", "pid": child} -> {"pid": child, "exit": code or null, "signal": sig or null}
   {"cmd": "quit"}
-A child writes ``<uri>.pid<pid>.json`` with its IngestReport figures when it finishes.
+A child writes ``<uri>.pid<pid>.json`` with its IngestReport figures when it finishes, or
+``<uri>.pid<pid>.error`` with the traceback when the ingest raised.
 """
 
 from __future__ import annotations
@@ -65,8 +66,10 @@ def main() -> None:
                 code = 0
                 try:
                     child(request)
-                except BaseException as exc:  # noqa: BLE001 - reported through the exit code
-                    print(f"ingest child failed: {type(exc).__name__}: {exc}", file=sys.stderr, flush=True)
+                except BaseException:  # noqa: BLE001 - reported through the exit code and a file
+                    import traceback
+
+                    Path(f"{request['uri']}.pid{os.getpid()}.error").write_text(traceback.format_exc())
                     code = 1
                 os._exit(code)
             print(json.dumps({"pid": pid}), flush=True)

@@ -35,14 +35,14 @@ def ingest_crash_drill(tmp_path, worker, *, kills: int, n_files: int, demos_per_
         # that the kills land at every phase (open, encode, frame append, commit, compaction).
         time.sleep(rng.uniform(0, 2.5 * full_seconds / kills))
         worker.kill(pid)
-        exit_ = worker.reap(pid)
+        exit_ = worker.reap(pid, uri)
         if exit_.signal == 9:
             n_kills += 1
             store = MemoryStore.open(uri) if uri.exists() else None
             committed = len(store.demo_ids()) if store is not None and store._has_tables() else 0
             mid_write += committed < len(wanted)
         else:
-            assert exit_.exit == 0, f"ingest child failed after {n_kills} kills: {exit_}"
+            assert exit_.exit == 0, f"ingest child failed after {n_kills} kills: {exit_.error or exit_}"
             finished_early += 1
     exit_, _ = worker.run(uri, files, write_batch=write_batch)  # the re-run after the last kill
     assert exit_.exit == 0, exit_
