@@ -115,6 +115,20 @@ def _float_tensor(name: str, array: np.ndarray, n: int, dim: int | None = None) 
     return out
 
 
+def _aug_tensor(name: str, array: np.ndarray | None, n: int, dim: int) -> Tensor | None:
+    if array is None:
+        return None
+    array = np.asarray(array)
+    if array.ndim != 3 or array.shape[0] != n or array.shape[2] != dim:
+        raise ValidationError(f"FrameArrays.{name} has shape {array.shape}, expected ({n}, n_aug, {dim})")
+    if array.shape[1] == 0:
+        return None
+    out = torch.from_numpy(np.ascontiguousarray(array, dtype=np.float32))
+    if not torch.isfinite(out).all():
+        raise ValidationError(f"FrameArrays.{name} contains NaN or inf")
+    return out
+
+
 def frame_weight_vector(
     demo_id: np.ndarray, frame_index: np.ndarray, demo_length: np.ndarray,
     weights: Mapping[str, np.ndarray] | None,
@@ -166,6 +180,16 @@ class WindowDataset(torch.utils.data.Dataset):
 
         self.agentview = _float_tensor("agentview", frames.agentview, n)
         self.eye_in_hand = _float_tensor("eye_in_hand", frames.eye_in_hand, n)
+        # Embeddings of augmented images (the store's n_aug variants per frame), sampled per step
+        # at training time; None when the store keeps none.
+        self.agentview_aug = _aug_tensor("agentview_aug", getattr(frames, "agentview_aug", None), n, self.agentview.shape[1])
+        self.eye_in_hand_aug = _aug_tensor(
+            "eye_in_hand_aug", getattr(frames, "eye_in_hand_aug", None), n, self.eye_in_hand.shape[1]
+        )
+        if (self.agentview_aug is None) != (self.eye_in_hand_aug is None) or (
+            self.agentview_aug is not None and self.agentview_aug.shape[1] != self.eye_in_hand_aug.shape[1]
+        ):
+            raise ValidationError("FrameArrays has augmented embeddings for one camera but not the other")
         fields = {k: getattr(frames, k, None) for k in PROPRIO_FIELD_DIMS}
         self.proprio = _float_tensor("proprio", proprio_vector(fields, self.proprio_keys), n)
         self.actions = _float_tensor("actions", frames.actions, n, 7)
@@ -210,18 +234,34 @@ class WindowDataset(torch.utils.data.Dataset):
         return [str(d) for d in self.demo_names]
 
     # ---- batches -----------------------------------------------------------------------------
-    def batch(self, indices: np.ndarray | Sequence[int]) -> Batch:
+    @property
+    def n_aug(self) -> int:
+        return 0 if self.agentview_aug is None else int(self.agentview_aug.shape[1])
+
+    def batch(self, indices: np.ndarray | Sequence[int], rng: np.random.Generator | None = None) -> Batch:
+        """The windows ``indices`` as a batch.  With ``rng`` and augmented embeddings in the store,
+        each (window, step, camera) independently takes the original or one of the ``n_aug``
+        augmented variants, uniformly (training-time augmentation); without ``rng`` the originals."""
         idx = torch.as_tensor(np.asarray(indices, dtype=np.int64))
         rows = self.window_rows[idx]  # (B, T)
         return {
-            "agentview": self.agentview[rows],
-            "eye_in_hand": self.eye_in_hand[rows],
+            "agentview": self._camera(self.agentview, self.agentview_aug, rows, rng),
+            "eye_in_hand": self._camera(self.eye_in_hand, self.eye_in_hand_aug, rows, rng),
             "proprio": self.proprio[rows],
             "language": self.language[self.demo_row[idx]],
             "actions": self.actions[rows],
             "weights": self.frame_weights[rows],
             "pad_mask": self.pad_mask[idx],
         }
+
+    def _camera(self, original: Tensor, augmented: Tensor | None, rows: Tensor, rng: np.random.Generator | None) -> Tensor:
+        out = original[rows]
+        if augmented is None or rng is None:
+            return out
+        variant = torch.from_numpy(rng.integers(0, augmented.shape[1] + 1, size=tuple(rows.shape)))
+        use = variant > 0
+        out[use] = augmented[rows[use], variant[use] - 1]
+        return out
 
     def __getitem__(self, i: int) -> Batch:
         return {k: v[0] for k, v in self.batch([int(i)]).items()}

@@ -87,7 +87,8 @@ def train_epochs(
     - ``memory``: when given and non-empty, every step also draws ``cfg.replay_batch_size`` windows
       from it (uniformly, with replacement) and hands them to ``rule`` as the replay batch.
     - ``on_epoch_end(epoch, mean_loss)`` runs after each epoch (1-based); returning True stops.
-    Randomness: batch order and replay draws from ``rng``, dropout from torch's global generator.
+    Randomness: batch order, replay draws and the choice among augmented embeddings (when the
+    store keeps ``n_aug`` variants per frame) from ``rng``; dropout from torch's global generator.
     """
     if weights is not None:
         dataset = dataset.with_weights(weights)
@@ -102,9 +103,11 @@ def train_epochs(
     for epoch in bar:
         losses: list[float] = []
         for indices in epoch_batches(len(dataset), cfg.batch_size, rng):
-            batch = dataset.batch(indices)
+            batch = dataset.batch(indices, rng=rng)
             memory_batch = (
-                memory.batch(sample_replay_indices(len(memory), cfg.replay_batch_size, rng)) if use_memory else None
+                memory.batch(sample_replay_indices(len(memory), cfg.replay_batch_size, rng), rng=rng)
+                if use_memory
+                else None
             )
             optimizer.zero_grad(set_to_none=True)
             loss = rule.backward(policy, batch, memory_batch)

@@ -225,3 +225,27 @@ def test_checkpoint_round_trip_and_refusals(tmp_path, frames):
     with pytest.raises(CheckpointError, match="does not exist"):
         load_policy(tmp_path / "missing.pt")
     assert not list(tmp_path.glob(".*tmp*"))
+
+
+def test_training_batches_sample_the_augmented_embeddings():
+    data = synthetic_frame_arrays([6, 6], np.random.default_rng(2), agentview_dim=DIM, eye_in_hand_dim=DIM)
+    n_aug = 2
+    aug_rng = np.random.default_rng(3)
+    data.agentview_aug = aug_rng.normal(size=(12, n_aug, DIM)).astype(np.float32)
+    data.eye_in_hand_aug = aug_rng.normal(size=(12, n_aug, DIM)).astype(np.float32)
+    ds = WindowDataset(data, 4)
+    assert ds.n_aug == 2
+    plain = ds.batch(np.arange(12))
+    np.testing.assert_array_equal(plain["agentview"][:, -1].numpy(), data.agentview)
+    augmented = ds.batch(np.arange(12), rng=np.random.default_rng(0))
+    rows = ds.window_rows.numpy()
+    candidates = np.concatenate([data.agentview[:, None], data.agentview_aug], axis=1)  # (N, 1 + n_aug, D)
+    # every slot is the original or one of its own frame's variants, and every variant occurs
+    match = (augmented["agentview"].numpy()[:, :, None, :] == candidates[rows]).all(-1)  # (B, T, 1 + n_aug)
+    assert match.any(-1).all()
+    assert match.any((0, 1)).all()
+    again = ds.batch(np.arange(12), rng=np.random.default_rng(0))
+    assert torch.equal(again["eye_in_hand"], augmented["eye_in_hand"])
+    data.eye_in_hand_aug = None
+    with pytest.raises(ValidationError, match="one camera"):
+        WindowDataset(data, 4)
