@@ -72,6 +72,7 @@ class GraspPlan:
     radius: float = 0.0  #: rim grasps: wall radius
     depth: float = 0.0  #: solid grasps: grip point below the object's top
     cost: float = 0.0  #: planning cost (collision overlap * 1e5 + preferences)
+    about_origin: bool = False  #: rim planned around the body origin (a handle skews the bounds)
 
 
 def rim_top(corners: np.ndarray, centre: np.ndarray, phi: float, radius: float) -> float:
@@ -87,13 +88,11 @@ def rim_top(corners: np.ndarray, centre: np.ndarray, phi: float, radius: float) 
 
 def _candidate_cost(obstacles, grip: np.ndarray, u: np.ndarray, opening: float) -> float:
     """Overlap volume of the hand at a grasp with the obstacles (fingers and palm)."""
-    v = np.array([-u[1], u[0], 0.0])
     cost = 0.0
     for side in (-1.0, 1.0):
         tip = grip + side * u * (opening / 2 + FINGER_HALF)
         cost += box_overlap(obstacles, tip, u, FINGER_HALF, FINGER_HALF * 1.5, grip[2] + FINGER_Z_LO, grip[2] + PALM_Z_LO)
     cost += box_overlap(obstacles, grip, u, PALM_HALF_U, PALM_HALF_V, grip[2] + PALM_Z_LO, grip[2] + PALM_Z_HI)
-    del v
     return cost
 
 
@@ -103,7 +102,6 @@ def surface_height(env, xy: np.ndarray, z_from: float, exclude_geoms: set[int]) 
     pnt = np.array([xy[0], xy[1], z_from], dtype=np.float64)
     vec = np.array([0.0, 0.0, -1.0])
     geomid = np.zeros(1, dtype=np.int32)
-    robot_root = set()
     for _ in range(12):
         dist = mujoco.mj_ray(model, data, pnt, vec, None, 1, -1, geomid)
         if dist < 0:
@@ -116,7 +114,6 @@ def surface_height(env, xy: np.ndarray, z_from: float, exclude_geoms: set[int]) 
         ):
             pnt = hit + vec * 1e-4
             continue
-        del robot_root
         return float(hit[2])
     return None
 
@@ -226,7 +223,7 @@ class PickPlaceExpert(ScriptedExpert):
                 cost += 0.05 * abs(yaw - cur)
                 cost += sum(1.0 for b in bad if abs(math.remainder(phi - b, 2 * math.pi)) < 0.5)
                 if best is None or cost < best[0]:
-                    best = (cost, GraspPlan(grip, yaw, True, centre, phi=phi, radius=radius))
+                    best = (cost, GraspPlan(grip, yaw, True, centre, phi=phi, radius=radius, about_origin=wide))
             assert best is not None
             return best[1]
         depth = float(np.clip(0.5 * height, 0.008, 0.03))
@@ -418,8 +415,7 @@ class PickPlaceExpert(ScriptedExpert):
         lo, hi = aabb(corners)
         centre = (lo + hi) / 2
         if plan.rim:
-            if float(np.linalg.norm(plan.centre[:2] - ((plan.centre[:2] * 0) + (lo + hi)[:2] / 2))) > 0.02:
-                # planned around the body origin (wide object): keep tracking the origin
+            if plan.about_origin:  # wide object: keep tracking the body origin
                 origin = body_pos(self.env, self.obj)
                 centre = np.array([origin[0], origin[1], centre[2]])
             d = np.array([math.cos(plan.phi), math.sin(plan.phi), 0.0])
@@ -430,7 +426,7 @@ class PickPlaceExpert(ScriptedExpert):
             pos = plan.pos + shift
             if plan.depth > 0:
                 pos[2] = hi[2] - plan.depth
-        return GraspPlan(pos, plan.yaw, plan.rim, centre, plan.phi, plan.radius, plan.depth)
+        return GraspPlan(pos, plan.yaw, plan.rim, centre, plan.phi, plan.radius, plan.depth, plan.cost, plan.about_origin)
 
     def transport_and_place(self) -> Iterator[np.ndarray]:
         ctx = self.ctx
