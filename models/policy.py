@@ -34,6 +34,7 @@ from pipeline.errors import ValidationError
 
 TOKENIZATIONS = ("modality", "concat")
 INFERENCE_MODES = ("mode", "sample")
+HEADS = ("gmm", "deterministic")
 
 
 def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
@@ -136,20 +137,28 @@ class GMMHead(nn.Module):
 
     def __init__(self, in_dim: int, cfg: PolicyConfig) -> None:
         super().__init__()
+        if cfg.head not in HEADS:
+            raise ValidationError(f"unknown policy head {cfg.head!r}; known: {HEADS}")
+        self.deterministic = cfg.head == "deterministic"
         layers: list[nn.Module] = []
         width = in_dim
         for _ in range(cfg.gmm_layers):
             layers += [nn.Linear(width, cfg.gmm_hidden), nn.ReLU()]
             width = cfg.gmm_hidden
         self.trunk = nn.Sequential(*layers)
-        self.modes, self.action_dim, self.min_std = cfg.gmm_modes, cfg.action_dim, cfg.gmm_min_std
+        self.modes = 1 if self.deterministic else cfg.gmm_modes
+        self.action_dim, self.min_std = cfg.action_dim, cfg.gmm_min_std
         self.means = nn.Linear(width, self.modes * self.action_dim)
-        self.scales = nn.Linear(width, self.modes * self.action_dim)
-        self.logits = nn.Linear(width, self.modes)
+        if not self.deterministic:
+            self.scales = nn.Linear(width, self.modes * self.action_dim)
+            self.logits = nn.Linear(width, self.modes)
 
     def forward(self, x: Tensor) -> GMM:
         h = self.trunk(x)
         shape = (*x.shape[:-1], self.modes, self.action_dim)
+        if self.deterministic:
+            means = torch.tanh(self.means(h)).view(shape)
+            return GMM(means=means, scales=torch.ones_like(means), logits=means.new_zeros(shape[:-1]))
         return GMM(
             means=torch.tanh(self.means(h)).view(shape),
             scales=(F.softplus(self.scales(h)) + self.min_std).view(shape),

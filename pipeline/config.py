@@ -137,6 +137,9 @@ class PolicyConfig:
     gmm_layers: int = 2
     gmm_modes: int = 5
     gmm_min_std: float = 1e-4
+    #: "gmm" (the paper's) or "deterministic": one tanh mean with a fixed unit std, so the NLL is
+    #: half the squared error plus a constant (an MSE head for comparison).
+    head: str = "gmm"
     action_dim: int = 7
     #: Inference: "mode" takes the mean of the most likely component, "sample" samples.
     inference: str = "mode"

@@ -249,3 +249,16 @@ def test_training_batches_sample_the_augmented_embeddings():
     data.eye_in_hand_aug = None
     with pytest.raises(ValidationError, match="one camera"):
         WindowDataset(data, 4)
+
+
+def test_deterministic_head_loss_is_half_the_squared_error(frames):
+    policy = tiny_policy(tiny_cfg(head="deterministic")).eval()
+    batch = WindowDataset(frames, 4).batch([3, 9, 16])
+    gmm = policy(batch)
+    assert gmm.means.shape[-2] == 1
+    valid = ~batch["pad_mask"]
+    sq = ((gmm.means[..., 0, :] - batch["actions"]) ** 2).sum(-1)
+    want = (0.5 * sq + 3.5 * math.log(2 * math.pi))[valid].mean()
+    assert policy.loss(batch).item() == pytest.approx(want.item(), rel=1e-5)
+    with pytest.raises(ValidationError, match="unknown policy head"):
+        tiny_policy(tiny_cfg(head="flow"))
