@@ -107,10 +107,11 @@ def test_rollout_smoke_real_env_encoder_policy(tmp_path):
     assert r.agentview_emb.shape == (3, encoder.dim) and r.agentview_emb.dtype == np.float32
     assert np.isfinite(r.agentview_emb).all()
     # The same encoder the memory would have used: the first frame equals encoding the reset image.
-    from pipeline.envs import LiberoEnv
+    from pipeline.rollout import _state
 
-    with LiberoEnv("libero_object", 0, msaa_samples=cfg.env.render_msaa_samples) as env:
-        first = encoder.encode(env.reset(30).agentview_rgb[None])[0]
+    env = _state().env  # the in-process worker's env, kept alive across episodes
+    assert env is not None and env.task.index == 0
+    first = encoder.encode(env.reset(30).agentview_rgb[None])[0]
     np.testing.assert_allclose(r.agentview_emb[0], first, rtol=1e-4, atol=1e-4)
     # The lifelong evaluator: success per task, from an in-memory policy.
     from pipeline.rollout import make_evaluator
