@@ -27,9 +27,20 @@ def _normalise(value: Any) -> Any:
     return json.loads(json.dumps(value, sort_keys=True, default=str))
 
 
+def _with_policy_defaults(arch: dict[str, Any]) -> dict[str, Any]:
+    """Fill PolicyConfig fields a checkpoint predates with their defaults (older checkpoints were
+    made with the default of every field added since)."""
+    import dataclasses
+
+    if "policy" not in arch:
+        return arch
+    defaults = {f.name: getattr(PolicyConfig(), f.name) for f in dataclasses.fields(PolicyConfig)}
+    return {**arch, "policy": {**defaults, **arch["policy"]}}
+
+
 def architecture_diff(expected: dict[str, Any], found: dict[str, Any]) -> list[str]:
     """Human-readable differences between two architecture dicts ('' if none)."""
-    a, b = _normalise(expected), _normalise(found)
+    a, b = _normalise(_with_policy_defaults(expected)), _normalise(_with_policy_defaults(found))
     diffs = []
     flat_a = {**{k: v for k, v in a.items() if k != "policy"}, **{f"policy.{k}": v for k, v in a.get("policy", {}).items()}}
     flat_b = {**{k: v for k, v in b.items() if k != "policy"}, **{f"policy.{k}": v for k, v in b.get("policy", {}).items()}}

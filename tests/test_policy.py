@@ -262,3 +262,13 @@ def test_deterministic_head_loss_is_half_the_squared_error(frames):
     assert policy.loss(batch).item() == pytest.approx(want.item(), rel=1e-5)
     with pytest.raises(ValidationError, match="unknown policy head"):
         tiny_policy(tiny_cfg(head="flow"))
+
+
+def test_checkpoint_predating_a_config_field_loads_with_its_default(tmp_path):
+    from pipeline.checkpoint import architecture_diff
+
+    policy = tiny_policy()
+    old = policy.architecture()
+    del old["policy"]["head"]  # a checkpoint written before PolicyConfig.head existed
+    assert architecture_diff(policy.architecture(), old) == []
+    assert architecture_diff(tiny_policy(tiny_cfg(head="deterministic")).architecture(), old)
