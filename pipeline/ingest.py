@@ -167,15 +167,6 @@ def _iter_demos(path: str):
     return iter_demo_file(path)
 
 
-def _count_demos(path: str) -> int | None:
-    try:
-        from pipeline.demos_hdf5 import read_demo_index
-
-        return len(read_demo_index(path))
-    except Exception:  # the progress total is cosmetic; reading errors surface in _iter_demos
-        return None
-
-
 def ingest_demo_files(
     paths: Sequence[str | os.PathLike],
     store: "MemoryStore",
@@ -197,7 +188,8 @@ def ingest_demo_files(
     Idempotent: a demo whose content hash is stored is skipped without encoding.  ``seed`` fixes
     each demo's paraphrased description (with its content hash); ``paraphraser`` is a
     ``pipeline.paraphrase`` provider name or object.  Encoders are checked against the store
-    before anything is read; each demo is validated before it is written.
+    before anything is read; every demo of every file is read and validated before anything is
+    encoded or written (one bad demo anywhere in ``paths`` writes nothing).
     """
     if not isinstance(stage, (int, np.integer)) or stage < 0:
         raise ValidationError(f"stage must be an int >= 0; got {stage!r}")
@@ -207,9 +199,11 @@ def ingest_demo_files(
                           image_encoder_id=image_encoder.encoder_id,
                           language_encoder_id=language_encoder.encoder_id)
     start = time.perf_counter()
+    # Every demo of every file is read and validated before anything is encoded or written: a bad
+    # demo anywhere in the input (truncated file, NaN actions, missing key) must write nothing,
+    # not the write batches of valid demos before it.
+    total = sum(1 for path in paths for _ in _iter_demos(str(path)))  # reading validates each demo
     present = store.content_hashes()
-    totals = [_count_demos(str(p)) for p in paths]
-    total = sum(totals) if all(t is not None for t in totals) else None
     bar = tqdm(total=total, desc=f"ingest stage {stage}", unit="demo", disable=not progress)
     pending: list["EncodedDemo"] = []
 
