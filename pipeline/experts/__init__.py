@@ -103,7 +103,7 @@ class SequenceExpert(ScriptedExpert):
 def _load_expert_modules() -> None:
     """Importing an expert module registers its experts (one import line per module)."""
     from pipeline.experts import pick_place  # noqa: F401
-    from pipeline.experts import articulated  # noqa: F401
+    from pipeline.experts import articulated, push  # noqa: F401
 
 
 def make_expert(env, rng: np.random.Generator, cfg: DemoConfig | None = None, *, max_steps: int | None = None):
