@@ -91,29 +91,51 @@ def content_cache_key(*file_params: str) -> Callable[[Any, dict[str, Any]], str]
 # ------------------------------------------------------------------------------------------------
 
 
-def retry_unless_our_error(_task: Any, _task_run: Any, state: Any) -> bool:
-    """Retry condition: retry anything except the project's own errors.
+#: Words in the message of an error raised while a simulator / GL context starts.
+_SIM_STARTUP_WORDS = ("egl", "opengl", "glfw", "osmesa", "framebuffer", "mujoco", "render", "context")
 
-    ``LifelongError``s (bad suite, missing file, wrong encoder, ...) are deterministic, so a retry
-    would only delay the Failed state and its clear message; a crashed renderer or an EGL/MuJoCo
-    start-up error is retried.
+
+def is_transient_sim_error(exc: BaseException) -> bool:
+    """Whether an exception looks like a flaky simulator or renderer start-up.
+
+    Yes for OpenGL/EGL/MuJoCo errors and for Runtime/OS errors that mention the renderer; no for
+    the project's own ``LifelongError``s (bad suite, missing file, wrong encoder: deterministic) and
+    for programming errors (TypeError, KeyError, ...), which a retry would only repeat, slowly.
     """
+    if isinstance(exc, LifelongError):
+        return False
+    module = type(exc).__module__.split(".")[0].lower()
+    if module in ("opengl", "mujoco", "robosuite", "glfw"):
+        return True
+    if isinstance(exc, (RuntimeError, OSError)):
+        text = f"{type(exc).__name__} {exc}".lower()
+        return any(word in text for word in _SIM_STARTUP_WORDS)
+    return False
+
+
+def retry_on_sim_startup(_task: Any, _task_run: Any, state: Any) -> bool:
+    """Prefect retry condition: retry only transient simulator start-up failures."""
     try:
         state.result()
-    except LifelongError:
-        return False
-    except Exception:  # noqa: BLE001 - anything else may be transient
-        return True
+    except Exception as exc:  # noqa: BLE001 - classified below
+        return is_transient_sim_error(exc)
     return False
 
 
 #: Task options for anything that starts a simulator (rendering contexts occasionally fail to start).
-SIM_RETRIES: dict[str, Any] = {"retries": 2, "retry_delay_seconds": 5, "retry_condition_fn": retry_unless_our_error}
+SIM_RETRIES: dict[str, Any] = {"retries": 2, "retry_delay_seconds": 5, "retry_condition_fn": retry_on_sim_startup}
 
 
 # ------------------------------------------------------------------------------------------------
 # Artifacts and progress
 # ------------------------------------------------------------------------------------------------
+
+
+def worker_name() -> str:
+    """``host:pid`` of the process running a task (shows where a mapped task ran)."""
+    import socket
+
+    return f"{socket.gethostname()}:{os.getpid()}"
 
 
 def markdown_table(rows: Sequence[dict[str, Any]], columns: Sequence[str] | None = None) -> str:

@@ -82,7 +82,8 @@ def generate_demos_flow(
 
 
 def summary_row(index: int, report: dict[str, Any]) -> dict[str, Any]:
-    """One artifact row per task: every scalar field of its report."""
+    """One artifact row per task: every scalar field of its task report (written, skipped, ...)."""
     row: dict[str, Any] = {"task": index}
-    row.update({k: v for k, v in report.items() if isinstance(v, (int, float, str, bool)) or v is None})
+    for part in report.get("tasks") or [report]:
+        row.update({k: v for k, v in part.items() if isinstance(v, (int, float, str, bool)) or v is None})
     return row

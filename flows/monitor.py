@@ -24,6 +24,7 @@ from flows.common import (
     flow_config,
     markdown_table,
     publish_markdown,
+    worker_name,
     write_json,
 )
 from flows.generate import task_indices
@@ -54,6 +55,7 @@ def evaluate_task(checkpoint: str, suite: str, task_index: int, init_states: lis
         "successes": [bool(r.success) for r in results],
         "lengths": [int(r.length) for r in results],
         "init_states": [int(i) for i in init_states],
+        "worker": worker_name(),
     }
 
 

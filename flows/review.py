@@ -27,6 +27,7 @@ from flows.common import (
     publish_markdown,
     publish_table,
     read_base_pointer,
+    worker_name,
 )
 from flows.generate import json_safe, task_indices
 from flows.runners import make_task_runner, run_mapped
@@ -49,7 +50,8 @@ def review_scenario_task(checkpoint: str, cfg: dict[str, Any], task_index: int, 
     store = MemoryStore.open(run_cfg.store.uri, create=False)
     results = review_run(checkpoint, store, run_cfg, tasks=[task_index], sweep=sweep, progress=False)
     return [
-        json_safe({**r.summary(), "result_dir": str(variant_dir(run_cfg.run_dir, r, sweep))}) for r in results
+        json_safe({**r.summary(), "result_dir": str(variant_dir(run_cfg.run_dir, r, sweep)), "worker": worker_name()})
+        for r in results
     ]
 
 

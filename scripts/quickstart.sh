@@ -31,6 +31,7 @@ PREFECT=$ROOT/.venv/bin/prefect
 
 SERVER_PID=""
 SERVE_PID=""
+RUN_PID=""
 stop_group() {  # stop a process group we started (setsid made the leader's pid its group id)
     local pid=$1 name=$2
     [ -n "$pid" ] && kill -0 "$pid" 2>/dev/null || return 0
@@ -40,6 +41,7 @@ stop_group() {  # stop a process group we started (setsid made the leader's pid 
     echo "quickstart: killed $name"
 }
 cleanup() {
+    [ -n "$RUN_PID" ] && kill -TERM "$RUN_PID" 2>/dev/null
     stop_group "$SERVE_PID" "serve (pid $SERVE_PID)"
     stop_group "$SERVER_PID" "Prefect server (pid $SERVER_PID)"
 }
@@ -75,9 +77,14 @@ for i in $(seq 1 180); do
 done
 
 echo "quickstart: prefect deployment run lifelong/quickstart --watch $*"
+# In the background + wait, so that a TERM/INT reaches the trap at once (bash runs traps only
+# between foreground commands).
 set +e
-"$PREFECT" deployment run lifelong/quickstart --watch "$@"
+"$PREFECT" deployment run lifelong/quickstart --watch "$@" &
+RUN_PID=$!
+wait "$RUN_PID"
 STATUS=$?
+RUN_PID=""
 set -e
 
 echo

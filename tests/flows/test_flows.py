@@ -219,3 +219,59 @@ def test_review_schedule_is_registered_through_the_client():
     assert review.parameters["suite"] == SUITE and review.parameters["protocol"] == "paper"
     assert quick.parameters["protocol"] == "quickstart" and quick.parameters["review"] is True
     assert not quick.schedules
+
+
+# ------------------------------------------------------------------------------------------------
+# Slow: the task runners that scale out, and real demo generation
+# ------------------------------------------------------------------------------------------------
+
+
+def this_worker() -> str:
+    from flows.common import worker_name
+
+    return worker_name()
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@pytest.mark.ci
+def test_review_flow_maps_scenarios_over_a_process_pool(trained):
+    root, files, overrides, out = trained
+    result = review_flow(suite=SUITE, protocol="smoke", overrides=overrides, tasks=[0, 1], task_runner="process",
+                         max_workers=2)
+    rows = result["results"]
+    assert [r["task"] for r in rows] == [0, 1]
+    workers = {r["worker"] for r in rows}
+    assert this_worker() not in workers and len(workers) == 2, workers
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@pytest.mark.ci
+def test_monitor_flow_on_a_dask_local_cluster_of_two_workers(trained):
+    root, files, overrides, out = trained
+    # 2 episodes per task: a different cache key from the default tests, so both tasks really run
+    result = monitor_flow(suite=SUITE, protocol="smoke", overrides=overrides, tasks=[0, 1], n_episodes=2,
+                          threshold=0.0, task_runner="dask", max_workers=2)
+    rows = result["results"]
+    assert [r["task"] for r in rows] == [0, 1] and all(len(r["successes"]) == 2 for r in rows)
+    workers = {r["worker"] for r in rows}
+    assert this_worker() not in workers and len(workers) == 2, workers
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@pytest.mark.ci
+def test_generate_demos_flow_records_real_demos_once(tmp_path):
+    from flows.generate import generate_demos_flow
+    from pipeline.demos_hdf5 import read_demo_index
+
+    overrides = {"tasks": [0], "demos": {"out_dir": str(tmp_path / "demos"), "n_demos_per_task": 1}}
+    first = generate_demos_flow(suite=SUITE, protocol="smoke", overrides=overrides)
+    (task_report,) = first["reports"][0]["tasks"]
+    assert task_report["written"] == 1 and task_report["n_demos"] == 1
+    assert len(read_demo_index(task_report["path"])) == 1
+    again = generate_demos_flow(suite=SUITE, protocol="smoke", overrides=overrides)
+    (rerun,) = again["reports"][0]["tasks"]
+    assert rerun["written"] == 0 and rerun["skipped"] == 1 and len(read_demo_index(rerun["path"])) == 1
+    assert artifacts_with_key_prefix("demos-libero-object-smoke%")
