@@ -209,7 +209,8 @@ def lora_reference(pretrained_checkpoint: str, store, suite: str, task: int, cfg
     try:
         with tempfile.TemporaryDirectory(prefix="rwla-lora-") as scratch:
             tests = run_episodes(
-                save_policy_module(tuned, meta, scratch), suite, scenario.task, list(scenario.test_init_states),
+                save_policy_module(tuned, {k: meta[k] for k in ("image_encoder_id", "algorithm") if k in meta}, scratch),
+                suite, scenario.task, list(scenario.test_init_states),
                 scenario.description, cfg, progress=progress, pool=pool,
                 image_encoder_id=getattr(store, "image_encoder_id", None),
             )  # fmt: skip

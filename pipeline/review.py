@@ -102,6 +102,7 @@ class ReviewData:
     gt_tasks: dict[str, str]  #: metric only: demo id -> ground-truth task
     base_tests: list[EpisodeResult] | None = None
     retrieval_path: str = "store"  #: "store" (LanceDB search of the store's M) or "run-memory"
+    image_encoder_id: str | None = None  #: the store's, checked against every rollout
     wall_s: float = 0.0
 
     @property
@@ -329,6 +330,7 @@ def collect_review(
         gt_tasks=gt,
         base_tests=base_tests,
         retrieval_path=retrieval_path,
+        image_encoder_id=enc_id,
         wall_s=time.perf_counter() - start,
     )
 
@@ -351,11 +353,16 @@ def adapt_and_test(
     seed = scenario_seed(cfg, scenario)
     t1 = time.perf_counter()
     adapted, losses = adapt_policy(base_policy, data.frames, weights, cfg, cfg.review.adapt_epochs, seed, progress)
+    if param_digest(base_policy) != start_digest:  # a guard: theta must survive every adaptation
+        raise RuntimeError(f"{scenario.task_name}: local adaptation modified the base policy theta")
     t2 = time.perf_counter()
-    source = save_policy_module(adapted, meta, scratch_dir)
+    # Workers only need the encoder id (checked again) and the algorithm name, not e.g. EWC's Fisher.
+    slim_meta = {k: meta[k] for k in ("image_encoder_id", "language_encoder_id", "algorithm") if k in meta}
+    source = save_policy_module(adapted, slim_meta, scratch_dir)
     tests = run_episodes(
         source, scenario.suite, scenario.task, list(scenario.test_init_states), scenario.description, cfg,
         progress=progress, pool=pool, language_emb=data.lang_emb,
+        image_encoder_id=data.image_encoder_id,
     )  # fmt: skip
     t3 = time.perf_counter()
     base_method, method = method_names(meta, cfg)
