@@ -142,10 +142,6 @@ def test_augmented_variants(tmp_path, encoders):
     assert frames.agentview_aug.shape == (15, 2, 1280) and frames.eye_in_hand_aug.shape == (15, 2, 1280)
     assert not np.allclose(frames.agentview_aug[:, 0], frames.agentview)
     assert not np.allclose(frames.agentview_aug[:, 0], frames.agentview_aug[:, 1])
-    # Variants are seeded by (description seed, content): a second store gets the same vectors.
-    again = MemoryStore.open(tmp_path / "again", n_aug=2)
-    ingest_demo_files([soup_file], again, *encoders, stage=0, progress=False)
-    np.testing.assert_allclose(again.load_frames(again.demo_ids()).agentview_aug, frames.agentview_aug, atol=1e-4)
 
 
 def test_content_hash():

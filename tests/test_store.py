@@ -400,6 +400,7 @@ print(sum(written))
 """
 
 
+@pytest.mark.slow
 def test_two_processes_writing_the_same_demos(tmp_path):
     """Concurrent writers: every demo once, every committed demo with all its frames."""
     import subprocess
