@@ -619,10 +619,18 @@ class MemoryStore:
         return before - self._frames().count_rows()
 
     def optimize(self) -> None:
-        """Compact the many small fragments per-demo appends leave (faster scans)."""
+        """Compact the many small fragments per-demo appends leave (faster scans).
+
+        A compaction that loses a commit race to another process's compaction is skipped: the
+        data is committed either way and the winner has compacted the table.
+        """
         if self._has_tables():
             for name in (FRAMES_TABLE, DEMOS_TABLE):
-                self._table(name).optimize()
+                try:
+                    self._table(name).optimize()
+                except RuntimeError as exc:
+                    if "commit conflict" not in str(exc).lower():
+                        raise
 
     # -- reading ---------------------------------------------------------------------------------
 
