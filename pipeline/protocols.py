@@ -62,10 +62,9 @@ from pathlib import Path
 from typing import Any, Callable
 
 from pipeline.config import RunConfig
-from pipeline.errors import UnknownNameError
+from pipeline.errors import UnknownNameError, UnknownSuiteError
 from pipeline.registry import Registry
 from pipeline.suites import SUITES
-from pipeline.errors import UnknownSuiteError
 
 PROTOCOLS: Registry[Callable[[str], RunConfig]] = Registry("protocol")
 
