@@ -337,8 +337,6 @@ def add_cli(subparsers: Any) -> argparse.ArgumentParser:
 
 
 def run_ingest_cli(args: argparse.Namespace) -> int:
-    import json
-
     from pipeline.protocols import config_from_args
     from store.memory import MemoryStore
 
@@ -350,6 +348,7 @@ def run_ingest_cli(args: argparse.Namespace) -> int:
         stage = args.stage if args.stage is not None else args.first_stage + i
         report = ingest_from_config([path], cfg, stage=stage, store=store)
         print(report.summary())
-    stats = store.stats()
-    print(json.dumps({k: v for k, v in stats.items()}, indent=2, default=str))
+    from store.cli import format_stats
+
+    print(format_stats(store.stats()))
     return 0
