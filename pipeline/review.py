@@ -296,6 +296,7 @@ def collect_review(
 ) -> ReviewData:
     """Steps 1-2 (and the base-policy tests of step 5): everything that does not depend on the variant."""
     start = time.perf_counter()
+    check_memory_not_empty(store, memory_ids, scenario.task_name)
     lang_emb = describe_language(scenario.description)
     enc_id = getattr(store, "image_encoder_id", None)
     episodes = run_episodes(
@@ -515,6 +516,15 @@ def run_memory_ids(checkpoint: str | os.PathLike) -> list[str] | None:
     state = load_checkpoint(resume).get("lifelong") or {}
     ids = state.get("memory_ids")
     return sorted(str(d) for d in ids) if ids is not None else None
+
+
+def check_memory_not_empty(store, memory_ids: Sequence[str] | None, what: str) -> None:
+    """Refuse a review whose memory M (the run's ``memory_ids``, else the store's flags) is empty,
+    before any rollout is spent on it."""
+    size = len(set(memory_ids)) if memory_ids is not None else store.memory_size()
+    if size == 0:
+        raise StoreError(f"{what}: the memory M to retrieve from is empty (store {getattr(store, 'uri', '?')!r}); "
+                         "train a lifelong run on the store first")
 
 
 def retrieve_from_memory(store, memory_ids: Sequence[str] | None, scene_emb: np.ndarray, lang_emb: np.ndarray,
