@@ -8,7 +8,7 @@ import time
 import numpy as np
 import pytest
 
-from conftest import demo_counts, report, snapshot, snapshot_differences, write_demo_files
+from drills import demo_counts, report, snapshot, snapshot_differences, write_demo_files
 from pipeline.demos_hdf5 import read_demo_file
 from pipeline.errors import StoreError
 from pipeline.ingest import demo_content_hash
