@@ -48,6 +48,7 @@ import numpy as np
 
 from pipeline.config import ReviewConfig, RunConfig
 from pipeline.errors import StoreError, ValidationError
+from pipeline.retrieval import gt_task_label, retrieval_accuracy
 from pipeline.rollout import (
     EpisodeResult,
     PolicySource,
@@ -218,18 +219,6 @@ def gt_tasks_of(store, demo_ids: Sequence[str]) -> dict[str, str]:
     return dict(zip(demo_ids, store.gt_tasks_for_metrics(list(demo_ids))))
 
 
-def is_task(gt_task: str, suite: str, task_name: str) -> bool:
-    """Whether a ``gt_task`` value names this task ("<task>" or "<suite>/<task>")."""
-    return gt_task in (task_name, f"{suite}/{task_name}")
-
-
-def retrieval_accuracy(gt_tasks: Sequence[str], suite: str, task_name: str) -> float:
-    """Fraction of retrieved demos whose ground-truth task is the deployment task (metric only)."""
-    if not gt_tasks:
-        return float("nan")
-    return float(np.mean([is_task(g, suite, task_name) for g in gt_tasks]))
-
-
 def per_demo_embeddings(frames, demo_ids: Sequence[str]) -> dict[str, np.ndarray]:
     """Agentview embeddings of each demo, in frame order, from FrameArrays."""
     ids = np.asarray(frames.demo_id).astype(str)
@@ -327,7 +316,7 @@ def collect_review(
         retrieved=retrieved,
         demo_embs=per_demo_embeddings(frames, ids),
         frames=frames,
-        retrieval_accuracy=retrieval_accuracy([gt[d] for d in ids], scenario.suite, scenario.task_name),
+        retrieval_accuracy=retrieval_accuracy([gt[d] for d in ids], gt_task_label(scenario.suite, scenario.task_name)),
         gt_tasks=gt,
         base_tests=base_tests,
         retrieval_path=retrieval_path,

@@ -13,13 +13,12 @@ from pipeline.config import RunConfig
 from pipeline.review import (
     ReviewResult,
     adapt_policy,
-    is_task,
     load_review_results,
     make_scenario,
     param_digest,
-    retrieval_accuracy,
     variant_configs,
 )
+from pipeline.retrieval import gt_task_label, retrieval_accuracy
 from tests.test_rollout import tiny_cfg, tiny_policy
 
 DIM = 12
@@ -109,8 +108,9 @@ def test_variant_configs_and_scenarios():
 
 
 def test_retrieval_accuracy_metric():
-    assert is_task("libero_object/t0", "libero_object", "t0") and is_task("t0", "libero_object", "t0")
-    assert retrieval_accuracy(["libero_object/t0", "libero_object/t1", "t0", "x"], "libero_object", "t0") == 0.5
+    # review scores retrieval with the store's one metric function on gt_task labels
+    label = gt_task_label("libero_object", "t0")
+    assert retrieval_accuracy([label, "libero_object/t1", label, "libero_goal/t0"], label) == 0.5
 
 
 def _record_short_demos(suite, task, inits, n_steps, encoder, lang_encoder, rng):
