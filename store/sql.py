@@ -7,8 +7,9 @@ Three independent layers keep a query read-only:
    ... are refused by statement type, not by a regex).
 2. DuckDB's serialized syntax tree (``json_serialize_sql``): every table reference must be
    ``demos``, ``frames`` or a CTE of the query (no quoted file paths, no other catalogs), table
-   functions must be in a short allowlist (no ``read_csv``/``read_parquet``/``glob``/...), and a
-   denylist of scalar functions that read files or the environment is refused.
+   functions must be in a short allowlist (no ``read_csv``/``read_parquet``/``glob``/...), query
+   nodes must be reading ones (no DELETE/INSERT/UPDATE inside a CTE), and a denylist of scalar
+   functions that read files or the environment is refused.
 3. The DuckDB connection runs with ``enable_external_access = false`` and a locked
    configuration, so even a construct the checks above missed cannot touch the file system.
 
@@ -35,6 +36,10 @@ TABLES = (DEMOS_TABLE, FRAMES_TABLE)
 
 #: Table functions a read-only query may use (they make rows, they read nothing).
 ALLOWED_TABLE_FUNCTIONS = frozenset({"range", "generate_series", "unnest"})
+
+#: Query nodes a read-only query may contain.  DuckDB accepts data-modifying CTEs
+#: (``WITH d AS (DELETE FROM demos RETURNING *) SELECT ...``), which parse as a SELECT statement.
+ALLOWED_QUERY_NODES = frozenset({"SELECT_NODE", "SET_OPERATION_NODE", "RECURSIVE_CTE_NODE", "CTE_NODE"})
 
 #: Scalar functions that read files, the environment or the settings of the process.
 DENIED_FUNCTIONS = frozenset({
@@ -80,7 +85,11 @@ def check_read_only(query: str) -> dict:
         raise ValidationError(f"SQL does not parse: {err}") from None
     if len(statements) != 1:
         raise ReadOnlyViolation(f"exactly one SQL statement is allowed; got {len(statements)}")
-    kind = statements[0].type
+    try:
+        kind = statements[0].type
+    except ValueError:  # a statement type the Python enum cannot name (e.g. UPDATE EXTENSIONS)
+        raise ReadOnlyViolation("only SELECT queries are allowed on the memory (read-only); got a statement "
+                                "of a type this DuckDB client cannot name") from None
     if kind != duckdb.StatementType.SELECT:
         raise ReadOnlyViolation(
             f"only SELECT queries are allowed on the memory (read-only); got a {kind.name} statement"
@@ -94,6 +103,9 @@ def check_read_only(query: str) -> dict:
     columns: set[str] | None = set()
     for node in _walk(tree):
         kind_ = node.get("type")
+        if isinstance(kind_, str) and kind_.endswith("_NODE") and kind_ not in ALLOWED_QUERY_NODES:
+            raise ReadOnlyViolation(f"only reading queries are allowed on the memory; the query contains a "
+                                    f"{kind_.removesuffix('_NODE').replace('_', ' ')}")
         if kind_ == "BASE_TABLE":
             name = str(node.get("table_name", "")).lower()
             if node.get("catalog_name") or node.get("schema_name"):
