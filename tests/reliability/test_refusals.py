@@ -3,58 +3,17 @@ memory at review time are refused with a clear error before any work, and nothin
 
 from __future__ import annotations
 
-import hashlib
 import time
 from pathlib import Path
 
 import numpy as np
 import pytest
 
-from drills import SUITE, report
+from drills import SUITE, DIM, report, synthetic_store, tiny_config
 from pipeline.checkpoint import load_policy, save_checkpoint
-from pipeline.config import PolicyConfig, RunConfig, TrainConfig
 from pipeline.errors import (CheckpointError, LifelongError, StoreError, UnknownNameError, UnknownSuiteError,
                              UnknownTaskError)
-from store.memory import EncodedDemo, MemoryStore
-
-DIM = 16
-
-
-def synthetic_store(uri: Path, n_stages: int = 2, per_stage: int = 3, seed: int = 0) -> MemoryStore:
-    """A real LanceDB store of random embeddings (learnable actions), ``n_stages`` arrival stages."""
-    rng = np.random.default_rng(seed)
-    store = MemoryStore.open(uri)
-    for stage in range(n_stages):
-        demos = []
-        for i in range(per_stage):
-            t = int(rng.integers(6, 10))
-            av = rng.normal(size=(t, DIM)).astype(np.float32)
-            joints = rng.normal(size=(t, 7))
-            demos.append(EncodedDemo(
-                content_hash=hashlib.sha256(f"{seed}/{stage}/{i}".encode()).hexdigest(),
-                description=f"task {stage} demo {i}", language_emb=rng.normal(size=384).astype(np.float32),
-                agentview_emb=av, eye_in_hand_emb=rng.normal(size=(t, DIM)).astype(np.float32),
-                joint_states=joints, gripper_states=rng.uniform(0, 0.04, (t, 2)), ee_pos=rng.normal(size=(t, 3)),
-                ee_ori=rng.normal(size=(t, 3)), actions=np.tanh(av[:, :7] + joints), stage=stage,
-                source_file=f"synthetic_{stage}.hdf5", source_demo=f"demo_{i}", suite=SUITE,
-                gt_task=f"{SUITE}/task_{stage}", image_encoder_id="synthetic-image",
-                language_encoder_id="synthetic-language"))
-        assert all(store.add_demos(demos))
-    return store
-
-
-def tiny_config(run_dir: Path, algorithm: str = "er", n_epochs: int = 2, seed: int = 5) -> RunConfig:
-    cfg = RunConfig(suite=SUITE, tasks=[0, 1], seed=seed, run_dir=str(run_dir))
-    cfg.policy = PolicyConfig(image_embed_dim=8, language_embed_dim=8, proprio_embed_dim=8, input_mlp_hidden=16,
-                              history=3, n_layers=1, n_heads=2, head_dim=4, mlp_dim=16, gmm_hidden=16,
-                              gmm_layers=1, gmm_modes=2)
-    cfg.train = TrainConfig(algorithm=algorithm, batch_size=8, replay_batch_size=4, n_epochs=n_epochs, eval_every=0,
-                            num_threads=1)
-    cfg.store.n_memory_per_stage = 2
-    cfg.review.n_workers = 1
-    cfg.review.n_review_rollouts = 2
-    return cfg
-
+from store.memory import MemoryStore
 
 def files_under(path: Path) -> list[str]:
     return sorted(str(p.relative_to(path)) for p in path.rglob("*") if p.is_file()) if path.exists() else []
