@@ -121,6 +121,10 @@ class IngestWorker:
         return int(self._ask({"cmd": "spawn", "uri": str(uri), "files": [str(f) for f in files], "stage": stage,
                               "write_batch": write_batch})["pid"])
 
+    def spawn_train(self, uri: str | Path, cfg) -> int:
+        """A forked child running ``run_lifelong(cfg, store at uri)`` (resuming if it can)."""
+        return int(self._ask({"cmd": "spawn", "task": "train", "uri": str(uri), "config": cfg.to_dict()})["pid"])
+
     def reap(self, pid: int, uri: str | Path | None = None) -> ChildExit:
         reply = self._ask({"cmd": "reap", "pid": pid})
         error = Path(f"{uri}.pid{pid}.error") if uri is not None else None

@@ -8,6 +8,8 @@ a store, so no LanceDB runtime thread exists at fork time.
 
 Protocol: one JSON object per line on stdin, one JSON reply per line on stdout.
   {"cmd": "spawn", "uri": ..., "files": [...], "stage": 0, "write_batch": 2} -> {"pid": child}
+  {"cmd": "spawn", "task": "train", "uri": ..., "config": RunConfig dict} -> {"pid": child}
+      (``pipeline.lifelong.run_lifelong`` on the store, resuming from the run dir's resume.pt)
   {"cmd": "reap", "pid": child} -> {"pid": child, "exit": code or null, "signal": sig or null}
   {"cmd": "quit"}
 A child writes ``<uri>.pid<pid>.json`` with its IngestReport figures when it finishes, or
@@ -33,6 +35,7 @@ torch.set_num_threads(1)
 
 from models.encoders import get_image_encoder, get_language_encoder  # noqa: E402
 from pipeline.ingest import ingest_demo_files  # noqa: E402
+import pipeline.lifelong  # noqa: E402,F401  (imported before forking, like the encoders)
 
 IMAGE = get_image_encoder("efficientnet-lite0", num_threads=1, batch_size=32)
 LANGUAGE = get_language_encoder(num_threads=1, batch_size=32)
@@ -45,6 +48,12 @@ def child(request: dict) -> None:
     from store.memory import MemoryStore
 
     store = MemoryStore.open(request["uri"])
+    if request.get("task") == "train":
+        from pipeline.config import RunConfig
+        from pipeline.lifelong import run_lifelong
+
+        run_lifelong(RunConfig.from_dict(request["config"]), store, progress=False)
+        return
     report = ingest_demo_files(request["files"], store, IMAGE, LANGUAGE, stage=int(request.get("stage", 0)),
                                seed=int(request.get("seed", 0)), write_batch=int(request.get("write_batch", 8)),
                                progress=False)
