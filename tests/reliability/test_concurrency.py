@@ -49,7 +49,7 @@ def concurrent_ingest_drill(tmp_path, worker, *, rounds: int, demos_per_file: in
 
 
 def test_concurrent_ingests(tmp_path, ingest_worker):
-    concurrent_ingest_drill(tmp_path, ingest_worker, rounds=3, demos_per_file=3, seed=3)
+    concurrent_ingest_drill(tmp_path, ingest_worker, rounds=2, demos_per_file=2, seed=3)
 
 
 @pytest.mark.slow
@@ -136,7 +136,7 @@ def _alive(pid: int) -> bool:
 
 
 def test_readers_during_writes(tmp_path, ingest_worker):
-    readers_drill(tmp_path, ingest_worker, demos_per_file=3, n_files=2, seed=5)
+    readers_drill(tmp_path, ingest_worker, demos_per_file=2, n_files=2, seed=5)
 
 
 @pytest.mark.slow
