@@ -317,7 +317,7 @@ def ingest_from_config(
 
 
 def add_cli(subparsers: Any) -> argparse.ArgumentParser:
-    from pipeline.protocols import add_config_arguments
+    from pipeline.protocols import add_config_arguments, add_store_argument
 
     parser = subparsers.add_parser(
         "ingest",
@@ -330,7 +330,7 @@ def add_cli(subparsers: Any) -> argparse.ArgumentParser:
     parser.add_argument("--stage", type=int, default=None,
                         help="arrival stage of every file (default: file i is stage first_stage + i)")
     parser.add_argument("--first-stage", type=int, default=0)
-    parser.add_argument("--store", default=None, help="memory store URI (default: the config's store.uri)")
+    add_store_argument(parser)
     add_config_arguments(parser)
     parser.set_defaults(func=run_ingest_cli)
     return parser

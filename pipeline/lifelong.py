@@ -334,7 +334,7 @@ def _check_resumable(state: dict[str, Any], cfg: RunConfig, stages: list[int], p
 def add_cli(subparsers) -> argparse.ArgumentParser:
     """``lifelong train``: the lifelong phase for one suite / algorithm / seed."""
     from pipeline.algos import ALGORITHMS
-    from pipeline.protocols import add_config_arguments
+    from pipeline.protocols import add_config_arguments, add_store_argument
 
     parser = subparsers.add_parser(
         "train",
@@ -345,7 +345,7 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--algorithm", choices=ALGORITHMS.names(), default=None, help="default: the config's")
     parser.add_argument("--seed", type=int, default=None)
     parser.add_argument("--run-dir", default=None, help="default: the config's run_dir")
-    parser.add_argument("--store-uri", default=None, help="LanceDB URI of the memory (default: the config's)")
+    add_store_argument(parser)
     parser.add_argument("--evaluate", action="store_true", help="evaluate success with real rollouts during training")
     parser.add_argument("--workers", type=int, default=0, help="rollout worker processes (0 = one per core)")
     parser.add_argument("--no-resume", action="store_true", help="start fresh even if run_dir has a checkpoint")
@@ -364,8 +364,8 @@ def train_config_from_args(args: argparse.Namespace) -> RunConfig:
         cfg.seed = args.seed
     if args.run_dir is not None:
         cfg.run_dir = args.run_dir
-    if args.store_uri is not None:
-        cfg.store.uri = args.store_uri
+    if args.store is not None:
+        cfg.store.uri = args.store
     return cfg
 
 

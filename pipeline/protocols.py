@@ -239,6 +239,11 @@ def add_config_arguments(parser: argparse.ArgumentParser, *, default_suite: str 
     group.add_argument("--root", default=".", help="directory the protocol's data/ and runs/ live in (default: .)")
 
 
+def add_store_argument(parser: argparse.ArgumentParser) -> None:
+    """``--store URI``: the memory a command reads or writes (every command spells it the same)."""
+    parser.add_argument("--store", default=None, help="memory store URI (default: the config's store.uri)")
+
+
 def parse_overrides(items: list[str]) -> dict[str, Any]:
     """``["train.n_epochs=3", "tasks=[0,1]"]`` -> ``{"train": {"n_epochs": 3}, "tasks": [0, 1]}``.
 

@@ -578,12 +578,12 @@ def review_run(
 
 def add_cli(subparsers) -> argparse.ArgumentParser:
     """``lifelong review``: review (adapt and test) deployment scenarios with a base checkpoint."""
-    from pipeline.protocols import add_config_arguments
+    from pipeline.protocols import add_config_arguments, add_store_argument
 
     parser = subparsers.add_parser("review", help="RWLA review: retrieval, selective weighting, local adaptation, tests")
     add_config_arguments(parser)
     parser.add_argument("--checkpoint", required=True, help="base policy checkpoint (theta) of the lifelong phase")
-    parser.add_argument("--store", default=None, help="memory store URI (default: the config's store.uri)")
+    add_store_argument(parser)
     parser.add_argument("--tasks", type=int, nargs="*", default=None, help="task indices (default: the config's tasks)")
     parser.add_argument("--sweep", default="none", choices=["none", "rula", "epochs", "sensitivity"])
     parser.add_argument("--no-progress", action="store_true")

@@ -67,14 +67,11 @@ def add_cli(subparsers: Any) -> argparse.ArgumentParser:
                                    description="Inspect the embedding memory.")
     commands = parser.add_subparsers(dest="memory_command", metavar="SUBCOMMAND", required=True)
 
-    def common(p: argparse.ArgumentParser) -> None:
-        p.add_argument("--store", default=None, help="memory store URI (default: the config's store.uri)")
-        try:
-            from pipeline.protocols import add_config_arguments
+    from pipeline.protocols import add_config_arguments, add_store_argument
 
-            add_config_arguments(p)
-        except ImportError:  # protocols not available: --store is then required in practice
-            pass
+    def common(p: argparse.ArgumentParser) -> None:
+        add_store_argument(p)
+        add_config_arguments(p)
 
     sql = commands.add_parser(
         "sql", help="read-only DuckDB SQL over the tables demos and frames",

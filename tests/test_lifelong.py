@@ -211,7 +211,7 @@ def test_train_cli_runs_and_resumes(store, tmp_path, capsys):
     cfg = tiny_config(tmp_path / "cli-run", "er")
     config_path = tmp_path / "cfg.json"
     config_path.write_text(cfg.to_json())
-    argv = ["train", "--config", str(config_path), "--store-uri", store.uri, "--run-dir", str(tmp_path / "cli-run"),
+    argv = ["train", "--config", str(config_path), "--store", store.uri, "--run-dir", str(tmp_path / "cli-run"),
             "--algorithm", "agem", "--seed", "9", "--no-progress"]
     assert main(argv) == 0
     out = capsys.readouterr().out
