@@ -350,10 +350,11 @@ class DrawerExpert(ScriptedExpert):
         self.bar = handle_geom(env, art, outward)
         self.along_bar = horizontal_perpendicular(outward)
         # per-demo variation: where along the bar the fingertips press, the tilt, the hover height
-        self._bar_shift = float(ctx.rng.uniform(-0.012, 0.012))
+        w = ctx.cfg.waypoint_jitter_m  # 5 mm by default: +-1.2 cm along the bar, 0-1 cm hover
+        self._bar_shift = float(ctx.rng.uniform(-2.4, 2.4)) * w
         self._tilt = self.tilt + float(ctx.rng.uniform(-0.08, 0.08))
-        self._hover = 0.012 + float(ctx.rng.uniform(0.0, 0.01))
-        self._stand_off = 0.05 + float(ctx.rng.uniform(0.0, 0.02))
+        self._hover = 0.012 + float(ctx.rng.uniform(0.0, 2.0)) * w
+        self._stand_off = 0.05 + float(ctx.rng.uniform(0.0, 4.0)) * w
 
     # -- geometry, re-read every step --------------------------------------------------------------
     def q(self) -> float:
@@ -603,7 +604,7 @@ class HingeExpert(ScriptedExpert):
         self.target_q = lo + (hi - lo) * float(ctx.rng.uniform(0.1, 0.3) if act else ctx.rng.uniform(0.4, 0.8))
         self.direction = art.sign if act else -art.sign
         self._radius_jitter = float(ctx.rng.uniform(-0.05, 0.05))
-        self._stand_off = 0.035 + float(ctx.rng.uniform(0.0, 0.015))
+        self._stand_off = 0.035 + float(ctx.rng.uniform(0.0, 3.0)) * ctx.cfg.waypoint_jitter_m
 
     def q(self) -> float:
         return joint_qpos(self.env, self.art)

@@ -97,9 +97,10 @@ class PushExpert(ScriptedExpert):
         self.obj = pred.subject
         self.region = pred.target
         # aim inside the region, a little off its centre per demo
-        self._goal_offset = np.concatenate([ctx.rng.uniform(-0.01, 0.01, 2), [0.0]])
+        w = ctx.cfg.waypoint_jitter_m
+        self._goal_offset = np.concatenate([ctx.rng.uniform(-2.0, 2.0, 2) * w, [0.0]])
         self._hand_angle = 0.0
-        self._stand_off = 0.015 + float(ctx.rng.uniform(0.0, 0.01))
+        self._stand_off = 0.015 + float(ctx.rng.uniform(0.0, 2.0)) * w
 
     def bounds(self) -> tuple[np.ndarray, np.ndarray]:
         return aabb(object_corners(self.env, self.obj))
