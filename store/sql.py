@@ -14,7 +14,8 @@ Three independent layers keep a query read-only:
    configuration, so even a construct the checks above missed cannot touch the file system.
 
 The tables are handed to DuckDB as Arrow tables of committed rows only (frames that a demos row
-names), projected to the columns the query uses when it has no ``*``.
+names), read as one consistent snapshot (``committed_snapshot``), projected to the columns the
+query uses when it has no ``*``.
 """
 
 from __future__ import annotations
@@ -25,6 +26,7 @@ from typing import TYPE_CHECKING, Any
 
 import duckdb
 import pyarrow as pa
+import pyarrow.compute as pc
 
 from pipeline.errors import ReadOnlyViolation, ValidationError
 from store.schema import DEMOS_TABLE, FRAMES_TABLE
@@ -154,15 +156,38 @@ def run_sql_arrow(store: "MemoryStore", query: str) -> pa.Table:
         return _execute(store, query, refs["tables"], None)
 
 
+def committed_snapshot(store: "MemoryStore", wanted: dict[str, list[str] | None]) -> dict[str, pa.Table]:
+    """The tables named in ``wanted`` (name -> columns, None = all) as of one moment.
+
+    The demos rows are read once, first; frames are read after them and kept only where those
+    rows name their write id.  A frame is written before its demos row, so every demo of the
+    snapshot has all its frames and no frame lacks its demo, even while an ingest appends.
+    """
+    demo_columns = wanted.get(DEMOS_TABLE) or store._table(DEMOS_TABLE).schema.names
+    demos = store._table(DEMOS_TABLE).search().select(sorted({*demo_columns, "write_id"})).limit(None).to_arrow()
+    out = {}
+    if DEMOS_TABLE in wanted:
+        out[DEMOS_TABLE] = demos.select(list(demo_columns))
+    if FRAMES_TABLE in wanted:
+        frame_columns = wanted[FRAMES_TABLE] or store._table(FRAMES_TABLE).schema.names
+        frames = (store._table(FRAMES_TABLE).search().select(sorted({*frame_columns, "write_id"}))
+                  .limit(None).to_arrow())
+        committed = pc.is_in(frames["write_id"], value_set=demos["write_id"].combine_chunks())
+        out[FRAMES_TABLE] = frames.filter(committed).select(list(frame_columns))
+    return out
+
+
 def _execute(store: "MemoryStore", query: str, tables: set[str], columns: set[str] | None) -> pa.Table:
     con = _connection()
     try:
+        wanted: dict[str, list[str] | None] = {}
         for name in sorted(tables):
             schema_names = store._table(name).schema.names
-            wanted = None
+            wanted[name] = None
             if columns is not None:
-                wanted = [c for c in schema_names if c in columns] or schema_names[:1]
-            con.register(name, store.arrow_table(name, wanted))
+                wanted[name] = [c for c in schema_names if c in columns] or schema_names[:1]
+        for name, table in committed_snapshot(store, wanted).items():
+            con.register(name, table)
         relation = con.sql(query)
         return relation.to_arrow_table() if hasattr(relation, "to_arrow_table") else relation.arrow()
     except duckdb.PermissionException as err:
