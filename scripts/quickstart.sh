@@ -97,6 +97,10 @@ echo "quickstart: results (default parameters) under $ROOT/runs/quickstart/liber
 echo "  base checkpoint  runs/quickstart/libero_object/er/seed1/base.json"
 echo "  review report    runs/quickstart/libero_object/er/seed1/report/report.md"
 echo "  demos / memory   data/quickstart/demos, data/quickstart/memory"
+if [ "$STATUS" = 0 ] && [ -d "$ROOT/data/quickstart/memory" ]; then
+    echo "quickstart: the memory (lifelong memory stats --protocol quickstart):"
+    "$ROOT/.venv/bin/lifelong" memory stats --protocol quickstart --root "$ROOT" || STATUS=$?
+fi
 echo "quickstart: the report is the artifact 'review-libero-object-quickstart-seed1-report' in the UI:"
 echo "  http://127.0.0.1:$PORT  (Runs -> the lifelong run -> Artifacts); the server stops when this script ends:"
 echo "  run with LIFELONG_KEEP_SERVING=1 to keep it up, or later: PREFECT_HOME=$PREFECT_HOME .venv/bin/prefect server start"
