@@ -6,7 +6,9 @@ insert-if-absent merge on ``content_hash``.  The ``demos`` row is the commit mar
 goes through ``demos`` and reads only frames whose (demo_id, write_id) a ``demos`` row names, so
 frames of a write that crashed before its commit are never visible.  Such orphans are deleted by
 ``clean_orphans`` (called on open and on every ingest), after a grace period that protects a
-concurrent writer whose commit is still on its way.
+concurrent writer whose commit is still on its way.  Writers of one local store hold an OS file
+lock (``<uri>/.writer.lock``) from the content-hash check to the commit, because LanceDB's
+insert-if-absent merge does not conflict with a concurrent one (two processes would both insert).
 
 Validation happens before anything is written: shapes, widths against the table, NaN/inf,
 missing fields, encoder ids against the table (``ValidationError`` / ``EncoderMismatchError``).
@@ -19,7 +21,9 @@ Nothing here reads ``gt_task`` except the metrics (``gt_tasks_for_metrics``,
 
 from __future__ import annotations
 
+import contextlib
 import datetime as _dt
+import fcntl
 import os
 import re
 import time
@@ -524,6 +528,28 @@ class MemoryStore:
         first = {}
         for i, demo in enumerate(demos):
             first.setdefault(demo.content_hash, i)
+        with self._writer_lock():
+            return self._add_new_demos(demos, first)
+
+    @contextlib.contextmanager
+    def _writer_lock(self):
+        """Serialise the writers of one local store across processes with an OS file lock (the
+        kernel releases it when its holder dies, kill -9 included).  LanceDB's insert-if-absent
+        merge does not conflict with a concurrent one, so two processes writing the same demo
+        would otherwise both insert its row.  Object-store URIs have no such lock."""
+        if "://" in self.uri:
+            yield
+            return
+        Path(self.uri).mkdir(parents=True, exist_ok=True)
+        with open(Path(self.uri) / ".writer.lock", "a") as handle:
+            fcntl.flock(handle, fcntl.LOCK_EX)
+            try:
+                self.refresh()  # see what the previous holder committed
+                yield
+            finally:
+                fcntl.flock(handle, fcntl.LOCK_UN)
+
+    def _add_new_demos(self, demos: list[EncodedDemo], first: dict[str, int]) -> list[bool]:
         present = self.content_hashes() if self._has_tables() else set()
         todo = [d for i, d in enumerate(demos)
                 if first[d.content_hash] == i and d.content_hash not in present]
