@@ -34,7 +34,11 @@ def concurrent_ingest_drill(tmp_path, worker, *, rounds: int, demos_per_file: in
         rows, distinct, _ = demo_counts(store)
         totals["lost"] += len(wanted - set(store.demo_ids()))
         totals["duplicates"] += rows - distinct
-        totals["mismatches"] += len(snapshot_differences(reference, snapshot(store)))
+        try:
+            totals["mismatches"] += len(snapshot_differences(reference, snapshot(store)))
+        except StoreError as exc:  # e.g. a duplicated demo row: its frames counted twice
+            totals["mismatches"] += 1
+            print(f"  round {r}: {exc}")
         added = [set(__import__("json").loads(p.read_text())["added_ids"])
                  for p in sorted(tmp_path.glob(f"round{r}.pid*.json"))]
         totals["overlap_demos"] += demos_per_file
