@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import atexit
 import contextlib
+import hashlib
 import io
 import logging
 import os
@@ -122,6 +123,30 @@ def _register_atexit_close() -> None:
     if not _ATEXIT_REGISTERED:
         atexit.register(_close_open_envs)
         _ATEXIT_REGISTERED = True
+
+
+def fixture_layout_seed(task: TaskInfo, init_state_index: int) -> int:
+    """The seed of the fixture layout LIBERO samples at every reset, fixed per (task, init state).
+
+    LIBERO's ``_reset_internal`` places the fixtures (cabinets, stoves, racks) with placement
+    samplers that draw from numpy's *global* RNG and writes them into the model, not the sim
+    state, so an init state alone does not fix where they stand (they move ~1 cm between resets).
+    Seeding that draw from the task and init-state index makes ``reset(i)`` reproducible across
+    processes and runs, for demos and rollouts alike.
+    """
+    digest = hashlib.sha256(f"{task.suite}/{task.name}/{init_state_index}".encode()).digest()
+    return int.from_bytes(digest[:4], "little")
+
+
+@contextlib.contextmanager
+def _global_numpy_seed(seed: int):
+    """Seed numpy's global RNG for a block and restore the caller's RNG state afterwards."""
+    saved = np.random.get_state()
+    np.random.seed(seed)
+    try:
+        yield
+    finally:
+        np.random.set_state(saved)
 
 
 class LiberoEnv:
@@ -235,7 +260,9 @@ class LiberoEnv:
         self._check_open()
         state = get_init_state(self.task, init_state_index)
         self._set_observables_enabled(False)
-        with contextlib.redirect_stdout(io.StringIO()):
+        with contextlib.redirect_stdout(io.StringIO()), _global_numpy_seed(
+            fixture_layout_seed(self.task, init_state_index)
+        ):
             self.raw.reset()
         # The gripper's command integrator (PandaGripper.current_action) lives on the gripper
         # model, which only a hard reset rebuilds; zero it so a reset is history-free like one.

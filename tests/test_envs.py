@@ -95,3 +95,26 @@ def test_env_without_cameras_is_deterministic_and_matches_camera_env(camera_env)
     for a in actions:
         camera_env.step(a)
     np.testing.assert_allclose(camera_env.get_sim_state(), bare_state, atol=1e-9)
+
+
+@pytest.mark.sim
+def test_fixture_layout_is_fixed_per_init_state_and_leaves_numpy_rng_alone():
+    """LIBERO samples fixture poses from numpy's global RNG at reset; ours are fixed per init state."""
+    def layout(env):
+        model = env.sim.model
+        return np.array(model.body_pos).copy(), np.array(model.body_quat).copy()
+
+    np.random.seed(123)
+    with LiberoEnv("libero_goal", 0, cameras=False) as first, LiberoEnv("libero_goal", 0, cameras=False) as second:
+        state_before = np.random.get_state()[1].copy()
+        first.reset(1)
+        # the caller's global RNG is restored after the seeded fixture draw
+        np.testing.assert_array_equal(np.random.get_state()[1], state_before)
+        np.random.rand(5)  # and a caller's own draws must not change the layout
+        second.reset(1)
+        np.testing.assert_array_equal(layout(first)[0], layout(second)[0])
+        np.testing.assert_array_equal(layout(first)[1], layout(second)[1])
+        np.testing.assert_array_equal(first.get_sim_state(), second.get_sim_state())
+        before = layout(first)[0]
+        first.reset(2)  # another init state gets its own layout
+        assert not np.array_equal(layout(first)[0], before)
