@@ -17,11 +17,3 @@ def ingest_worker():
     worker = IngestWorker()
     yield worker
     worker.close()
-
-
-@pytest.fixture(scope="session")
-def encoders():
-    from models.encoders import get_image_encoder, get_language_encoder
-
-    return (get_image_encoder("efficientnet-lite0", num_threads=1, batch_size=32),
-            get_language_encoder(num_threads=1, batch_size=32))

@@ -48,26 +48,28 @@ def store_state(store: MemoryStore) -> tuple:
     return (*demo_counts(store), store._demos().version, store._frames().version)
 
 
-class FakeWidthEncoder:
-    """A real encoder whose vectors are cut to ``width`` (claims the real id and dim): a broken or
-    mislabelled encoder the store must not accept."""
+class IdOnlyEncoder:
+    """Stands for a real encoder (its id and width, read from the store the real encoders filled)
+    and fails the drill if anything is encoded: every bad input must be refused before encoding."""
 
-    def __init__(self, inner, width: int) -> None:
-        self.inner, self.width = inner, width
-        self.encoder_id, self.dim = inner.encoder_id, inner.dim
-
-    def encode(self, x):
-        return self.inner.encode(x)[:, : self.width]
-
-
-class PosingEncoder:
-    def __init__(self, inner, encoder_id: str, dim: int | None = None) -> None:
-        self.inner, self.encoder_id, self.dim = inner, encoder_id, dim or inner.dim
-        self.calls = 0
+    def __init__(self, encoder_id: str, dim: int) -> None:
+        self.encoder_id, self.dim, self.calls = encoder_id, dim, 0
 
     def encode(self, x):
         self.calls += 1
-        return self.inner.encode(x)
+        raise AssertionError(f"{self.encoder_id}: bad input reached the encoder")
+
+
+class WrongWidthEncoder(IdOnlyEncoder):
+    """A mislabelled encoder: claims the table's id and width, returns ``width``-d vectors."""
+
+    def __init__(self, encoder_id: str, dim: int, width: int) -> None:
+        super().__init__(encoder_id, dim)
+        self.width = width
+
+    def encode(self, x):
+        self.calls += 1
+        return np.ones((len(x), self.width), np.float32)
 
 
 def edited_copy(src: Path, dst: Path, edit) -> Path:
@@ -83,14 +85,17 @@ def replace_dataset(group, name: str, fn) -> None:
     group.create_dataset(name, data=fn(value))
 
 
-def bad_input_drill(tmp_path, encoders, *, n_truncations: int, seed: int) -> dict:
-    image_encoder, language_encoder = encoders
+def bad_input_drill(tmp_path, worker, *, n_truncations: int, seed: int) -> dict:
     start = time.perf_counter()
     tally = Tally()
     rng = np.random.default_rng(seed)
     good_files = write_demo_files(tmp_path / "good", 1, 2, seed=seed)
-    store = MemoryStore.open(tmp_path / "memory")
-    ingest_demo_files(good_files, store, image_encoder, language_encoder, stage=0, progress=False)
+    exit_, _ = worker.run(tmp_path / "memory", good_files)  # the real encoders fill the store
+    assert exit_.exit == 0, exit_.error
+    store = MemoryStore.open(tmp_path / "memory", create=False)
+    dims = store.dims()
+    image_encoder = IdOnlyEncoder(store.image_encoder_id, dims["agentview"])
+    language_encoder = IdOnlyEncoder(store.language_encoder_id, dims["language"])
     before = store_state(store)
 
     def unchanged() -> bool:
@@ -134,7 +139,9 @@ def bad_input_drill(tmp_path, encoders, *, n_truncations: int, seed: int) -> dic
 
     # Embedding widths: an encoder giving other widths than the table's; EncodedDemos of wrong widths.
     tally.expect("wrong embedding dims (encoder)", ValidationError, "agentview_emb",
-                 ingest([src], image=FakeWidthEncoder(image_encoder, 640)), unchanged)
+                 ingest([src], image=WrongWidthEncoder(image_encoder.encoder_id, image_encoder.dim, 640),
+                        language=WrongWidthEncoder(language_encoder.encoder_id, language_encoder.dim,
+                                                   language_encoder.dim)), unchanged)
     template = store.load_frames(store.demo_ids()[:1])
     row = store.demos_frame().iloc[0]
 
@@ -159,11 +166,12 @@ def bad_input_drill(tmp_path, encoders, *, n_truncations: int, seed: int) -> dic
 
     # Encoder ids that do not match the table: refused before any encoding.
     for which in ("image", "language"):
-        posing = PosingEncoder(image_encoder if which == "image" else language_encoder, f"other-{which}-encoder/v2")
+        real = image_encoder if which == "image" else language_encoder
+        posing = IdOnlyEncoder(f"other-{which}-encoder/v2", real.dim)
         encs = (posing, language_encoder) if which == "image" else (image_encoder, posing)
         tally.expect("encoder id mismatch", EncoderMismatchError, f"other-{which}-encoder/v2",
                      ingest([src], *encs), unchanged)
-        assert posing.calls == 0
+    assert image_encoder.calls == language_encoder.calls == 0  # nothing bad was ever encoded
     tally.expect("encoder id mismatch", EncoderMismatchError, "r3m",
                  lambda: store.add_demo(encoded(image_encoder_id="r3m-resnet18/abc")), unchanged)
 
@@ -175,11 +183,11 @@ def bad_input_drill(tmp_path, encoders, *, n_truncations: int, seed: int) -> dic
     return figures
 
 
-def test_bad_input_is_refused_and_writes_nothing(tmp_path, encoders):
-    bad_input_drill(tmp_path, encoders, n_truncations=10, seed=7)
+def test_bad_input_is_refused_and_writes_nothing(tmp_path, ingest_worker):
+    bad_input_drill(tmp_path, ingest_worker, n_truncations=10, seed=7)
 
 
 @pytest.mark.slow
-def test_bad_input_full(tmp_path, encoders):
-    figures = bad_input_drill(tmp_path, encoders, n_truncations=60, seed=8)
+def test_bad_input_full(tmp_path, ingest_worker):
+    figures = bad_input_drill(tmp_path, ingest_worker, n_truncations=60, seed=8)
     assert figures["truncation_offsets"] >= 50

@@ -1,7 +1,7 @@
 """Drill: the same config and seed give identical tables and metrics (CPU).  The same demo files
-are ingested twice (once in a forked worker, once in this process, both with the real encoders)
-and a tiny lifelong run is trained on each store: store contents, weights, loss curves, memory M
-and the arrival streams must be bit-identical."""
+are ingested twice (two separate ingest processes, real encoders, one stage per file) and a tiny
+lifelong run is trained on each store: store contents, weights, loss curves, memory M and the
+arrival streams must be bit-identical."""
 
 from __future__ import annotations
 
@@ -12,20 +12,17 @@ import torch
 
 from drills import report, snapshot, snapshot_differences, tiny_config, write_demo_files
 from pipeline.checkpoint import load_checkpoint
-from pipeline.ingest import arrival_stream, ingest_demo_files
+from pipeline.ingest import arrival_stream
 from pipeline.lifelong import run_lifelong
 from store.memory import MemoryStore
 
 
-def determinism_drill(tmp_path, worker, encoders, *, demos_per_file: int, seed: int, algorithm: str = "er") -> dict:
+def determinism_drill(tmp_path, worker, *, demos_per_file: int, seed: int, algorithm: str = "er") -> dict:
     start = time.perf_counter()
     files = write_demo_files(tmp_path / "demos", 2, demos_per_file, seed=seed)
-    exits = [worker.run(tmp_path / "a", [f], stage=s)[0] for s, f in enumerate(files)]
+    exits = [worker.run(tmp_path / name, [f], stage=s)[0] for name in ("a", "b") for s, f in enumerate(files)]
     assert all(e.exit == 0 for e in exits), [e.error for e in exits]
-    store_b = MemoryStore.open(tmp_path / "b")
-    for s, f in enumerate(files):
-        ingest_demo_files([f], store_b, *encoders, stage=s, progress=False)
-    store_a = MemoryStore.open(tmp_path / "a", create=False)
+    store_a, store_b = (MemoryStore.open(tmp_path / name, create=False) for name in ("a", "b"))
     table_diffs = snapshot_differences(snapshot(store_a), snapshot(store_b))
     streams_equal = all(arrival_stream(store_a, s, seed) == arrival_stream(store_b, s, seed) for s in (0, 1))
 
@@ -50,11 +47,11 @@ def determinism_drill(tmp_path, worker, encoders, *, demos_per_file: int, seed: 
     return figures
 
 
-def test_same_config_and_seed_give_identical_tables_and_metrics(tmp_path, ingest_worker, encoders):
-    determinism_drill(tmp_path, ingest_worker, encoders, demos_per_file=2, seed=21)
+def test_same_config_and_seed_give_identical_tables_and_metrics(tmp_path, ingest_worker):
+    determinism_drill(tmp_path, ingest_worker, demos_per_file=2, seed=21)
 
 
 @pytest.mark.slow
 @pytest.mark.parametrize("algorithm", ["er", "packnet"])
-def test_determinism_full(tmp_path, ingest_worker, encoders, algorithm):
-    determinism_drill(tmp_path, ingest_worker, encoders, demos_per_file=6, seed=22, algorithm=algorithm)
+def test_determinism_full(tmp_path, ingest_worker, algorithm):
+    determinism_drill(tmp_path, ingest_worker, demos_per_file=6, seed=22, algorithm=algorithm)

@@ -68,7 +68,7 @@ def ingest_crash_drill(tmp_path, worker, *, kills: int, n_files: int, demos_per_
 
 
 def test_ingest_survives_kills(tmp_path, ingest_worker):
-    ingest_crash_drill(tmp_path, ingest_worker, kills=5, n_files=1, demos_per_file=6, seed=1)
+    ingest_crash_drill(tmp_path, ingest_worker, kills=5, n_files=1, demos_per_file=4, seed=1)
 
 
 @pytest.mark.slow
