@@ -1,6 +1,6 @@
 """Run the reliability drills (tests/reliability) at full counts and print the figures table.
 
-    .venv/bin/python benchmarks/reliability_drills.py            # full counts (~15-25 min on 2 cores)
+    .venv/bin/python benchmarks/reliability_drills.py            # full counts (~30 min on 2 loaded cores)
     .venv/bin/python benchmarks/reliability_drills.py --ci       # the default-suite counts
     .venv/bin/python benchmarks/reliability_drills.py --no-sim   # without the real-sim generation drill
 

@@ -78,7 +78,8 @@ def generation_crash_drill(tmp_path, *, n_demos: int, kills: int) -> dict:
     same_inits = [d.init_state_index for d in ours] == [d.init_state_index for d in theirs]
     mismatched = sum(not np.array_equal(getattr(a, n), getattr(b, n)) for a, b in zip(ours, theirs) for n in ARRAYS
                      if getattr(a, n) is not None or getattr(b, n) is not None)
-    figures = report("generation-crash", kills=n_kills, demos=len(ours), demos_expected=n_demos,
+    survived = n_kills if (mismatched == 0 and same_inits and len(ours) == n_demos) else 0
+    figures = report("generation-crash", kills=n_kills, survived=survived, demos=len(ours), demos_expected=n_demos,
                      resumed_skipped=resumed.skipped, resumed_written=resumed.written,
                      same_init_states=int(same_inits), arrays_mismatched=mismatched,
                      reference_s=reference_s, seconds=time.perf_counter() - start)
