@@ -10,17 +10,17 @@ from __future__ import annotations
 from typing import Any, Callable, ClassVar
 
 import numpy as np
-from torch import Tensor, nn
+from torch import nn
 
 from pipeline.config import TrainConfig
-from pipeline.data import Batch, WindowDataset
+from pipeline.data import WindowDataset
 from pipeline.registry import Registry
-from pipeline.train import TrainResult, train_epochs
+from pipeline.train import PlainStep, TrainResult, train_epochs
 
 ALGORITHMS: Registry[type["Algorithm"]] = Registry("algorithm")
 
 
-class Algorithm:
+class Algorithm(PlainStep):
     #: Replay batches from the memory M are drawn every step (ER, AGEM).
     uses_memory: ClassVar[bool] = False
     #: All stages are trained at once as one stage (the multitask upper reference).
@@ -33,14 +33,7 @@ class Algorithm:
         self.cfg = cfg
         self.stage_index = 0
 
-    # ---- StepRule ----------------------------------------------------------------------------
-    def backward(self, policy: nn.Module, batch: Batch, memory_batch: Batch | None) -> Tensor:
-        loss = policy.loss(batch)
-        loss.backward()
-        return loss.detach()
-
-    def after_step(self) -> None:
-        return None
+    # The StepRule (backward / after_step) is PlainStep's unless an algorithm overrides it.
 
     # ---- stage hooks -------------------------------------------------------------------------
     def begin_stage(self, stage_index: int) -> None:
