@@ -21,15 +21,14 @@ from flows.common import (
     Progress,
     cfg_of,
     content_cache_key,
-    flow_config,
     markdown_table,
     publish_markdown,
     worker_name,
     write_json,
 )
 from flows.generate import task_indices
-from flows.review import resolve_checkpoint, review_flow
-from flows.runners import make_task_runner, run_mapped
+from flows.review import base_for_review, review_flow
+from flows.runners import make_task_runner, on_runner, run_mapped
 
 
 def below_threshold(success: dict[int, float], threshold: float) -> list[int]:
@@ -94,14 +93,11 @@ def monitor_flow(
     from pipeline.rollout import cycled
 
     logger = get_run_logger()
-    cfg = flow_config(suite, protocol, overrides)
-    seed = cfg.seeds[0] if seed is None else int(seed)
-    cfg.seed = seed
-    ckpt, run_dir = resolve_checkpoint(cfg, algorithm, seed, checkpoint)
+    cfg, seed, ckpt, run_dir = base_for_review(suite, protocol, overrides, algorithm, seed, checkpoint)
     watched = list(tasks) if tasks is not None else task_indices(cfg)
     inits = cycled(cfg.env.deploy_init_states, n_episodes or cfg.review.n_test_episodes)
     runner = make_task_runner(task_runner, max_workers=max_workers, address=dask_address)
-    mapper = evaluate_tasks if runner is None else evaluate_tasks.with_options(task_runner=runner)
+    mapper = on_runner(evaluate_tasks, runner)
     rows = mapper(ckpt, cfg.to_dict(), watched, inits, inline=runner is None)
     success = {r["task"]: r["success_rate"] for r in rows}
     dropped = below_threshold(success, threshold)

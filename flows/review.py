@@ -30,7 +30,7 @@ from flows.common import (
     worker_name,
 )
 from flows.generate import json_safe, task_indices
-from flows.runners import make_task_runner, run_mapped
+from flows.runners import make_task_runner, on_runner, run_mapped
 
 #: Columns of the per-scenario table artifact (ReviewResult summary fields).
 SUMMARY_COLUMNS = ("task", "task_name", "method", "base_method", "seed", "base_asr", "adapted_asr",
@@ -66,6 +66,18 @@ def resolve_checkpoint(cfg, algorithm: str, seed: int, checkpoint: str | None) -
     return str(path), run_dir
 
 
+def base_for_review(
+    suite: str, protocol: str, overrides: dict[str, Any] | None, algorithm: str, seed: int | None,
+    checkpoint: str | None,
+) -> tuple[Any, int, str, str]:
+    """(config with its seed set, seed, checkpoint path, run dir) of the base policy a review or
+    monitor flow works on; ``seed=None`` takes the protocol's first seed."""
+    cfg = flow_config(suite, protocol, overrides)
+    cfg.seed = cfg.seeds[0] if seed is None else int(seed)
+    ckpt, run_dir = resolve_checkpoint(cfg, algorithm, cfg.seed, checkpoint)
+    return cfg, cfg.seed, ckpt, run_dir
+
+
 @flow(name="review-scenarios")
 def review_scenarios(checkpoint: str, cfg: dict[str, Any], tasks: list[int], sweep: str,
                      inline: bool = False) -> list[dict[str, Any]]:
@@ -96,10 +108,7 @@ def review_flow(
     (protocol, suite, algorithm, seed).  ``sweep``: none / rula / epochs / sensitivity.
     """
     logger = get_run_logger()
-    cfg = flow_config(suite, protocol, overrides)
-    seed = cfg.seeds[0] if seed is None else int(seed)
-    cfg.seed = seed
-    ckpt, run_dir = resolve_checkpoint(cfg, algorithm, seed, checkpoint)
+    cfg, seed, ckpt, run_dir = base_for_review(suite, protocol, overrides, algorithm, seed, checkpoint)
     cfg.run_dir = run_dir
     scenario_tasks = list(tasks) if tasks is not None else task_indices(cfg)
     runner = make_task_runner(task_runner, max_workers=max_workers, address=dask_address)
@@ -107,7 +116,7 @@ def review_flow(
         # Scenarios already run in parallel; each one's rollouts stay in its own process.
         cfg.review.n_workers = 1
     logger.info("reviewing %s scenarios %s with %s (%s)", suite, scenario_tasks, ckpt, task_runner)
-    mapper = review_scenarios if runner is None else review_scenarios.with_options(task_runner=runner)
+    mapper = on_runner(review_scenarios, runner)
     rows = mapper(ckpt, cfg.to_dict(), scenario_tasks, sweep, inline=runner is None)
     table = [{c: r.get(c) for c in SUMMARY_COLUMNS} for r in rows]
     report_files = write_report_files(run_dir, cfg)

@@ -56,6 +56,11 @@ def make_task_runner(kind: str = "process", *, max_workers: int | None = None, a
     )
 
 
+def on_runner(subflow: Any, runner: Any) -> Any:
+    """``subflow`` set to map its tasks on ``runner``; unchanged for ``inline`` (runner None)."""
+    return subflow if runner is None else subflow.with_options(task_runner=runner)
+
+
 def run_mapped(task: Any, calls: list[tuple], inline: bool, progress: Any = None, names: list[str] | None = None) -> list:
     """Run ``task`` once per argument tuple: submitted to the current flow's task runner, or (inline)
     called one after the other in this thread.  Results come back in call order; ``progress``
