@@ -128,25 +128,51 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--out", default=None, help="write the markdown table here")
     ap.add_argument("--json", default=None, help="write per-episode records here")
+    ap.add_argument(
+        "--records",
+        default=None,
+        help="JSON-lines file of per-episode records, appended after every task; a rerun skips the "
+        "(suite, task, init) episodes already in it and tabulates them all (resumable long runs)",
+    )
     args = ap.parse_args(argv)
     workers = max(1, min(2, args.workers))
     inits = parse_range(args.inits)
+    records: list[EpisodeRecord] = []
+    done: set[tuple[str, int, int]] = set()
+    if args.records and Path(args.records).exists():
+        for line in Path(args.records).read_text().splitlines():
+            if line.strip():
+                records.append(EpisodeRecord(**json.loads(line)))
+        done = {(r.suite, r.task, r.init_state) for r in records}
     jobs = []
     for suite in args.suite:
         n = len(list_tasks(suite))
         tasks = parse_range(args.tasks) if args.tasks else list(range(n))
-        jobs.extend((suite, t, inits, args.seed) for t in tasks if t < n)
+        for t in tasks:
+            todo = [i for i in inits if (suite, t, i) not in done]
+            if t < n and todo:
+                jobs.append((suite, t, todo, args.seed))
+    wanted = {(s, t) for s in args.suite for t in (parse_range(args.tasks) if args.tasks else range(len(list_tasks(s))))}
+    records = [r for r in records if (r.suite, r.task) in wanted and r.init_state in inits]
     from tqdm import tqdm
 
-    records: list[EpisodeRecord] = []
+    def keep(res: list[EpisodeRecord]) -> None:
+        records.extend(res)
+        if args.records:
+            with open(args.records, "a") as fh:
+                fh.writelines(json.dumps(asdict(r)) + "\n" for r in res)
+
     t0 = time.time()
     if workers == 1:
         for job in tqdm(jobs, desc="tasks"):
-            records.extend(run_task(job))
+            res = run_task(job)
+            keep(res)
+            r = summarise(res)[0]
+            tqdm.write(f"{r['suite']}/{r['task']} {r['name']}: {100 * r['success_rate']:.0f}% mean {r['mean_length']:.0f}")
     else:
         with mp.get_context("spawn").Pool(workers) as pool:
             for res in tqdm(pool.imap_unordered(run_task, jobs), total=len(jobs), desc="tasks"):
-                records.extend(res)
+                keep(res)
                 r = summarise(res)[0]
                 tqdm.write(f"{r['suite']}/{r['task']} {r['name']}: {100 * r['success_rate']:.0f}% mean {r['mean_length']:.0f}")
     rows = summarise(records)

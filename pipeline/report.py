@@ -69,6 +69,23 @@ def result_rows(results: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
     return rows
 
 
+def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
+    """Wilson score interval of a success rate (``z`` = 1.96: 95%); (0, 1) when ``n`` is 0.
+
+    Used for success counts of closed-loop episodes: unlike the normal approximation it stays
+    inside [0, 1] and is not degenerate at 0/n or n/n, the common outcomes of 20-episode tests.
+    """
+    if n < 0 or not 0 <= successes <= n:
+        raise ValidationError(f"need 0 <= successes <= n; got successes={successes}, n={n}")
+    if n == 0:
+        return 0.0, 1.0
+    p = successes / n
+    denom = 1 + z * z / n
+    centre = (p + z * z / (2 * n)) / denom
+    half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
+    return max(0.0, centre - half), min(1.0, centre + half)
+
+
 def mean_std(values: Sequence[float]) -> tuple[float, float, int]:
     """Mean, sample standard deviation (nan for one value) and count."""
     arr = np.asarray([v for v in values if v is not None and not math.isnan(v)], dtype=np.float64)

@@ -7,6 +7,7 @@ import pandas as pd
 import pytest
 
 from pipeline.config import ReviewConfig
+from pipeline.errors import ValidationError
 from pipeline.report import format_cell, mean_std, result_rows, write_report
 from pipeline.review import ReviewResult
 from pipeline.weighting import demo_weighting, embedding_distance_matrix
@@ -99,3 +100,18 @@ def test_band_statistics_counts_same_task_pairs():
     assert stats["pairs"] == 6
     assert stats["band_range"] >= stats["band_max"] >= 1
     assert stats["band_max"] < stats["pairs"]
+
+
+def test_wilson_interval_matches_hand_computation():
+    from pipeline.report import wilson_interval
+
+    # 12/20 at 95%: centre (0.6 + 1.96^2/40) / (1 + 1.96^2/20), the textbook value 0.387-0.781.
+    lo, hi = wilson_interval(12, 20)
+    assert abs(lo - 0.3866) < 1e-3 and abs(hi - 0.7812) < 1e-3
+    lo, hi = wilson_interval(0, 20)
+    assert lo == 0.0 and 0.15 < hi < 0.17  # not degenerate at 0/n
+    lo, hi = wilson_interval(20, 20)
+    assert hi == 1.0 and 0.83 < lo < 0.85
+    assert wilson_interval(0, 0) == (0.0, 1.0)
+    with pytest.raises(ValidationError):
+        wilson_interval(3, 2)

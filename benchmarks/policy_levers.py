@@ -1,0 +1,186 @@
+"""The base-policy quality bar (issue 4, section 7): single-task success per lever, with intervals.
+
+    .venv/bin/python benchmarks/policy_levers.py --task 1 --variants base,ee_pose,deterministic \
+        --demos data/levers/demos --demos dart=data/levers/demos_dart --episodes 20 --epochs 30
+
+For every (variant, task, seed): one store per (demo set, task) under ``<work>/stores`` (ingested
+once, reused), a single-task policy trained by the registered ``multitask`` algorithm on that
+task's demos (``run_lifelong`` with one stage, no evaluation during training), then ``--episodes``
+closed-loop episodes on the task's deployment init states (``EnvConfig.deploy_init_states``,
+disjoint from the demos' init states).  Results are appended to ``<work>/results.jsonl`` after
+every run, so a rerun skips what is done; the table (success with a 95% Wilson interval, mean
+training loss, train and rollout seconds) is printed and written to ``<work>/levers.md``.
+
+A variant is a named set of ``RunConfig`` overrides plus the demo set it trains on (``VARIANTS``
+below); the demo sets are the ``--demos [name=]DIR`` directories (unnamed = ``clean``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+os.environ.setdefault("MUJOCO_GL", "egl")
+
+from pipeline.report import markdown_table, wilson_interval  # noqa: E402
+
+
+@dataclass(frozen=True)
+class Variant:
+    description: str
+    overrides: dict[str, Any] = field(default_factory=dict)
+    demos: str = "clean"  #: which --demos set it trains on
+    n_aug: int = 0  #: augmented embedding variants per frame in its store
+
+
+VARIANTS: dict[str, Variant] = {
+    "base": Variant("paper policy (GMM, mode), joint+gripper proprio, demos with ramped gripper / jitter / post-success"),
+    "ee_pose": Variant("+ end-effector position and orientation in the proprio",
+                       {"policy": {"proprio_keys": ["joint_states", "gripper_states", "ee_pos", "ee_ori"]}}),
+    "deterministic": Variant("deterministic (MSE) head instead of the 5-mode GMM", {"policy": {"head": "deterministic"}}),
+    "sample": Variant("GMM head, sampled actions instead of the most likely mode", {"policy": {"inference": "sample"}}),
+    "history5": Variant("history 5 instead of 10", {"policy": {"history": 5}}),
+    "concat": Variant("one concatenated token per step instead of one token per modality",
+                      {"policy": {"tokenization": "concat"}}),
+    "dart": Variant("DART demos (noise on executed actions, clean labels)", demos="dart"),
+    "aug2": Variant("2 augmented image embeddings per frame (random shift + colour jitter)", n_aug=2),
+    "ee_pose_dart": Variant("ee pose in the proprio + DART demos",
+                            {"policy": {"proprio_keys": ["joint_states", "gripper_states", "ee_pos", "ee_ori"]}},
+                            demos="dart"),
+}
+
+
+def parse_demo_sets(items: list[str]) -> dict[str, Path]:
+    sets: dict[str, Path] = {}
+    for item in items:
+        name, _, path = item.rpartition("=")
+        sets[name or "clean"] = Path(path)
+    return sets
+
+
+def store_for(work: Path, demo_dir: Path, demo_set: str, task: int, n_aug: int, cfg) -> Any:
+    """The store of one (demo set, task, n_aug), ingested on first use."""
+    from pipeline.ingest import ingest_from_config
+    from pipeline.suites import get_task
+    from store.memory import MemoryStore
+
+    info = get_task(cfg.suite, task)
+    uri = work / "stores" / f"{demo_set}-aug{n_aug}" / f"task{task}"
+    store = MemoryStore.open(uri, n_aug=n_aug)
+    if not store.demo_ids():
+        path = demo_dir / cfg.suite / f"{info.name}_demo.hdf5"
+        if not path.exists():
+            raise SystemExit(f"no demos for {cfg.suite}/{info.name} at {path}: run `lifelong generate` first")
+        cfg.store.n_aug = n_aug
+        ingest_from_config([path], cfg, stage=0, store=store)
+    return store
+
+
+def run_one(args, variant_name: str, task: int, seed: int, demo_sets: dict[str, Path]) -> dict[str, Any]:
+    import numpy as np
+
+    from pipeline.lifelong import run_lifelong
+    from pipeline.protocols import apply_overrides, get_protocol
+    from pipeline.rollout import run_episodes
+    from pipeline.suites import get_task
+
+    variant = VARIANTS[variant_name]
+    cfg = apply_overrides(get_protocol("paper", args.suite), variant.overrides)
+    cfg.tasks = [task]
+    cfg.seed = seed
+    cfg.train.algorithm = "multitask"
+    cfg.train.eval_every = 0
+    cfg.train.n_epochs = args.epochs
+    cfg.train.num_threads = args.threads
+    cfg.encoder.num_threads = args.threads
+    cfg.run_dir = str(args.work / "runs" / variant_name / f"task{task}" / f"seed{seed}")
+    if variant.demos not in demo_sets:
+        raise SystemExit(f"variant {variant_name!r} needs --demos {variant.demos}=DIR")
+    store = store_for(args.work, demo_sets[variant.demos], variant.demos, task, variant.n_aug, cfg)
+
+    t0 = time.perf_counter()
+    result = run_lifelong(cfg, store, progress=not args.no_progress)
+    train_s = time.perf_counter() - t0
+    losses = [r["loss"] for r in result.loss_curve]
+    info = get_task(cfg.suite, task)
+    inits = [cfg.env.deploy_init_states[i % len(cfg.env.deploy_init_states)] for i in range(args.episodes)]
+    t0 = time.perf_counter()
+    episodes = run_episodes(
+        result.checkpoints[-1], cfg.suite, task, inits, info.language, cfg, n_workers=args.workers,
+        progress=not args.no_progress, image_encoder_id=store.image_encoder_id,
+    )
+    rollout_s = time.perf_counter() - t0
+    successes = int(sum(e.success for e in episodes))
+    return dict(
+        variant=variant_name, task=task, task_name=info.name, seed=seed, epochs=args.epochs,
+        n_demos=len(store.demo_ids()), episodes=len(episodes), successes=successes,
+        success_inits=[e.init_state_index for e in episodes if e.success],
+        mean_length=float(np.mean([e.length for e in episodes])),
+        first_loss=losses[0], final_loss=losses[-1], train_s=train_s, rollout_s=rollout_s,
+        checkpoint=str(result.checkpoints[-1]),
+    )
+
+
+def table(rows: list[dict[str, Any]]) -> str:
+    header = ["variant", "task", "seed", "demos", "epochs", "success", "95% interval", "final loss",
+              "train s", "rollout s", "what"]
+    cells = []
+    for r in rows:
+        lo, hi = wilson_interval(r["successes"], r["episodes"])
+        cells.append([
+            r["variant"], str(r["task"]), str(r["seed"]), str(r["n_demos"]), str(r["epochs"]),
+            f"{r['successes']}/{r['episodes']} ({100 * r['successes'] / r['episodes']:.0f}%)",
+            f"{100 * lo:.0f}-{100 * hi:.0f}%", f"{r['final_loss']:.2f}", f"{r['train_s']:.0f}",
+            f"{r['rollout_s']:.0f}", VARIANTS[r["variant"]].description,
+        ])
+    return markdown_table(header, cells)
+
+
+def main(argv: list[str] | None = None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--suite", default="libero_object")
+    ap.add_argument("--task", type=int, action="append", required=True, help="repeatable")
+    ap.add_argument("--variants", default="base", help=f"comma-separated, of: {', '.join(VARIANTS)}")
+    ap.add_argument("--seeds", default="1", help="comma-separated training seeds")
+    ap.add_argument("--demos", action="append", default=[], help="[name=]DIR of `lifelong generate` output (repeatable)")
+    ap.add_argument("--episodes", type=int, default=20)
+    ap.add_argument("--epochs", type=int, default=50)
+    ap.add_argument("--workers", type=int, default=1, help="rollout worker processes")
+    ap.add_argument("--threads", type=int, default=1, help="torch threads for training and encoding")
+    ap.add_argument("--work", type=Path, default=Path("runs/levers"))
+    ap.add_argument("--no-progress", action="store_true")
+    args = ap.parse_args(argv)
+    names = [v for v in args.variants.split(",") if v]
+    unknown = [v for v in names if v not in VARIANTS]
+    if unknown:
+        ap.error(f"unknown variants {unknown}; known: {', '.join(VARIANTS)}")
+    demo_sets = parse_demo_sets(args.demos or ["data/levers/demos"])
+    args.work.mkdir(parents=True, exist_ok=True)
+    results_path = args.work / "results.jsonl"
+    rows = [json.loads(line) for line in results_path.read_text().splitlines() if line.strip()] if results_path.exists() else []
+    done = {(r["variant"], r["task"], r["seed"], r["epochs"]) for r in rows}
+    for name in names:
+        for task in args.task:
+            for seed in (int(s) for s in args.seeds.split(",")):
+                if (name, task, seed, args.epochs) in done:
+                    continue
+                row = run_one(args, name, task, seed, demo_sets)
+                rows.append(row)
+                with open(results_path, "a") as fh:
+                    fh.write(json.dumps(row) + "\n")
+                print(f"{name} task {task} seed {seed}: {row['successes']}/{row['episodes']}", flush=True)
+    text = table(rows)
+    (args.work / "levers.md").write_text(text + "\n")
+    print(text)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

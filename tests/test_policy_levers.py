@@ -1,0 +1,44 @@
+"""The lever study's variants are valid run configs and its table reports Wilson intervals."""
+
+from __future__ import annotations
+
+import importlib.util
+import sys
+from pathlib import Path
+
+import pytest
+
+from pipeline.protocols import apply_overrides, get_protocol
+
+_PATH = Path(__file__).resolve().parents[1] / "benchmarks" / "policy_levers.py"
+
+
+@pytest.fixture(scope="module")
+def levers():
+    spec = importlib.util.spec_from_file_location("policy_levers", _PATH)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses resolve their module by name
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_every_variant_is_a_valid_config(levers):
+    base = get_protocol("paper", "libero_object")
+    for name, variant in levers.VARIANTS.items():
+        cfg = apply_overrides(base, variant.overrides)  # unknown keys would raise
+        for section, fields in variant.overrides.items():
+            for key, value in fields.items():
+                assert getattr(getattr(cfg, section), key) == value, name
+        assert variant.demos and variant.n_aug >= 0
+
+
+def test_table_rows_carry_intervals(levers):
+    row = dict(variant="base", task=1, seed=1, n_demos=30, epochs=30, successes=12, episodes=20,
+               final_loss=-20.0, train_s=600.0, rollout_s=400.0)
+    text = levers.table([row])
+    assert "12/20 (60%)" in text and "39-78%" in text
+
+
+def test_demo_sets_parse_named_and_default(levers):
+    sets = levers.parse_demo_sets(["data/a", "dart=data/b"])
+    assert sets == {"clean": Path("data/a"), "dart": Path("data/b")}
