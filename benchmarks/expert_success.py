@@ -134,7 +134,10 @@ def main(argv: list[str] | None = None) -> int:
         help="JSON-lines file of per-episode records, appended after every task; a rerun skips the "
         "(suite, task, init) episodes already in it and tabulates them all (resumable long runs)",
     )
+    ap.add_argument("--tabulate-only", action="store_true", help="run no episodes: tabulate what --records holds")
     args = ap.parse_args(argv)
+    if args.tabulate_only and not args.records:
+        ap.error("--tabulate-only needs --records")
     workers = max(1, min(2, args.workers))
     inits = parse_range(args.inits)
     records: list[EpisodeRecord] = []
@@ -150,7 +153,7 @@ def main(argv: list[str] | None = None) -> int:
         tasks = parse_range(args.tasks) if args.tasks else list(range(n))
         for t in tasks:
             todo = [i for i in inits if (suite, t, i) not in done]
-            if t < n and todo:
+            if t < n and todo and not args.tabulate_only:
                 jobs.append((suite, t, todo, args.seed))
     wanted = {(s, t) for s in args.suite for t in (parse_range(args.tasks) if args.tasks else range(len(list_tasks(s))))}
     records = [r for r in records if (r.suite, r.task) in wanted and r.init_state in inits]
@@ -178,7 +181,10 @@ def main(argv: list[str] | None = None) -> int:
     rows = summarise(records)
     table = markdown_table(rows)
     print(table)
-    print(f"{len(records)} episodes in {time.time() - t0:.0f} s with {workers} worker(s)")
+    if args.tabulate_only:
+        print(f"{len(records)} episodes tabulated from {args.records}")
+    else:
+        print(f"{len(records)} episodes in {time.time() - t0:.0f} s with {workers} worker(s)")
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         cmd = "python benchmarks/expert_success.py " + " ".join(argv if argv is not None else sys.argv[1:])
