@@ -543,6 +543,9 @@ class DrawerThenPlaceExpert(ScriptedExpert):
         target = Pose(np.array([st.ee_pos[0], st.ee_pos[1], up]) + drawer.outward * 0.03, rot)
         yield from move_to(ctx, target, GRIPPER_OPEN, tol=0.015, rot_tol=0.15, max_steps=30, max_speed=0.6)
 
+    def post_ready(self) -> bool:
+        return self.place.post_ready()
+
     def post_success_script(self) -> Iterator[np.ndarray]:
         yield from self.place.post_success_script()
 

@@ -58,6 +58,10 @@ FINGER_HALF = 0.012
 PALM_HALF_U, PALM_HALF_V = 0.105, 0.035
 PALM_Z_LO, PALM_Z_HI = 0.035, 0.16
 FINGER_Z_LO = -0.013
+#: Top of the finger pads above the grip site, and the deepest grip below an object's top that
+#: keeps the hand's palm off it.
+PAD_Z_HI = 0.012
+MAX_GRIP_DEPTH = 0.045
 #: Largest object width the open fingers close around comfortably.
 GRASPABLE_WIDTH = 0.068
 
@@ -134,6 +138,8 @@ class PickPlaceExpert(ScriptedExpert):
         self._place_jitter = ctx.jitter_xy()
         #: yaws (solid) / rim directions (hollow) of grasps that failed, avoided on the next try
         self._failed_yaws: list[float] = []
+        #: the held object has been lowered to its release height (``post_ready``)
+        self._lowered = False
 
     # ------------------------------------------------------------------ state
     def _gripper_geoms(self) -> set[int]:
@@ -244,7 +250,31 @@ class PickPlaceExpert(ScriptedExpert):
         u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
         if width_along(corners, u) > GRASPABLE_WIDTH:
             plan = self._thin_part_grasp(corners, obstacles, cur) or plan
+        else:
+            plan = self._below_cap(plan, corners, u)
         return plan
+
+    def _below_cap(self, plan: GraspPlan, corners: np.ndarray, u: np.ndarray) -> GraspPlan:
+        """Grip a solid object below a narrower top part (a carton's gable roof, a bottle's cap).
+
+        The finger pads reach ~1.2 cm above the grip point; if they press against the bulk just
+        under a part that is narrower along the finger axis, the part's lower edge rests on a pad
+        and the object hangs on the open hand after release.  Move the grip down so the pads stay
+        below it (as far as the palm allows)."""
+        if len(corners) < 2:
+            return plan
+        lo, hi = aabb(corners)
+        widths = np.array([width_along(c, u) for c in corners])
+        full = widths > 0.85 * widths.max()
+        body_top = float(corners[full][..., 2].max())
+        if body_top > hi[2] - 0.008:
+            return plan
+        depth = float(np.clip(hi[2] - body_top + PAD_Z_HI + 0.004, plan.depth, MAX_GRIP_DEPTH))
+        if depth <= plan.depth + 1e-4:
+            return plan
+        pos = plan.pos.copy()
+        pos[2] = hi[2] - depth
+        return GraspPlan(pos, plan.yaw, plan.rim, plan.centre, plan.phi, plan.radius, depth, plan.cost, plan.about_origin)
 
     def _thin_part_grasp(self, corners, obstacles, cur: float) -> GraspPlan | None:
         """For objects wider than the hand: grasp the longest thin piece that sticks out of the
@@ -460,10 +490,12 @@ class PickPlaceExpert(ScriptedExpert):
             bottom = self.place_bottom_z(self.place_xy(), carry_bottom - 0.005)
             return Pose(np.array([xy[0], xy[1], bottom + offset()]), rot)
 
+        self._lowered = False
         if ctx.state().ee_pos[2] < carry_bottom + offset() - 0.02:
             yield from move_to(ctx, up, GRIPPER_CLOSE, tol=0.02, max_steps=40)
         yield from move_to(ctx, over, GRIPPER_CLOSE, tol=0.012, max_steps=80)
         yield from move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=50, max_speed=0.7)
+        self._lowered = True
         if not self.holding():
             return
         yield from hold(ctx, 2)
@@ -479,8 +511,77 @@ class PickPlaceExpert(ScriptedExpert):
             centre = (lo + hi) / 2
             shift = centre[:2] - st.ee_pos[:2]
             target = Pose(np.array([st.ee_pos[0] + 0.6 * shift[0], st.ee_pos[1] + 0.6 * shift[1], st.ee_pos[2]]), st.ee_rot)
-        yield from set_gripper(ctx, close=False, n=4, target=target, settle=6)
+        yield from set_gripper(ctx, close=False, n=4, target=target, settle=12)
+        yield from self.free_fingers()
         yield from retreat(ctx, dz=0.07 + 0.02 * ctx.rng.random(), max_steps=20)
+
+    def free_fingers(self, tries: int = 3) -> Iterator[np.ndarray]:
+        """After opening: make sure the object stays behind when the hand rises.
+
+        A finger pad can stay pressed against the object after opening (or hook under an
+        overhang, such as a milk carton's gable roof), and then friction carries the object up
+        with the open hand and drops it outside the target.  While a finger still touches the
+        object, centre the open fingers on it along the finger axis; then lift a little and, if
+        the object came along, go back down and centre again."""
+        ctx = self.ctx
+        for _ in range(tries):
+            if any(self.touching()):
+                # a pad's top edge can sit under an overhang (the object hangs on it): lower the
+                # open hand until the object rests on its support and the hand slides down past it
+                # (fingertips stay above the object's bottom), then centre the fingers on it
+                yield from self._slide_down()
+                yield from self._centre_fingers()
+            z0 = self.obj_bounds()[0][2]
+            st = ctx.state()
+            up = Pose(st.ee_pos + np.array([0.0, 0.0, 0.025]), st.ee_rot)
+            yield from move_to(ctx, up, GRIPPER_OPEN, tol=0.006, max_steps=10, max_speed=0.3)
+            if self.obj_bounds()[0][2] - z0 < 0.008 and not any(self.touching()):
+                return
+            # the object rose with the hand (or still touches it): back down and centre again
+            st = ctx.state()
+            down = Pose(st.ee_pos - np.array([0.0, 0.0, 0.02]), st.ee_rot)
+            yield from move_to(ctx, down, GRIPPER_OPEN, tol=0.006, max_steps=8, max_speed=0.3)
+
+    def _slide_down(self, slip: float = 0.006, max_steps: int = 14) -> Iterator[np.ndarray]:
+        ctx = self.ctx
+        st = ctx.state()
+        rot = st.ee_rot
+        gap0 = st.ee_pos[2] - self.obj_bounds()[0][2]
+        for _ in range(max_steps):
+            st = ctx.state()
+            bottom = self.obj_bounds()[0][2]
+            gap = st.ee_pos[2] - bottom
+            if gap0 - gap > slip or st.ee_pos[2] + FINGER_Z_LO < bottom + 0.01:
+                return
+            target = Pose(np.array([st.ee_pos[0], st.ee_pos[1], st.ee_pos[2] - 0.01]), rot)
+            yield ctx.action_to(target, GRIPPER_OPEN, max_speed=0.25)
+
+    def _centre_fingers(self) -> Iterator[np.ndarray]:
+        ctx = self.ctx
+        st = ctx.state()
+        u = st.ee_rot[:, 0].copy()
+        u[2] = 0.0
+        n = float(np.linalg.norm(u))
+        if n < 1e-6:
+            return
+        u /= n
+        lo, hi = self.obj_bounds()
+        # the object's extent along the finger axis at the pads' height
+        corners = self.obj_corners()
+        z = st.ee_pos[2]
+        near = (corners[..., 2].min(axis=1) < z + 0.03) & (corners[..., 2].max(axis=1) > z - 0.015)
+        pts = corners[near] if near.any() else corners
+        proj = pts[..., :2].reshape(-1, 2) @ u[:2]
+        mid = 0.5 * (float(proj.max()) + float(proj.min()))
+        shift = mid - float(st.ee_pos[:2] @ u[:2])
+        target = Pose(st.ee_pos + u * shift, st.ee_rot)
+
+        yield from move_to(ctx, target, GRIPPER_OPEN, tol=0.003, max_steps=8, max_speed=0.2)
+
+    def post_ready(self) -> bool:
+        # the goal region is often entered on the way down (a basket, a bowl): finish lowering
+        # before releasing, a tall object dropped from there tips over
+        return self._lowered or not self.holding()
 
     def post_success_script(self) -> Iterator[np.ndarray]:
         if self.ctx.gripper > GRIPPER_OPEN or self.holding():

@@ -465,11 +465,18 @@ def set_gripper(
     steps = ctx.steps(n)
     for k in range(1, steps + 1):
         yield ctx.action_to(_resolve(pose), start + (goal - start) * k / steps)
-    last = ctx.state().gripper_width
+    # wait until the fingers stop: two still steps in a row (the fingers start moving only once the
+    # label's sign has flipped, and a squeezing grip first relaxes without changing the width), or
+    # fully open
+    first = last = ctx.state().gripper_width
+    still = 0
     for _ in range(settle):
         yield ctx.action_to(_resolve(pose), goal)
         width = ctx.state().gripper_width
-        if abs(width - last) < 5e-4:
+        if not close and width > MAX_GRIPPER_WIDTH - 0.004:
+            break
+        still = still + 1 if abs(width - last) < 5e-4 else 0
+        if still >= 2 and (close or width - first > 0.005):
             break
         last = width
 
@@ -567,6 +574,12 @@ class ScriptedExpert:
     def script(self) -> Iterator[np.ndarray]:
         raise NotImplementedError
 
+    def post_ready(self) -> bool:
+        """Whether the post-success phase may start now that the goal holds (default: at once).
+        An expert that is still finishing a motion that keeps the goal (lowering a held object
+        that has just entered the goal region) returns False until it is done."""
+        return True
+
     def post_success_script(self) -> Iterator[np.ndarray]:
         """Default after success: release, retreat up, hold still (the demo keeps recording)."""
         yield from retreat(self.ctx, dz=0.06 + 0.02 * self.rng.random(), max_steps=20)
@@ -587,7 +600,7 @@ class ScriptedExpert:
         if self.n_steps >= self.max_steps:
             self._finish(success=False)
             return self._idle()
-        if not self._in_post and self.goal_check():
+        if not self._in_post and self.goal_check() and self.post_ready():
             self._in_post = True
             self._post_count = 0
             self._post_gen = self.post_success_script()
