@@ -62,6 +62,10 @@ FINGER_Z_LO = -0.013
 #: keeps the hand's palm off it.
 PAD_Z_HI = 0.012
 MAX_GRIP_DEPTH = 0.045
+#: Rim grasps prefer a grip point at this horizontal distance (m) from the robot's base: the
+#: arm reaches down steeply there (near the base it cannot, far away it runs out of reach).
+COMFORT_REACH = 0.6
+REACH_COST = 3.0
 #: Largest object width the open fingers close around comfortably.
 GRASPABLE_WIDTH = 0.068
 
@@ -178,6 +182,12 @@ class PickPlaceExpert(ScriptedExpert):
         return self.ctx.gripper > 0 and st.gripper_width > 0.004 and (left or right) and (left and right or st.gripper_width < 0.07)
 
     # ------------------------------------------------------------------ grasp planning
+    def robot_base(self) -> np.ndarray:
+        try:
+            return body_pos(self.env, "robot0_base")
+        except Exception:  # another robot naming: the base stands at -x of the table centre
+            return np.array([-0.66, 0.0, 0.9])
+
     def plan_grasp(self) -> GraspPlan:
         corners = self.obj_corners()
         lo, hi = aabb(corners)
@@ -217,14 +227,17 @@ class PickPlaceExpert(ScriptedExpert):
             all_centres = corners.mean(axis=1)
             outside = np.linalg.norm(all_centres[:, :2] - centre[:2], axis=1) > radius + 0.015
             rim_obstacles = np.concatenate([obstacles, corners[outside]]) if outside.any() else obstacles
+            base = self.robot_base()
             for k in range(16):
                 phi = 2 * math.pi * k / 16
                 d = np.array([math.cos(phi), math.sin(phi), 0.0])
                 z = rim_top(corners, centre, phi, radius) - 0.012
                 grip = np.array([centre[0], centre[1], z]) + d * radius
                 cost = _candidate_cost(rim_obstacles, grip, d, 0.05) * 1e5
-                # prefer the side facing the robot (base at -x) and a small turn from now
-                cost += 0.15 * (1 - (-d[0]))
+                # prefer a grip point at a comfortable reach from the robot's base (the side
+                # facing the robot for most objects, the far side for one close to the base,
+                # where the hand cannot come down steeply) and a small turn from now
+                cost += REACH_COST * abs(float(np.linalg.norm(grip[:2] - base[:2])) - COMFORT_REACH)
                 yaw = nearest_equivalent_yaw(yaw_of_finger_axis(d), cur)
                 cost += 0.05 * abs(yaw - cur)
                 cost += sum(1.0 for b in bad if abs(math.remainder(phi - b, 2 * math.pi)) < 0.5)
@@ -502,15 +515,13 @@ class PickPlaceExpert(ScriptedExpert):
         yield from self.release()
 
     def release(self) -> Iterator[np.ndarray]:
-        """Open the hand (toward the object's centre for rim grasps), then retreat up."""
+        """Open the hand where it is, free the fingers if the object clings to them, retreat up.
+
+        (Rim grasps used to move toward the object's centre while opening; the fingers release
+        only a few steps after the label flips, so that dragged a bowl ~2 cm off its place.)"""
         ctx = self.ctx
         st = ctx.state()
         target = Pose(st.ee_pos.copy(), st.ee_rot)
-        if self.plan is not None and self.plan.rim:
-            lo, hi = self.obj_bounds()
-            centre = (lo + hi) / 2
-            shift = centre[:2] - st.ee_pos[:2]
-            target = Pose(np.array([st.ee_pos[0] + 0.6 * shift[0], st.ee_pos[1] + 0.6 * shift[1], st.ee_pos[2]]), st.ee_rot)
         yield from set_gripper(ctx, close=False, n=4, target=target, settle=12)
         yield from self.free_fingers()
         yield from retreat(ctx, dz=0.07 + 0.02 * ctx.rng.random(), max_steps=20)
