@@ -374,6 +374,33 @@ class PickPlaceExpert(ScriptedExpert):
             return 0.0
         return math.remainder(narrow_axis - thin, math.pi)
 
+    def fit_yaw_error(self) -> float:
+        """Remaining yaw (rad, 1 degree resolution) that turns the held object's thinnest
+        horizontal direction onto the narrow axis of an ``In`` region (0 for other targets);
+        re-read every step while the object is carried and lowered (it can turn in the hand)."""
+        t = self.target
+        if t.kind != "site" or self.pred.name != "in" or t.half_size is None:
+            return 0.0
+        half = np.abs(site_rot(self.env, t.name) @ t.half_size)
+        corners = self.obj_corners()
+        angles = np.linspace(0, math.pi, 180, endpoint=False)
+        widths = [width_along(corners, np.array([math.cos(a), math.sin(a), 0.0])) for a in angles]
+        thin = float(angles[int(np.argmin(widths))])
+        narrow_axis = 0.0 if half[0] < half[1] else math.pi / 2
+        return math.remainder(narrow_axis - thin, math.pi)
+
+    def fit_clearance(self) -> float:
+        """Smallest gap (m) per side between the aligned object's footprint and a narrow ``In``
+        region (its world extent), used to keep the place jitter inside it."""
+        t = self.target
+        half = np.sort(np.abs(site_rot(self.env, t.name) @ t.half_size)[:2])
+        corners = self.obj_corners()
+        angles = np.linspace(0, math.pi, 90, endpoint=False)
+        widths = np.array([width_along(corners, np.array([math.cos(a), math.sin(a), 0.0])) for a in angles])
+        k = int(np.argmin(widths))
+        thin, long_ = float(widths[k]), float(widths[(k + 45) % 90])
+        return float(max(0.0, min(half[0] - thin / 2, half[1] - long_ / 2)))
+
     def clear_height(self, start_xy: np.ndarray, goal_xy: np.ndarray, margin: float) -> float:
         """Highest obstacle top in the corridor between two points (xy) of half-width ``margin``."""
         obstacles = obstacle_corners(self.env, exclude=[self.obj])
@@ -474,7 +501,21 @@ class PickPlaceExpert(ScriptedExpert):
     def transport_and_place(self) -> Iterator[np.ndarray]:
         ctx = self.ctx
         lo, hi = self.obj_bounds()
-        rot = rotz(self.fit_yaw_change()) @ ctx.state().ee_rot
+        fit = abs(self.fit_yaw_change()) > 1e-6  # a narrow region the object must be turned into
+        rot0 = ctx.state().ee_rot
+        descend_speed = 0.7
+        if fit:
+            # closed loop on the object's own yaw (it may turn in the hand), a place jitter kept
+            # well inside the clearance, and a slower insertion
+            c = self.fit_clearance()
+            self._place_jitter = np.clip(self._place_jitter, -0.3 * c, 0.3 * c)
+            descend_speed = 0.35
+
+        def rot_now() -> np.ndarray:
+            if not fit:
+                return rot0
+            return rotz(self.fit_yaw_error()) @ ctx.state().ee_rot
+
         radius = 0.5 * float(max(hi[0] - lo[0], hi[1] - lo[1]))
 
         def offset() -> float:  # grip site above the object's bottom
@@ -483,31 +524,51 @@ class PickPlaceExpert(ScriptedExpert):
         start_xy = ctx.state().ee_pos[:2].copy()
         goal_obj_xy = self.place_xy()
         # grip site offset from the object's centre (xy) so that the object lands on the target
+        def ref_xy() -> np.ndarray:
+            # LIBERO's predicates test the object's body origin, not its bounding box; into a
+            # narrow region, though, the walls constrain the footprint: centre that (the origin
+            # of a book lies off its middle) and the origin stays inside with the footprint
+            if fit:
+                blo, bhi = self.obj_bounds()
+                return (blo[:2] + bhi[:2]) / 2
+            return body_pos(self.env, self.obj)[:2]
+
         def hand_xy() -> np.ndarray:
-            # LIBERO's predicates test the object's body origin, not its bounding box
-            return self.place_xy() + (ctx.state().ee_pos[:2] - body_pos(self.env, self.obj)[:2])
+            return self.place_xy() + (ctx.state().ee_pos[:2] - ref_xy())
 
         carry_bottom = max(self.clear_height(start_xy, goal_obj_xy, radius + 0.04), self.place_bottom_z(goal_obj_xy, 1.6)) + 0.05
         carry_bottom = min(carry_bottom, 1.35)
 
         def up() -> Pose:
             st = ctx.state()
-            return Pose(np.array([st.ee_pos[0], st.ee_pos[1], carry_bottom + offset()]), rot)
+            return Pose(np.array([st.ee_pos[0], st.ee_pos[1], carry_bottom + offset()]), rot_now())
 
         def over() -> Pose:
             xy = hand_xy()
-            return Pose(np.array([xy[0], xy[1], carry_bottom + offset()]), rot)
+            return Pose(np.array([xy[0], xy[1], carry_bottom + offset()]), rot_now())
+
+        grip_offset: list[np.ndarray] = []
 
         def down() -> Pose:
-            xy = hand_xy()
+            # the hand-object offset is taken once the descent starts and may then change by at
+            # most ~1 cm: when the object catches on something (a compartment wall) and pivots in
+            # the hand, re-reading it every step makes the hand chase the object's origin away
+            now = ctx.state().ee_pos[:2] - ref_xy()
+            if not grip_offset:
+                grip_offset.append(now)
+            off = grip_offset[0] + np.clip(now - grip_offset[0], -0.01, 0.01)
+            xy = self.place_xy() + off
             bottom = self.place_bottom_z(self.place_xy(), carry_bottom - 0.005)
-            return Pose(np.array([xy[0], xy[1], bottom + offset()]), rot)
+            z = bottom + offset()
+            if fit and abs(self.fit_yaw_error()) > 0.06:  # not aligned yet: do not go lower
+                z = max(z, ctx.state().ee_pos[2])
+            return Pose(np.array([xy[0], xy[1], z]), rot_now())
 
         self._lowered = False
         if ctx.state().ee_pos[2] < carry_bottom + offset() - 0.02:
             yield from move_to(ctx, up, GRIPPER_CLOSE, tol=0.02, max_steps=40)
-        yield from move_to(ctx, over, GRIPPER_CLOSE, tol=0.012, max_steps=80)
-        yield from move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=50, max_speed=0.7)
+        yield from move_to(ctx, over, GRIPPER_CLOSE, tol=0.012, rot_tol=0.05 if fit else 0.08, max_steps=80)
+        yield from move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=50 if not fit else 80, max_speed=descend_speed)
         self._lowered = True
         if not self.holding():
             return
