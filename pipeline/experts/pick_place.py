@@ -58,10 +58,6 @@ FINGER_HALF = 0.012
 PALM_HALF_U, PALM_HALF_V = 0.105, 0.035
 PALM_Z_LO, PALM_Z_HI = 0.035, 0.16
 FINGER_Z_LO = -0.013
-#: Top of the finger pads above the grip site, and the deepest grip below an object's top that
-#: keeps the hand's palm off it.
-PAD_Z_HI = 0.012
-MAX_GRIP_DEPTH = 0.045
 #: Rim grasps prefer a grip point at this horizontal distance (m) from the robot's base: the
 #: arm reaches down steeply there (near the base it cannot, far away it runs out of reach).
 COMFORT_REACH = 0.6
@@ -263,31 +259,7 @@ class PickPlaceExpert(ScriptedExpert):
         u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
         if width_along(corners, u) > GRASPABLE_WIDTH:
             plan = self._thin_part_grasp(corners, obstacles, cur) or plan
-        else:
-            plan = self._below_cap(plan, corners, u)
         return plan
-
-    def _below_cap(self, plan: GraspPlan, corners: np.ndarray, u: np.ndarray) -> GraspPlan:
-        """Grip a solid object below a narrower top part (a carton's gable roof, a bottle's cap).
-
-        The finger pads reach ~1.2 cm above the grip point; if they press against the bulk just
-        under a part that is narrower along the finger axis, the part's lower edge rests on a pad
-        and the object hangs on the open hand after release.  Move the grip down so the pads stay
-        below it (as far as the palm allows)."""
-        if len(corners) < 2:
-            return plan
-        lo, hi = aabb(corners)
-        widths = np.array([width_along(c, u) for c in corners])
-        full = widths > 0.85 * widths.max()
-        body_top = float(corners[full][..., 2].max())
-        if body_top > hi[2] - 0.008:
-            return plan
-        depth = float(np.clip(hi[2] - body_top + PAD_Z_HI + 0.004, plan.depth, MAX_GRIP_DEPTH))
-        if depth <= plan.depth + 1e-4:
-            return plan
-        pos = plan.pos.copy()
-        pos[2] = hi[2] - depth
-        return GraspPlan(pos, plan.yaw, plan.rim, plan.centre, plan.phi, plan.radius, depth, plan.cost, plan.about_origin)
 
     def _thin_part_grasp(self, corners, obstacles, cur: float) -> GraspPlan | None:
         """For objects wider than the hand: grasp the longest thin piece that sticks out of the
