@@ -105,12 +105,12 @@ def test_dispatch_picks_pick_place_for_on_and_in_goals():
 # ----------------------------------------------------------------------------- real sim
 
 
-def _run(suite: str, task: int, init: int, seed: int = 0):
+def _run(suite: str, task: int, init: int, seed: int = 0, cfg: DemoConfig | None = None):
     from pipeline.envs import LiberoEnv
 
     with LiberoEnv(suite, task, cameras=False) as env:
         env.reset(init)
-        expert = make_expert(env, np.random.default_rng(seed), DemoConfig())
+        expert = make_expert(env, np.random.default_rng(seed), cfg or DemoConfig())
         actions = []
         while not expert.finished:
             a = expert.act()
@@ -144,5 +144,27 @@ def test_pick_place_expert_puts_cream_cheese_in_basket():
     ],
 )
 def test_pick_place_expert_on_other_kinds(suite, task, init):
+    expert, success, _ = _run(suite, task, init)
+    assert expert.succeeded and success, f"{suite}/{task} init {init}"
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@pytest.mark.parametrize("init", [0, 5])
+def test_tall_carton_stays_in_the_basket_after_release(init):
+    """The milk carton used to be released as soon as it entered the basket region (4 cm above
+    the floor) and to hang on a finger pad under its gable roof; a long post-success phase (the
+    hand has released, freed its fingers and risen) must still see it in the basket."""
+    expert, success, actions = _run("libero_object", 7, init, cfg=DemoConfig(post_success_steps=40))
+    assert expert.succeeded and success, f"milk init {init}"
+    assert actions[-1, 6] == -1.0
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@pytest.mark.parametrize("suite,task,init", [("libero_different_scenes", 16, 1), ("libero_different_scenes", 18, 0)])
+def test_book_goes_into_the_caddy_front_compartment(suite, task, init):
+    """Narrow ``In`` region: the book is turned onto the compartment's axis (closed loop), its
+    footprint centred on the compartment, and lowered in."""
     expert, success, _ = _run(suite, task, init)
     assert expert.succeeded and success, f"{suite}/{task} init {init}"
