@@ -58,6 +58,10 @@ FINGER_HALF = 0.012
 PALM_HALF_U, PALM_HALF_V = 0.105, 0.035
 PALM_Z_LO, PALM_Z_HI = 0.035, 0.16
 FINGER_Z_LO = -0.013
+#: Rim grasps prefer a grip point at this horizontal distance (m) from the robot's base: the
+#: arm reaches down steeply there (near the base it cannot, far away it runs out of reach).
+COMFORT_REACH = 0.6
+REACH_COST = 3.0
 #: Largest object width the open fingers close around comfortably.
 GRASPABLE_WIDTH = 0.068
 
@@ -134,6 +138,8 @@ class PickPlaceExpert(ScriptedExpert):
         self._place_jitter = ctx.jitter_xy()
         #: yaws (solid) / rim directions (hollow) of grasps that failed, avoided on the next try
         self._failed_yaws: list[float] = []
+        #: the held object has been lowered to its release height (``post_ready``)
+        self._lowered = False
 
     # ------------------------------------------------------------------ state
     def _gripper_geoms(self) -> set[int]:
@@ -172,6 +178,12 @@ class PickPlaceExpert(ScriptedExpert):
         return self.ctx.gripper > 0 and st.gripper_width > 0.004 and (left or right) and (left and right or st.gripper_width < 0.07)
 
     # ------------------------------------------------------------------ grasp planning
+    def robot_base(self) -> np.ndarray:
+        try:
+            return body_pos(self.env, "robot0_base")
+        except Exception:  # another robot naming: the base stands at -x of the table centre
+            return np.array([-0.66, 0.0, 0.9])
+
     def plan_grasp(self) -> GraspPlan:
         corners = self.obj_corners()
         lo, hi = aabb(corners)
@@ -211,14 +223,17 @@ class PickPlaceExpert(ScriptedExpert):
             all_centres = corners.mean(axis=1)
             outside = np.linalg.norm(all_centres[:, :2] - centre[:2], axis=1) > radius + 0.015
             rim_obstacles = np.concatenate([obstacles, corners[outside]]) if outside.any() else obstacles
+            base = self.robot_base()
             for k in range(16):
                 phi = 2 * math.pi * k / 16
                 d = np.array([math.cos(phi), math.sin(phi), 0.0])
                 z = rim_top(corners, centre, phi, radius) - 0.012
                 grip = np.array([centre[0], centre[1], z]) + d * radius
                 cost = _candidate_cost(rim_obstacles, grip, d, 0.05) * 1e5
-                # prefer the side facing the robot (base at -x) and a small turn from now
-                cost += 0.15 * (1 - (-d[0]))
+                # prefer a grip point at a comfortable reach from the robot's base (the side
+                # facing the robot for most objects, the far side for one close to the base,
+                # where the hand cannot come down steeply) and a small turn from now
+                cost += REACH_COST * abs(float(np.linalg.norm(grip[:2] - base[:2])) - COMFORT_REACH)
                 yaw = nearest_equivalent_yaw(yaw_of_finger_axis(d), cur)
                 cost += 0.05 * abs(yaw - cur)
                 cost += sum(1.0 for b in bad if abs(math.remainder(phi - b, 2 * math.pi)) < 0.5)
@@ -331,6 +346,33 @@ class PickPlaceExpert(ScriptedExpert):
             return 0.0
         return math.remainder(narrow_axis - thin, math.pi)
 
+    def fit_yaw_error(self) -> float:
+        """Remaining yaw (rad, 1 degree resolution) that turns the held object's thinnest
+        horizontal direction onto the narrow axis of an ``In`` region (0 for other targets);
+        re-read every step while the object is carried and lowered (it can turn in the hand)."""
+        t = self.target
+        if t.kind != "site" or self.pred.name != "in" or t.half_size is None:
+            return 0.0
+        half = np.abs(site_rot(self.env, t.name) @ t.half_size)
+        corners = self.obj_corners()
+        angles = np.linspace(0, math.pi, 180, endpoint=False)
+        widths = [width_along(corners, np.array([math.cos(a), math.sin(a), 0.0])) for a in angles]
+        thin = float(angles[int(np.argmin(widths))])
+        narrow_axis = 0.0 if half[0] < half[1] else math.pi / 2
+        return math.remainder(narrow_axis - thin, math.pi)
+
+    def fit_clearance(self) -> float:
+        """Smallest gap (m) per side between the aligned object's footprint and a narrow ``In``
+        region (its world extent), used to keep the place jitter inside it."""
+        t = self.target
+        half = np.sort(np.abs(site_rot(self.env, t.name) @ t.half_size)[:2])
+        corners = self.obj_corners()
+        angles = np.linspace(0, math.pi, 90, endpoint=False)
+        widths = np.array([width_along(corners, np.array([math.cos(a), math.sin(a), 0.0])) for a in angles])
+        k = int(np.argmin(widths))
+        thin, long_ = float(widths[k]), float(widths[(k + 45) % 90])
+        return float(max(0.0, min(half[0] - thin / 2, half[1] - long_ / 2)))
+
     def clear_height(self, start_xy: np.ndarray, goal_xy: np.ndarray, margin: float) -> float:
         """Highest obstacle top in the corridor between two points (xy) of half-width ``margin``."""
         obstacles = obstacle_corners(self.env, exclude=[self.obj])
@@ -431,7 +473,21 @@ class PickPlaceExpert(ScriptedExpert):
     def transport_and_place(self) -> Iterator[np.ndarray]:
         ctx = self.ctx
         lo, hi = self.obj_bounds()
-        rot = rotz(self.fit_yaw_change()) @ ctx.state().ee_rot
+        fit = abs(self.fit_yaw_change()) > 1e-6  # a narrow region the object must be turned into
+        rot0 = ctx.state().ee_rot
+        descend_speed = 0.7
+        if fit:
+            # closed loop on the object's own yaw (it may turn in the hand), a place jitter kept
+            # well inside the clearance, and a slower insertion
+            c = self.fit_clearance()
+            self._place_jitter = np.clip(self._place_jitter, -0.3 * c, 0.3 * c)
+            descend_speed = 0.35
+
+        def rot_now() -> np.ndarray:
+            if not fit:
+                return rot0
+            return rotz(self.fit_yaw_error()) @ ctx.state().ee_rot
+
         radius = 0.5 * float(max(hi[0] - lo[0], hi[1] - lo[1]))
 
         def offset() -> float:  # grip site above the object's bottom
@@ -440,47 +496,136 @@ class PickPlaceExpert(ScriptedExpert):
         start_xy = ctx.state().ee_pos[:2].copy()
         goal_obj_xy = self.place_xy()
         # grip site offset from the object's centre (xy) so that the object lands on the target
+        def ref_xy() -> np.ndarray:
+            # LIBERO's predicates test the object's body origin, not its bounding box; into a
+            # narrow region, though, the walls constrain the footprint: centre that (the origin
+            # of a book lies off its middle) and the origin stays inside with the footprint
+            if fit:
+                blo, bhi = self.obj_bounds()
+                return (blo[:2] + bhi[:2]) / 2
+            return body_pos(self.env, self.obj)[:2]
+
         def hand_xy() -> np.ndarray:
-            # LIBERO's predicates test the object's body origin, not its bounding box
-            return self.place_xy() + (ctx.state().ee_pos[:2] - body_pos(self.env, self.obj)[:2])
+            return self.place_xy() + (ctx.state().ee_pos[:2] - ref_xy())
 
         carry_bottom = max(self.clear_height(start_xy, goal_obj_xy, radius + 0.04), self.place_bottom_z(goal_obj_xy, 1.6)) + 0.05
         carry_bottom = min(carry_bottom, 1.35)
 
         def up() -> Pose:
             st = ctx.state()
-            return Pose(np.array([st.ee_pos[0], st.ee_pos[1], carry_bottom + offset()]), rot)
+            return Pose(np.array([st.ee_pos[0], st.ee_pos[1], carry_bottom + offset()]), rot_now())
 
         def over() -> Pose:
             xy = hand_xy()
-            return Pose(np.array([xy[0], xy[1], carry_bottom + offset()]), rot)
+            return Pose(np.array([xy[0], xy[1], carry_bottom + offset()]), rot_now())
+
+        grip_offset: list[np.ndarray] = []
 
         def down() -> Pose:
-            xy = hand_xy()
+            # the hand-object offset is taken once the descent starts and may then change by at
+            # most ~1 cm: when the object catches on something (a compartment wall) and pivots in
+            # the hand, re-reading it every step makes the hand chase the object's origin away
+            now = ctx.state().ee_pos[:2] - ref_xy()
+            if not grip_offset:
+                grip_offset.append(now)
+            off = grip_offset[0] + np.clip(now - grip_offset[0], -0.01, 0.01)
+            xy = self.place_xy() + off
             bottom = self.place_bottom_z(self.place_xy(), carry_bottom - 0.005)
-            return Pose(np.array([xy[0], xy[1], bottom + offset()]), rot)
+            z = bottom + offset()
+            if fit and abs(self.fit_yaw_error()) > 0.06:  # not aligned yet: do not go lower
+                z = max(z, ctx.state().ee_pos[2])
+            return Pose(np.array([xy[0], xy[1], z]), rot_now())
 
+        self._lowered = False
         if ctx.state().ee_pos[2] < carry_bottom + offset() - 0.02:
             yield from move_to(ctx, up, GRIPPER_CLOSE, tol=0.02, max_steps=40)
-        yield from move_to(ctx, over, GRIPPER_CLOSE, tol=0.012, max_steps=80)
-        yield from move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=50, max_speed=0.7)
+        yield from move_to(ctx, over, GRIPPER_CLOSE, tol=0.012, rot_tol=0.05 if fit else 0.08, max_steps=80)
+        yield from move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=50 if not fit else 80, max_speed=descend_speed)
+        self._lowered = True
         if not self.holding():
             return
         yield from hold(ctx, 2)
         yield from self.release()
 
     def release(self) -> Iterator[np.ndarray]:
-        """Open the hand (toward the object's centre for rim grasps), then retreat up."""
+        """Open the hand where it is, free the fingers if the object clings to them, retreat up.
+
+        (Rim grasps used to move toward the object's centre while opening; the fingers release
+        only a few steps after the label flips, so that dragged a bowl ~2 cm off its place.)"""
         ctx = self.ctx
         st = ctx.state()
         target = Pose(st.ee_pos.copy(), st.ee_rot)
-        if self.plan is not None and self.plan.rim:
-            lo, hi = self.obj_bounds()
-            centre = (lo + hi) / 2
-            shift = centre[:2] - st.ee_pos[:2]
-            target = Pose(np.array([st.ee_pos[0] + 0.6 * shift[0], st.ee_pos[1] + 0.6 * shift[1], st.ee_pos[2]]), st.ee_rot)
-        yield from set_gripper(ctx, close=False, n=4, target=target, settle=6)
+        yield from set_gripper(ctx, close=False, n=4, target=target, settle=12)
+        yield from self.free_fingers()
         yield from retreat(ctx, dz=0.07 + 0.02 * ctx.rng.random(), max_steps=20)
+
+    def free_fingers(self, tries: int = 3) -> Iterator[np.ndarray]:
+        """After opening: make sure the object stays behind when the hand rises.
+
+        A finger pad can stay pressed against the object after opening (or hook under an
+        overhang, such as a milk carton's gable roof), and then friction carries the object up
+        with the open hand and drops it outside the target.  While a finger still touches the
+        object, centre the open fingers on it along the finger axis; then lift a little and, if
+        the object came along, go back down and centre again."""
+        ctx = self.ctx
+        for _ in range(tries):
+            if any(self.touching()):
+                # a pad's top edge can sit under an overhang (the object hangs on it): lower the
+                # open hand until the object rests on its support and the hand slides down past it
+                # (fingertips stay above the object's bottom), then centre the fingers on it
+                yield from self._slide_down()
+                yield from self._centre_fingers()
+            z0 = self.obj_bounds()[0][2]
+            st = ctx.state()
+            up = Pose(st.ee_pos + np.array([0.0, 0.0, 0.025]), st.ee_rot)
+            yield from move_to(ctx, up, GRIPPER_OPEN, tol=0.006, max_steps=10, max_speed=0.3)
+            if self.obj_bounds()[0][2] - z0 < 0.008 and not any(self.touching()):
+                return
+            # the object rose with the hand (or still touches it): back down and centre again
+            st = ctx.state()
+            down = Pose(st.ee_pos - np.array([0.0, 0.0, 0.02]), st.ee_rot)
+            yield from move_to(ctx, down, GRIPPER_OPEN, tol=0.006, max_steps=8, max_speed=0.3)
+
+    def _slide_down(self, slip: float = 0.006, max_steps: int = 14) -> Iterator[np.ndarray]:
+        ctx = self.ctx
+        st = ctx.state()
+        rot = st.ee_rot
+        gap0 = st.ee_pos[2] - self.obj_bounds()[0][2]
+        for _ in range(max_steps):
+            st = ctx.state()
+            bottom = self.obj_bounds()[0][2]
+            gap = st.ee_pos[2] - bottom
+            if gap0 - gap > slip or st.ee_pos[2] + FINGER_Z_LO < bottom + 0.01:
+                return
+            target = Pose(np.array([st.ee_pos[0], st.ee_pos[1], st.ee_pos[2] - 0.01]), rot)
+            yield ctx.action_to(target, GRIPPER_OPEN, max_speed=0.25)
+
+    def _centre_fingers(self) -> Iterator[np.ndarray]:
+        ctx = self.ctx
+        st = ctx.state()
+        u = st.ee_rot[:, 0].copy()
+        u[2] = 0.0
+        n = float(np.linalg.norm(u))
+        if n < 1e-6:
+            return
+        u /= n
+        lo, hi = self.obj_bounds()
+        # the object's extent along the finger axis at the pads' height
+        corners = self.obj_corners()
+        z = st.ee_pos[2]
+        near = (corners[..., 2].min(axis=1) < z + 0.03) & (corners[..., 2].max(axis=1) > z - 0.015)
+        pts = corners[near] if near.any() else corners
+        proj = pts[..., :2].reshape(-1, 2) @ u[:2]
+        mid = 0.5 * (float(proj.max()) + float(proj.min()))
+        shift = mid - float(st.ee_pos[:2] @ u[:2])
+        target = Pose(st.ee_pos + u * shift, st.ee_rot)
+
+        yield from move_to(ctx, target, GRIPPER_OPEN, tol=0.003, max_steps=8, max_speed=0.2)
+
+    def post_ready(self) -> bool:
+        # the goal region is often entered on the way down (a basket, a bowl): finish lowering
+        # before releasing, a tall object dropped from there tips over
+        return self._lowered or not self.holding()
 
     def post_success_script(self) -> Iterator[np.ndarray]:
         if self.ctx.gripper > GRIPPER_OPEN or self.holding():
