@@ -106,6 +106,13 @@ def summarise(records: list[EpisodeRecord]) -> list[dict]:
     return rows
 
 
+def failed_cell(failed: list[int], limit: int = 10) -> str:
+    """The failed init states, listed when few, counted when many (the JSON keeps them all)."""
+    if not failed:
+        return ""
+    return str(failed) if len(failed) <= limit else f"{len(failed)} inits"
+
+
 def markdown_table(rows: list[dict]) -> str:
     lines = [
         "| suite | task | name | inits | success | mean len | max len | cap | failed inits |",
@@ -114,7 +121,7 @@ def markdown_table(rows: list[dict]) -> str:
     for r in rows:
         lines.append(
             f"| {r['suite']} | {r['task']} | {r['name']} | {r['n']} | {100 * r['success_rate']:.0f}% | "
-            f"{r['mean_length']:.0f} | {r['max_length']} | {r['cap']} | {r['failed_inits'] or ''} |"
+            f"{r['mean_length']:.0f} | {r['max_length']} | {r['cap']} | {failed_cell(r['failed_inits'])} |"
         )
     return "\n".join(lines)
 
