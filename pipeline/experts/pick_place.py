@@ -100,6 +100,13 @@ def _candidate_cost(obstacles, grip: np.ndarray, u: np.ndarray, opening: float) 
     return cost
 
 
+def footprint_widths(corners: np.ndarray, n_angles: int) -> tuple[np.ndarray, np.ndarray]:
+    """Horizontal extents of ``corners`` along ``n_angles`` directions evenly spread over [0, pi)."""
+    angles = np.linspace(0, math.pi, n_angles, endpoint=False)
+    widths = np.array([width_along(corners, np.array([math.cos(a), math.sin(a), 0.0])) for a in angles])
+    return angles, widths
+
+
 def surface_height(env, xy: np.ndarray, z_from: float, exclude_geoms: set[int]) -> float | None:
     """Height of the first surface below (xy, z_from), ignoring the robot and ``exclude_geoms``."""
     model, data = env.sim.model._model, env.sim.data._data
@@ -328,47 +335,47 @@ class PickPlaceExpert(ScriptedExpert):
             z = max(z, under[2] - origin_above_bottom)
         return z
 
+    def _narrow_region_half(self) -> np.ndarray | None:
+        """World half extent (LIBERO's own) of the ``In`` site region the object goes into; None
+        for any other target."""
+        t = self.target
+        if t.kind != "site" or self.pred.name != "in" or t.half_size is None:
+            return None
+        return np.abs(site_rot(self.env, t.name) @ t.half_size)
+
+    def _yaw_onto_narrow_axis(self, half: np.ndarray, n_angles: int) -> float:
+        """Yaw (rad, resolution pi / ``n_angles``) that turns the held object's thinnest horizontal
+        direction onto the narrow axis of a region of world half extent ``half``."""
+        angles, widths = footprint_widths(self.obj_corners(), n_angles)
+        thin = float(angles[int(np.argmin(widths))])
+        narrow_axis = 0.0 if half[0] < half[1] else math.pi / 2
+        return math.remainder(narrow_axis - thin, math.pi)
+
     def fit_yaw_change(self) -> float:
         """Yaw turn (rad) of the held object that fits its footprint into a narrow ``In`` region
         (a book into a caddy compartment); 0 when it fits as it is or the target is not a region."""
-        t = self.target
-        if t.kind != "site" or self.pred.name != "in" or t.half_size is None:
+        half = self._narrow_region_half()
+        if half is None:
             return 0.0
-        half = np.abs(site_rot(self.env, t.name) @ t.half_size)  # LIBERO's own world extent
         corners = self.obj_corners()
-        angles = np.linspace(0, math.pi, 36, endpoint=False)
-        widths = [width_along(corners, np.array([math.cos(a), math.sin(a), 0.0])) for a in angles]
-        thin = float(angles[int(np.argmin(widths))])
-        narrow_axis = 0.0 if half[0] < half[1] else math.pi / 2
         w_x = width_along(corners, np.array([1.0, 0.0, 0.0]))
         w_y = width_along(corners, np.array([0.0, 1.0, 0.0]))
         if w_x < 2 * half[0] and w_y < 2 * half[1]:
             return 0.0
-        return math.remainder(narrow_axis - thin, math.pi)
+        return self._yaw_onto_narrow_axis(half, 36)
 
     def fit_yaw_error(self) -> float:
         """Remaining yaw (rad, 1 degree resolution) that turns the held object's thinnest
         horizontal direction onto the narrow axis of an ``In`` region (0 for other targets);
         re-read every step while the object is carried and lowered (it can turn in the hand)."""
-        t = self.target
-        if t.kind != "site" or self.pred.name != "in" or t.half_size is None:
-            return 0.0
-        half = np.abs(site_rot(self.env, t.name) @ t.half_size)
-        corners = self.obj_corners()
-        angles = np.linspace(0, math.pi, 180, endpoint=False)
-        widths = [width_along(corners, np.array([math.cos(a), math.sin(a), 0.0])) for a in angles]
-        thin = float(angles[int(np.argmin(widths))])
-        narrow_axis = 0.0 if half[0] < half[1] else math.pi / 2
-        return math.remainder(narrow_axis - thin, math.pi)
+        half = self._narrow_region_half()
+        return 0.0 if half is None else self._yaw_onto_narrow_axis(half, 180)
 
     def fit_clearance(self) -> float:
         """Smallest gap (m) per side between the aligned object's footprint and a narrow ``In``
         region (its world extent), used to keep the place jitter inside it."""
-        t = self.target
-        half = np.sort(np.abs(site_rot(self.env, t.name) @ t.half_size)[:2])
-        corners = self.obj_corners()
-        angles = np.linspace(0, math.pi, 90, endpoint=False)
-        widths = np.array([width_along(corners, np.array([math.cos(a), math.sin(a), 0.0])) for a in angles])
+        half = np.sort(self._narrow_region_half()[:2])
+        _, widths = footprint_widths(self.obj_corners(), 90)
         k = int(np.argmin(widths))
         thin, long_ = float(widths[k]), float(widths[(k + 45) % 90])
         return float(max(0.0, min(half[0] - thin / 2, half[1] - long_ / 2)))
@@ -609,7 +616,6 @@ class PickPlaceExpert(ScriptedExpert):
         if n < 1e-6:
             return
         u /= n
-        lo, hi = self.obj_bounds()
         # the object's extent along the finger axis at the pads' height
         corners = self.obj_corners()
         z = st.ee_pos[2]
