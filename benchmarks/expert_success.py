@@ -12,6 +12,7 @@ per-episode records.  At most 2 worker processes (one env per task per process).
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import multiprocessing as mp
 import os
@@ -147,23 +148,19 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--tabulate-only needs --records")
     workers = max(1, min(2, args.workers))
     inits = parse_range(args.inits)
-    records: list[EpisodeRecord] = []
-    done: set[tuple[str, int, int]] = set()
-    if args.records and Path(args.records).exists():
-        for line in Path(args.records).read_text().splitlines():
-            if line.strip():
-                records.append(EpisodeRecord(**json.loads(line)))
-        done = {(r.suite, r.task, r.init_state) for r in records}
-    jobs = []
+    selected: list[tuple[str, int]] = []
     for suite in args.suite:
         n = len(list_tasks(suite))
-        tasks = parse_range(args.tasks) if args.tasks else list(range(n))
-        for t in tasks:
-            todo = [i for i in inits if (suite, t, i) not in done]
-            if t < n and todo and not args.tabulate_only:
-                jobs.append((suite, t, todo, args.seed))
-    wanted = {(s, t) for s in args.suite for t in (parse_range(args.tasks) if args.tasks else range(len(list_tasks(s))))}
+        selected += [(suite, t) for t in (parse_range(args.tasks) if args.tasks else range(n)) if t < n]
+    records: list[EpisodeRecord] = []
+    if args.records and Path(args.records).exists():
+        records = [EpisodeRecord(**json.loads(line)) for line in Path(args.records).read_text().splitlines() if line.strip()]
+    done = {(r.suite, r.task, r.init_state) for r in records}
+    wanted = set(selected)
     records = [r for r in records if (r.suite, r.task) in wanted and r.init_state in inits]
+    jobs = [] if args.tabulate_only else [
+        (suite, t, todo, args.seed) for suite, t in selected if (todo := [i for i in inits if (suite, t, i) not in done])
+    ]
     from tqdm import tqdm
 
     def keep(res: list[EpisodeRecord]) -> None:
@@ -171,20 +168,14 @@ def main(argv: list[str] | None = None) -> int:
         if args.records:
             with open(args.records, "a") as fh:
                 fh.writelines(json.dumps(asdict(r)) + "\n" for r in res)
+        r = summarise(res)[0]
+        tqdm.write(f"{r['suite']}/{r['task']} {r['name']}: {100 * r['success_rate']:.0f}% mean {r['mean_length']:.0f}")
 
     t0 = time.time()
-    if workers == 1:
-        for job in tqdm(jobs, desc="tasks"):
-            res = run_task(job)
+    with mp.get_context("spawn").Pool(workers) if workers > 1 else contextlib.nullcontext() as pool:
+        results = pool.imap_unordered(run_task, jobs) if pool is not None else map(run_task, jobs)
+        for res in tqdm(results, total=len(jobs), desc="tasks"):
             keep(res)
-            r = summarise(res)[0]
-            tqdm.write(f"{r['suite']}/{r['task']} {r['name']}: {100 * r['success_rate']:.0f}% mean {r['mean_length']:.0f}")
-    else:
-        with mp.get_context("spawn").Pool(workers) as pool:
-            for res in tqdm(pool.imap_unordered(run_task, jobs), total=len(jobs), desc="tasks"):
-                keep(res)
-                r = summarise(res)[0]
-                tqdm.write(f"{r['suite']}/{r['task']} {r['name']}: {100 * r['success_rate']:.0f}% mean {r['mean_length']:.0f}")
     rows = summarise(records)
     table = markdown_table(rows)
     print(table)
