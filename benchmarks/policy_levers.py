@@ -65,20 +65,19 @@ def parse_demo_sets(items: list[str]) -> dict[str, Path]:
     return sets
 
 
-def store_for(work: Path, demo_dir: Path, demo_set: str, task: int, n_aug: int, cfg) -> Any:
-    """The store of one (demo set, task, n_aug), ingested on first use."""
+def store_for(work: Path, demo_dir: Path, demo_set: str, task: int, cfg) -> Any:
+    """The store of one (demo set, task, ``cfg.store.n_aug``), ingested on first use."""
     from pipeline.ingest import ingest_from_config
     from pipeline.suites import get_task
     from store.memory import MemoryStore
 
     info = get_task(cfg.suite, task)
-    uri = work / "stores" / f"{demo_set}-aug{n_aug}" / f"task{task}"
-    store = MemoryStore.open(uri, n_aug=n_aug)
+    uri = work / "stores" / f"{demo_set}-aug{cfg.store.n_aug}" / f"task{task}"
+    store = MemoryStore.open(uri, n_aug=cfg.store.n_aug)
     if not store.demo_ids():
         path = demo_dir / cfg.suite / f"{info.name}_demo.hdf5"
         if not path.exists():
             raise SystemExit(f"no demos for {cfg.suite}/{info.name} at {path}: run `lifelong generate` first")
-        cfg.store.n_aug = n_aug
         ingest_from_config([path], cfg, stage=0, store=store)
     return store
 
@@ -88,7 +87,7 @@ def run_one(args, variant_name: str, task: int, seed: int, demo_sets: dict[str, 
 
     from pipeline.lifelong import run_lifelong
     from pipeline.protocols import apply_overrides, get_protocol
-    from pipeline.rollout import run_episodes
+    from pipeline.rollout import cycled, run_episodes
     from pipeline.suites import get_task
 
     variant = VARIANTS[variant_name]
@@ -98,19 +97,20 @@ def run_one(args, variant_name: str, task: int, seed: int, demo_sets: dict[str, 
     cfg.train.algorithm = "multitask"
     cfg.train.eval_every = 0
     cfg.train.n_epochs = args.epochs
+    cfg.store.n_aug = variant.n_aug
     cfg.train.num_threads = args.threads
     cfg.encoder.num_threads = args.threads
     cfg.run_dir = str(args.work / "runs" / variant_name / f"task{task}" / f"seed{seed}")
     if variant.demos not in demo_sets:
         raise SystemExit(f"variant {variant_name!r} needs --demos {variant.demos}=DIR")
-    store = store_for(args.work, demo_sets[variant.demos], variant.demos, task, variant.n_aug, cfg)
+    store = store_for(args.work, demo_sets[variant.demos], variant.demos, task, cfg)
 
     t0 = time.perf_counter()
     result = run_lifelong(cfg, store, progress=not args.no_progress)
     train_s = time.perf_counter() - t0
     losses = [r["loss"] for r in result.loss_curve]
     info = get_task(cfg.suite, task)
-    inits = [cfg.env.deploy_init_states[i % len(cfg.env.deploy_init_states)] for i in range(args.episodes)]
+    inits = cycled(cfg.env.deploy_init_states, args.episodes)
     t0 = time.perf_counter()
     episodes = run_episodes(
         result.checkpoints[-1], cfg.suite, task, inits, info.language, cfg, n_workers=args.workers,
