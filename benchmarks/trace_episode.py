@@ -7,7 +7,8 @@ Prints, every ``--every`` steps: the end-effector position, the position of the 
 predicate's subject (the object to move), their distance, the gripper label the policy emitted,
 the finger opening and the translation part of the action.  It answers "where does the policy go
 wrong" (closing too high, missing the target, stalling) before any lever is tried.  The episode
-is the one `pipeline.rollout` runs (same encoder, runner, step cap; deployment init states).
+is `pipeline.rollout.run_episode_in_process` itself (same encoder, runner, step cap, sampling
+seed; deployment init states), observed through its ``on_step`` hook.
 """
 
 from __future__ import annotations
@@ -35,43 +36,39 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from models.policy import PolicyRunner
-    from pipeline.checkpoint import load_policy
     from pipeline.config import RunConfig
     from pipeline.experts.goals import goal_of
-    from pipeline.rollout import _state, assert_deploy_init_states, describe_language, encode_observation
+    from pipeline.rollout import (
+        PolicySource, assert_deploy_init_states, describe_language, episode_jobs, run_episode_in_process,
+    )
     from pipeline.suites import get_task
 
     torch.set_num_threads(1)
     cfg = RunConfig(suite=args.suite)
+    if args.steps:
+        cfg.env.step_caps[args.suite] = args.steps
     assert_deploy_init_states([args.init], cfg, f"{args.suite}/{args.task}")
-    policy, _ = load_policy(args.checkpoint)
-    policy.eval()
-    state = _state(1)
-    encoder = state.encoder(cfg)
-    env = state.get_env(args.suite, args.task, cfg)
     info = get_task(args.suite, args.task)
-    runner = PolicyRunner(policy, describe_language(info.language), inference=policy.cfg.inference, rng=0)
-    obs = env.reset(args.init)
-    subject = goal_of(env)[0].subject
-    body = env.raw.env.obj_body_id[subject]
-    print(f"{info.name}, init {args.init}; goal object {subject}")
-    for step in range(args.steps or cfg.env.step_cap(args.suite)):
-        agentview, wrist = encode_observation(encoder, obs)
-        action = runner.act(agentview, wrist, obs.joint_states, obs.gripper_states, obs.ee_pos, obs.ee_ori)
-        obs = env.step(action)
-        obj = env.sim.data.body_xpos[body]
+    (job,) = episode_jobs(PolicySource.from_path(args.checkpoint), args.suite, args.task, [args.init],
+                          describe_language(info.language), cfg)
+    body: list[int] = []
+
+    def show(step: int, env, obs, action: np.ndarray) -> None:
+        if not body:
+            subject = goal_of(env)[0].subject
+            body.append(env.raw.env.obj_body_id[subject])
+            print(f"{info.name}, init {args.init}; goal object {subject}")
         if step % args.every == 0:
+            obj = env.sim.data.body_xpos[body[0]]
             print(
                 f"{step:4d} ee {np.round(obs.ee_pos, 3)} obj {np.round(obj, 3)} "
                 f"dist {np.linalg.norm(obs.ee_pos - obj):.3f} grip_label {action[6]:+.2f} "
                 f"opening {obs.gripper_states[0] - obs.gripper_states[1]:.3f} move {np.round(action[:3], 2)}",
                 flush=True,
             )
-        if env.success():
-            print(f"success at step {step}")
-            return 0
-    print("no success within the steps run")
+
+    result = run_episode_in_process(job, on_step=show)
+    print(f"success at step {result.length - 1}" if result.success else f"no success in {result.length} steps")
     return 0
 
 

@@ -232,8 +232,15 @@ def encode_observation(encoder, obs) -> tuple[np.ndarray, np.ndarray]:
     return emb[0], emb[1]
 
 
-def run_episode_in_process(job: EpisodeJob, state: _WorkerState | None = None) -> EpisodeResult:
-    """One closed-loop episode with this process's cached encoder, policy and env."""
+def run_episode_in_process(
+    job: EpisodeJob,
+    state: _WorkerState | None = None,
+    on_step: Callable[[int, Any, Any, np.ndarray], None] | None = None,
+) -> EpisodeResult:
+    """One closed-loop episode with this process's cached encoder, policy and env.
+
+    ``on_step(step, env, obs, action)``, when given, is called after every env step with the
+    observation it produced (diagnostics such as ``benchmarks/trace_episode.py``)."""
     from models.policy import PolicyRunner
 
     state = state or _state()
@@ -270,6 +277,8 @@ def run_episode_in_process(job: EpisodeJob, state: _WorkerState | None = None) -
             ee_ori=obs.ee_ori,
         )
         obs = env.step(action)
+        if on_step is not None:
+            on_step(steps, env, obs, action)
         steps += 1
         if env.success():
             success = True

@@ -127,6 +127,15 @@ def test_rollout_smoke_real_env_encoder_policy(tmp_path):
             source, "libero_object", 0, [30], "x", cfg, n_workers=1, progress=False,
             image_encoder_id="some-other-encoder", language_emb=lang,
         )  # fmt: skip
+    # The on_step hook sees every step of the very same episode (what trace_episode.py prints).
+    from pipeline.rollout import episode_jobs, run_episode_in_process
+
+    seen: list[tuple[int, np.ndarray, np.ndarray]] = []
+    (job,) = episode_jobs(source, "libero_object", 0, [30], lang, cfg, encoder.encoder_id)
+    again = run_episode_in_process(job, on_step=lambda step, env, obs, a: seen.append((step, obs.ee_pos, a)))
+    assert [step for step, _, _ in seen] == [0, 1, 2]
+    assert all(a.shape == (7,) and ee.shape == (3,) for _, ee, a in seen)
+    np.testing.assert_array_equal(again.agentview_emb, r.agentview_emb)
 
 
 @pytest.mark.slow
