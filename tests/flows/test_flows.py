@@ -226,10 +226,13 @@ def test_review_schedule_is_registered_through_the_client():
 # ------------------------------------------------------------------------------------------------
 
 
-def this_worker() -> str:
+def assert_tasks_ran_on_two_other_workers(rows: list[dict]) -> None:
+    """The flow's per-task rows came back for tasks 0 and 1 from two workers, neither this process."""
     from flows.common import worker_name
 
-    return worker_name()
+    assert [r["task"] for r in rows] == [0, 1]
+    workers = {r["worker"] for r in rows}
+    assert worker_name() not in workers and len(workers) == 2, workers
 
 
 @pytest.mark.slow
@@ -239,10 +242,7 @@ def test_review_flow_maps_scenarios_over_a_process_pool(trained):
     root, files, overrides, out = trained
     result = review_flow(suite=SUITE, protocol="smoke", overrides=overrides, tasks=[0, 1], task_runner="process",
                          max_workers=2)
-    rows = result["results"]
-    assert [r["task"] for r in rows] == [0, 1]
-    workers = {r["worker"] for r in rows}
-    assert this_worker() not in workers and len(workers) == 2, workers
+    assert_tasks_ran_on_two_other_workers(result["results"])
 
 
 @pytest.mark.slow
@@ -253,10 +253,8 @@ def test_monitor_flow_on_a_dask_local_cluster_of_two_workers(trained):
     # 2 episodes per task: a different cache key from the default tests, so both tasks really run
     result = monitor_flow(suite=SUITE, protocol="smoke", overrides=overrides, tasks=[0, 1], n_episodes=2,
                           threshold=0.0, task_runner="dask", max_workers=2)
-    rows = result["results"]
-    assert [r["task"] for r in rows] == [0, 1] and all(len(r["successes"]) == 2 for r in rows)
-    workers = {r["worker"] for r in rows}
-    assert this_worker() not in workers and len(workers) == 2, workers
+    assert_tasks_ran_on_two_other_workers(result["results"])
+    assert all(len(r["successes"]) == 2 for r in result["results"])
 
 
 @pytest.mark.slow
