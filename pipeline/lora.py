@@ -194,7 +194,7 @@ def lora_reference(pretrained_checkpoint: str, store, suite: str, task: int, cfg
 
     from pipeline.review import ReviewResult, make_scenario, param_digest, scenario_seed
     from pipeline.rollout import PolicySource, RolloutPool, load_policy_source, run_episodes, save_policy_module
-    from pipeline.rollout import success_rate
+    from pipeline.rollout import success_rate, worker_meta
 
     scenario = make_scenario(suite, task, cfg)
     source = PolicySource.from_path(pretrained_checkpoint)
@@ -209,7 +209,7 @@ def lora_reference(pretrained_checkpoint: str, store, suite: str, task: int, cfg
     try:
         with tempfile.TemporaryDirectory(prefix="rwla-lora-") as scratch:
             tests = run_episodes(
-                save_policy_module(tuned, {k: meta[k] for k in ("image_encoder_id", "algorithm") if k in meta}, scratch),
+                save_policy_module(tuned, worker_meta(meta), scratch),
                 suite, scenario.task, list(scenario.test_init_states),
                 scenario.description, cfg, progress=progress, pool=pool,
                 image_encoder_id=getattr(store, "image_encoder_id", None),

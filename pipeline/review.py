@@ -59,6 +59,7 @@ from pipeline.rollout import (
     run_episodes,
     save_policy_module,
     success_rate,
+    worker_meta,
 )
 from pipeline.weighting import WeightingResult, demo_weighting, embedding_distance_matrix
 
@@ -346,9 +347,7 @@ def adapt_and_test(
     if param_digest(base_policy) != start_digest:  # a guard: theta must survive every adaptation
         raise RuntimeError(f"{scenario.task_name}: local adaptation modified the base policy theta")
     t2 = time.perf_counter()
-    # Workers only need the encoder id (checked again) and the algorithm name, not e.g. EWC's Fisher.
-    slim_meta = {k: meta[k] for k in ("image_encoder_id", "language_encoder_id", "algorithm") if k in meta}
-    source = save_policy_module(adapted, slim_meta, scratch_dir)
+    source = save_policy_module(adapted, worker_meta(meta), scratch_dir)
     tests = run_episodes(
         source, scenario.suite, scenario.task, list(scenario.test_init_states), scenario.description, cfg,
         progress=progress, pool=pool, language_emb=data.lang_emb,

@@ -114,6 +114,16 @@ def load_policy_source(source: PolicySource):
     return policy, dict(meta or {})
 
 
+#: What a rollout worker needs of a checkpoint's meta: the encoder ids (checked against the
+#: rollout encoder) and the algorithm name; not e.g. EWC's Fisher or PackNet's masks.
+WORKER_META_KEYS: tuple[str, ...] = ("image_encoder_id", "language_encoder_id", "algorithm")
+
+
+def worker_meta(meta: dict[str, Any]) -> dict[str, Any]:
+    """The part of ``meta`` worth shipping with an in-memory policy to rollout workers."""
+    return {k: meta[k] for k in WORKER_META_KEYS if k in meta}
+
+
 def save_policy_module(policy, meta: dict[str, Any], directory: str | os.PathLike) -> PolicySource:
     """Write an in-memory policy (with its meta) for workers to load; returns its source."""
     import io

@@ -156,3 +156,11 @@ def test_two_worker_processes_match_in_process(tmp_path):
     for p, s in zip(parallel, serial):
         assert (p.length, p.success) == (s.length, s.success)
         np.testing.assert_allclose(p.agentview_emb, s.agentview_emb, rtol=1e-4, atol=1e-4)
+
+
+def test_worker_meta_keeps_encoder_ids_and_algorithm_only():
+    from pipeline.rollout import worker_meta
+
+    meta = {"image_encoder_id": "e", "language_encoder_id": "l", "algorithm": "ewc", "fisher": np.ones(3)}
+    assert worker_meta(meta) == {"image_encoder_id": "e", "language_encoder_id": "l", "algorithm": "ewc"}
+    assert worker_meta({"algorithm": "er"}) == {"algorithm": "er"}
