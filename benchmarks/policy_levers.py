@@ -40,19 +40,32 @@ class Variant:
     n_aug: int = 0  #: augmented embedding variants per frame in its store
 
 
+#: The variants measured before input standardisation became the default pin it off, so that their
+#: rows in results.jsonl stay reproducible; "norm" is the default set-up.
+RAW = {"input_normalization": "none"}
+
 VARIANTS: dict[str, Variant] = {
-    "base": Variant("paper policy (GMM, mode), joint+gripper proprio, demos with ramped gripper / jitter / post-success"),
+    "base": Variant("paper policy (GMM, mode), joint+gripper proprio, raw (unstandardised) inputs", {"policy": RAW}),
     "ee_pose": Variant("+ end-effector position and orientation in the proprio",
-                       {"policy": {"proprio_keys": ["joint_states", "gripper_states", "ee_pos", "ee_ori"]}}),
-    "deterministic": Variant("deterministic (MSE) head instead of the 5-mode GMM", {"policy": {"head": "deterministic"}}),
-    "sample": Variant("GMM head, sampled actions instead of the most likely mode", {"policy": {"inference": "sample"}}),
-    "history5": Variant("history 5 instead of 10", {"policy": {"history": 5}}),
+                       {"policy": {**RAW, "proprio_keys": ["joint_states", "gripper_states", "ee_pos", "ee_ori"]}}),
+    "deterministic": Variant("deterministic (MSE) head instead of the 5-mode GMM", {"policy": {**RAW, "head": "deterministic"}}),
+    "sample": Variant("GMM head, sampled actions instead of the most likely mode", {"policy": {**RAW, "inference": "sample"}}),
+    "history5": Variant("history 5 instead of 10", {"policy": {**RAW, "history": 5}}),
     "concat": Variant("one concatenated token per step instead of one token per modality",
-                      {"policy": {"tokenization": "concat"}}),
-    "dart": Variant("DART demos (noise on executed actions, clean labels)", demos="dart"),
-    "aug2": Variant("2 augmented image embeddings per frame (random shift + colour jitter)", n_aug=2),
+                      {"policy": {**RAW, "tokenization": "concat"}}),
+    "dart": Variant("DART demos (noise on executed actions, clean labels)", {"policy": RAW}, demos="dart"),
+    "aug2": Variant("2 augmented image embeddings per frame (random shift + colour jitter)", {"policy": RAW}, n_aug=2),
+    "norm": Variant("inputs standardised per dimension (embeddings and proprio; stats of the training frames)",
+                    {"policy": {"input_normalization": "standardize"}}),
+    "norm_ee_pos": Variant("standardised inputs + end-effector position (no axis-angle: it wraps at +-pi)",
+                           {"policy": {"input_normalization": "standardize",
+                                       "proprio_keys": ["joint_states", "gripper_states", "ee_pos"]}}),
+    "norm_history2": Variant("standardised inputs, history 2 (less room to copy the previous actions)",
+                             {"policy": {"input_normalization": "standardize", "history": 2}}),
+    "norm_dart": Variant("standardised inputs + DART demos", {"policy": {"input_normalization": "standardize"}},
+                         demos="dart"),
     "ee_pose_dart": Variant("ee pose in the proprio + DART demos",
-                            {"policy": {"proprio_keys": ["joint_states", "gripper_states", "ee_pos", "ee_ori"]}},
+                            {"policy": {**RAW, "proprio_keys": ["joint_states", "gripper_states", "ee_pos", "ee_ori"]}},
                             demos="dart"),
 }
 

@@ -35,6 +35,13 @@ from pipeline.errors import ValidationError
 TOKENIZATIONS = ("modality", "concat")
 INFERENCE_MODES = ("mode", "sample")
 HEADS = ("gmm", "deterministic")
+INPUT_NORMALIZATIONS = ("none", "standardize")
+#: The per-step inputs that ``input_normalization="standardize"`` rescales (the language embedding
+#: is one unit-norm vector per demo and stays as it is).
+NORMALIZED_INPUTS = ("agentview", "eye_in_hand", "proprio")
+#: Floor of a standardisation std: constant dimensions (a joint that never moves in the demos)
+#: must not blow tiny deployment deviations up into huge inputs.
+MIN_INPUT_STD = 1e-3
 
 
 def mlp(in_dim: int, hidden: int, out_dim: int) -> nn.Sequential:
@@ -191,6 +198,10 @@ class BCTransformerPolicy(nn.Module):
             raise ValidationError(
                 f"proprio_dim {proprio_dim} does not match proprio_keys {cfg.proprio_keys} ({expected_proprio})"
             )
+        if cfg.input_normalization not in INPUT_NORMALIZATIONS:
+            raise ValidationError(
+                f"unknown input_normalization {cfg.input_normalization!r}; known: {INPUT_NORMALIZATIONS}"
+            )
         self.cfg = cfg
         self.dims = {
             "agentview_dim": int(agentview_dim),
@@ -217,13 +228,38 @@ class BCTransformerPolicy(nn.Module):
         )
         self.norm = nn.LayerNorm(self.width)
         self.head = GMMHead(self.width, cfg)
+        if cfg.input_normalization == "standardize":
+            # Identity until fit_input_normalization; buffers, so state_dict (and every checkpoint)
+            # carries them and load_state_dict refuses a checkpoint without them.
+            for name, dim in zip(NORMALIZED_INPUTS, (agentview_dim, eye_in_hand_dim, expected_proprio)):
+                self.register_buffer(f"{name}_mean", torch.zeros(int(dim)))
+                self.register_buffer(f"{name}_std", torch.ones(int(dim)))
+
+    def fit_input_normalization(self, inputs: dict[str, Tensor]) -> None:
+        """Set the standardisation of ``NORMALIZED_INPUTS`` from ``inputs`` (name -> (N, D) frames).
+        A no-op for ``input_normalization="none"``."""
+        if self.cfg.input_normalization == "none":
+            return
+        for name in NORMALIZED_INPUTS:
+            values = inputs[name].to(torch.float32)
+            mean = getattr(self, f"{name}_mean")
+            if values.ndim != 2 or values.shape[1] != mean.shape[0] or values.shape[0] < 2:
+                raise ValidationError(f"cannot fit the {name} normalization from shape {tuple(values.shape)}")
+            mean.copy_(values.mean(0))
+            getattr(self, f"{name}_std").copy_(values.std(0).clamp_min(MIN_INPUT_STD))
+
+    def _input(self, batch: dict[str, Tensor], name: str) -> Tensor:
+        x = batch[name]
+        if self.cfg.input_normalization == "none":
+            return x
+        return (x - getattr(self, f"{name}_mean")) / getattr(self, f"{name}_std")
 
     def architecture(self) -> dict[str, Any]:
         """What a checkpoint must match to load into this policy."""
         return {"class": type(self).__name__, "policy": dict(vars(self.cfg)), **self.dims}
 
     def forward(self, batch: dict[str, Tensor]) -> GMM:
-        av, wr, pr = batch["agentview"], batch["eye_in_hand"], batch["proprio"]
+        av, wr, pr = (self._input(batch, name) for name in NORMALIZED_INPUTS)
         b, t = av.shape[:2]
         if t > self.cfg.history:
             raise ValidationError(f"window of {t} steps is longer than history {self.cfg.history}")

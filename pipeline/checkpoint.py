@@ -27,15 +27,20 @@ def _normalise(value: Any) -> Any:
     return json.loads(json.dumps(value, sort_keys=True, default=str))
 
 
+#: PolicyConfig fields whose default changed after they were added: the value a checkpoint that
+#: predates the field was made with (such a checkpoint has no input statistics, for instance).
+PREDATING_POLICY_VALUES: dict[str, Any] = {"input_normalization": "none"}
+
+
 def _with_policy_defaults(arch: dict[str, Any]) -> dict[str, Any]:
-    """Fill PolicyConfig fields a checkpoint predates with their defaults (older checkpoints were
-    made with the default of every field added since)."""
+    """Fill PolicyConfig fields a checkpoint predates with the value it was made with: the
+    default, or ``PREDATING_POLICY_VALUES`` where the default changed since."""
     import dataclasses
 
     if "policy" not in arch:
         return arch
     defaults = {f.name: getattr(PolicyConfig(), f.name) for f in dataclasses.fields(PolicyConfig)}
-    return {**arch, "policy": {**defaults, **arch["policy"]}}
+    return {**arch, "policy": {**defaults, **PREDATING_POLICY_VALUES, **arch["policy"]}}
 
 
 def architecture_diff(expected: dict[str, Any], found: dict[str, Any]) -> list[str]:
@@ -94,7 +99,7 @@ def build_policy(architecture: dict[str, Any]) -> torch.nn.Module:
 
     if architecture.get("class") != BCTransformerPolicy.__name__:
         raise CheckpointError(f"unknown policy class {architecture.get('class')!r} in checkpoint")
-    policy_fields = dict(architecture["policy"])
+    policy_fields = dict(_with_policy_defaults(architecture)["policy"])
     try:
         cfg = PolicyConfig(**policy_fields)
     except TypeError as exc:

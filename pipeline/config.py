@@ -127,6 +127,13 @@ class PolicyConfig:
     proprio_keys: list[str] = field(default_factory=lambda: ["joint_states", "gripper_states"])
     #: "modality" = one token per modality per step (LIBERO); "concat" = one token per step.
     tokenization: str = "modality"
+    #: "none" feeds the embeddings and proprio as stored; "standardize" subtracts the per-dimension
+    #: mean and divides by the std of the first stage's frames (kept in the policy's state, so
+    #: checkpoints, rollouts and reviews apply the same affine map).  Unscaled, 1 cm of hand
+    #: height or the gripper opening (std 0.008) is nearly invisible next to joint angles (~1 rad).
+    #: Default "standardize": single-task success on libero_object task 1 went from 0/20 to 17/20
+    #: with it (docs/policy.md, the lever table).
+    input_normalization: str = "standardize"
     history: int = 10
     n_layers: int = 4
     n_heads: int = 6

@@ -224,6 +224,11 @@ def run_lifelong(
             policy = BCTransformerPolicy(
                 cfg.policy, dataset.agentview_dim, dataset.eye_in_hand_dim, dataset.language_dim, dataset.proprio_dim
             )
+            # The first stage's frames fix the input standardisation for the whole run (a
+            # lifelong learner cannot see later stages); a resumed run reloads it with the weights.
+            policy.fit_input_normalization(
+                {"agentview": dataset.agentview, "eye_in_hand": dataset.eye_in_hand, "proprio": dataset.proprio}
+            )
             algorithm = make_algorithm(cfg.train.algorithm, policy, cfg.train)
             if state is not None:
                 load_policy_state(policy, state, source=f"checkpoint {resume_path}")

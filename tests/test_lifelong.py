@@ -218,3 +218,25 @@ def test_train_cli_runs_and_resumes(store, tmp_path, capsys):
     assert "final checkpoint" in out and "stage_01.pt" in out
     meta = load_checkpoint(tmp_path / "cli-run" / "checkpoints" / "stage_01.pt")
     assert meta["algorithm"] == "agem" and meta["config"]["seed"] == 9
+
+
+def test_input_standardisation_is_fitted_on_the_first_stage_and_survives_resume(store_template, tmp_path):
+    full_path, killed_path = tmp_path / "db1", tmp_path / "db2"
+    shutil.copytree(store_template, full_path)
+    shutil.copytree(store_template, killed_path)
+    cfg = tiny_config(tmp_path / "full", "er")
+    cfg.policy.input_normalization = "standardize"
+    full_store = MemoryStore.open(str(full_path))
+    full = run_lifelong(cfg, full_store, progress=False)
+    first = WindowDataset(full_store.load_frames(sorted(full_store.demo_ids(stage=0))), cfg.policy.history)
+    final = state_of(full.final_checkpoint)
+    assert torch.allclose(final["proprio_mean"], first.proprio.mean(0))
+    assert torch.allclose(final["agentview_std"], first.agentview.std(0).clamp_min(1e-3))
+
+    killed_cfg = tiny_config(tmp_path / "killed", "er")
+    killed_cfg.policy.input_normalization = "standardize"
+    store = MemoryStore.open(str(killed_path))
+    with pytest.raises(KeyboardInterrupt):
+        run_lifelong(killed_cfg, CrashingStore(store, crash_stage=1), progress=False)
+    resumed = run_lifelong(killed_cfg, store, progress=False)
+    assert_same_weights(final, state_of(resumed.final_checkpoint))

@@ -272,3 +272,69 @@ def test_checkpoint_predating_a_config_field_loads_with_its_default(tmp_path):
     del old["policy"]["head"]  # a checkpoint written before PolicyConfig.head existed
     assert architecture_diff(policy.architecture(), old) == []
     assert architecture_diff(tiny_policy(tiny_cfg(head="deterministic")).architecture(), old)
+
+
+def test_checkpoint_predating_input_normalization_loads_unnormalized(tmp_path):
+    """The default became "standardize" after the field existed: a checkpoint without the field
+    was made without normalisation (and has no statistics), and loads as such."""
+    from pipeline.checkpoint import load_checkpoint
+
+    policy = tiny_policy(tiny_cfg(input_normalization="none")).eval()
+    path = save_checkpoint(tmp_path / "old.pt", policy)
+    payload = load_checkpoint(path)
+    del payload["architecture"]["policy"]["input_normalization"]
+    torch.save(payload, path)
+    loaded, _ = load_policy(path, expected_architecture=policy.architecture())
+    assert loaded.cfg.input_normalization == "none"
+    assert PolicyConfig().input_normalization == "standardize"
+
+
+# ---- input standardisation ----------------------------------------------------------------------
+
+
+def _frame_inputs(ds: WindowDataset) -> dict[str, torch.Tensor]:
+    return {"agentview": ds.agentview, "eye_in_hand": ds.eye_in_hand, "proprio": ds.proprio}
+
+
+def test_standardized_policy_is_invariant_to_an_affine_rescaling_of_its_inputs(tmp_path, frames):
+    """Fit on data X or on a*X + b: the same weights give the same outputs on X and on a*X + b,
+    and the checkpoint carries the fitted statistics to the loaded policy and its runner."""
+    cfg = tiny_cfg(input_normalization="standardize")
+    ds = WindowDataset(frames, 4)
+    plain, scaled = tiny_policy(cfg, seed=5).eval(), tiny_policy(cfg, seed=5).eval()
+    plain.fit_input_normalization(_frame_inputs(ds))
+    scale = torch.linspace(0.01, 30.0, DIM)
+    shifted = {"agentview": ds.agentview * scale + 4.0, "eye_in_hand": ds.eye_in_hand * 0.005 - 1.0,
+               "proprio": ds.proprio * 100.0 + 2.0}
+    scaled.fit_input_normalization(shifted)
+    assert torch.allclose(plain.proprio_mean, ds.proprio.mean(0))
+    batch = ds.batch([3, 8, 19])
+    rescaled = dict(batch, agentview=batch["agentview"] * scale + 4.0,
+                    eye_in_hand=batch["eye_in_hand"] * 0.005 - 1.0, proprio=batch["proprio"] * 100.0 + 2.0)
+    with torch.no_grad():
+        assert torch.allclose(plain(batch).means, scaled(rescaled).means, atol=1e-4)
+        unfitted = tiny_policy(cfg, seed=5).eval()
+        assert not torch.allclose(plain(batch).means, unfitted(batch).means, atol=1e-4)
+    loaded, _ = load_policy(save_checkpoint(tmp_path / "n.pt", plain))
+    with torch.no_grad():
+        assert torch.equal(loaded(batch).means, plain(batch).means)
+    runner = PolicyRunner(loaded, frames.language["demo-000"], 4, "mode")
+    action = runner.act(frames.agentview[0], frames.eye_in_hand[0], frames.joint_states[0], frames.gripper_states[0])
+    with torch.no_grad():
+        np.testing.assert_allclose(action, plain(ds.batch([0])).last_step().mode()[0].numpy(), atol=1e-6)
+
+
+def test_standardization_floors_constant_dimensions_and_refuses_bad_input(frames):
+    policy = tiny_policy(tiny_cfg(input_normalization="standardize"))
+    inputs = _frame_inputs(WindowDataset(frames, 4))
+    inputs["proprio"] = inputs["proprio"].clone()
+    inputs["proprio"][:, 0] = 0.25  # a joint that never moved
+    policy.fit_input_normalization(inputs)
+    assert float(policy.proprio_std[0]) == pytest.approx(1e-3)
+    with pytest.raises(ValidationError, match="proprio normalization"):
+        policy.fit_input_normalization({**inputs, "proprio": inputs["proprio"][:, :3]})
+    with pytest.raises(ValidationError, match="unknown input_normalization"):
+        tiny_policy(tiny_cfg(input_normalization="minmax"))
+    unnormalized = tiny_policy(tiny_cfg(input_normalization="none"))
+    unnormalized.fit_input_normalization(inputs)  # a no-op without standardisation
+    assert not any("_mean" in name for name in unnormalized.state_dict())
