@@ -93,12 +93,45 @@ def stage_tasks(cfg: RunConfig, n_stages: int) -> list[int]:
     return order[:n_stages]
 
 
+#: (section, field) settings of how a run executes, not of what it computes: a run may resume on a
+#: machine with another core count.  (Float reductions can differ with the thread count, so
+#: bit-identical resumes assume the same count; the science fields must match exactly.)
+EXECUTION_FIELDS: tuple[tuple[str, str], ...] = (
+    ("train", "num_threads"),
+    ("encoder", "num_threads"),
+    ("encoder", "batch_size"),
+    ("demos", "n_workers"),
+    ("review", "n_workers"),
+)
+
+
 def comparable_config(cfg: RunConfig) -> dict[str, Any]:
-    """The config a resumed run must share with the checkpoint (paths may move)."""
-    data = json.loads(json.dumps(cfg.to_dict(), sort_keys=True, default=str))
+    """The config a resumed run must share with the checkpoint (paths and execution settings
+    may change)."""
+    return _without_execution_fields(json.loads(json.dumps(cfg.to_dict(), sort_keys=True, default=str)))
+
+
+def _without_execution_fields(data: dict[str, Any]) -> dict[str, Any]:
+    """A copy of a config dict without paths and ``EXECUTION_FIELDS`` (also applied to the config
+    a checkpoint recorded, which older versions wrote with them)."""
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
     data.pop("run_dir", None)
     data.get("store", {}).pop("uri", None)
+    for section, name in EXECUTION_FIELDS:
+        data.get(section, {}).pop(name, None)
     return data
+
+
+def _config_differences(ours: dict[str, Any], theirs: dict[str, Any]) -> list[str]:
+    """``section.field`` names whose values differ (top-level names for non-sections)."""
+    out = []
+    for key in sorted(set(ours) | set(theirs)):
+        a, b = ours.get(key), theirs.get(key)
+        if isinstance(a, dict) and isinstance(b, dict):
+            out += [f"{key}.{k}" for k in sorted(set(a) | set(b)) if a.get(k) != b.get(k)]
+        elif a != b:
+            out.append(key)
+    return out
 
 
 def rng_states(rng: np.random.Generator) -> dict[str, Any]:
@@ -316,11 +349,9 @@ def _check_resumable(state: dict[str, Any], cfg: RunConfig, stages: list[int], p
     if "lifelong" not in state:
         raise CheckpointError(f"checkpoint {path} is not a resume checkpoint")
     ours = comparable_config(cfg)
-    theirs = state.get("config", {})
+    theirs = _without_execution_fields(state.get("config", {}))
     if ours != theirs:
-        keys = sorted(
-            k for k in set(ours) | set(theirs) if ours.get(k) != theirs.get(k)
-        )
+        keys = _config_differences(ours, theirs)
         raise CheckpointError(
             f"{path} was written by a run with a different config (differs in: {', '.join(keys)}); "
             "use another run_dir or the same config"

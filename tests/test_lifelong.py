@@ -189,10 +189,18 @@ def test_resume_refuses_a_different_config(store, tmp_path):
     run_lifelong(tiny_config(tmp_path / "run"), store, progress=False)
     other = tiny_config(tmp_path / "run")
     other.policy.n_layers = 2
-    with pytest.raises(CheckpointError, match="different config"):
+    with pytest.raises(CheckpointError, match=r"different config \(differs in: policy.n_layers\)"):
         run_lifelong(other, store, progress=False)
     fresh = run_lifelong(other, store, progress=False, resume=False)
     assert fresh.resumed_from_stage is None
+
+
+def test_resume_accepts_other_execution_settings(store, tmp_path):
+    run_lifelong(tiny_config(tmp_path / "run"), store, progress=False)
+    elsewhere = tiny_config(tmp_path / "run")
+    elsewhere.train.num_threads, elsewhere.review.n_workers, elsewhere.encoder.batch_size = 2, 4, 8
+    resumed = run_lifelong(elsewhere, store, progress=False)
+    assert resumed.resumed_from_stage == 2  # nothing left to train, and no refusal
 
 
 def test_training_never_reads_the_task_labels(store_template, tmp_path):
