@@ -41,8 +41,10 @@ class Variant:
 
 
 #: The variants measured before input standardisation became the default pin it off, so that their
-#: rows in results.jsonl stay reproducible; "norm" is the default set-up.
+#: rows in results.jsonl stay reproducible; the "norm*" variants pin it on for the same reason
+#: ("norm" is the default set-up).
 RAW = {"input_normalization": "none"}
+STANDARDIZED = {"input_normalization": "standardize"}
 
 VARIANTS: dict[str, Variant] = {
     "base": Variant("paper policy (GMM, mode), joint+gripper proprio, raw (unstandardised) inputs", {"policy": RAW}),
@@ -56,13 +58,12 @@ VARIANTS: dict[str, Variant] = {
     "dart": Variant("DART demos (noise on executed actions, clean labels)", {"policy": RAW}, demos="dart"),
     "aug2": Variant("2 augmented image embeddings per frame (random shift + colour jitter)", {"policy": RAW}, n_aug=2),
     "norm": Variant("inputs standardised per dimension (embeddings and proprio; stats of the training frames)",
-                    {"policy": {"input_normalization": "standardize"}}),
+                    {"policy": STANDARDIZED}),
     "norm_ee_pos": Variant("standardised inputs + end-effector position (no axis-angle: it wraps at +-pi)",
-                           {"policy": {"input_normalization": "standardize",
-                                       "proprio_keys": ["joint_states", "gripper_states", "ee_pos"]}}),
+                           {"policy": {**STANDARDIZED, "proprio_keys": ["joint_states", "gripper_states", "ee_pos"]}}),
     "norm_history2": Variant("standardised inputs, history 2 (less room to copy the previous actions)",
-                             {"policy": {"input_normalization": "standardize", "history": 2}}),
-    "norm_dart": Variant("standardised inputs + DART demos", {"policy": {"input_normalization": "standardize"}},
+                             {"policy": {**STANDARDIZED, "history": 2}}),
+    "norm_dart": Variant("standardised inputs + DART demos", {"policy": STANDARDIZED},
                          demos="dart"),
     "ee_pose_dart": Variant("ee pose in the proprio + DART demos",
                             {"policy": {**RAW, "proprio_keys": ["joint_states", "gripper_states", "ee_pos", "ee_ori"]}},

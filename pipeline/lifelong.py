@@ -32,7 +32,7 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
-from models.policy import BCTransformerPolicy
+from models.policy import NORMALIZED_INPUTS, BCTransformerPolicy
 from pipeline.algos import Algorithm, make_algorithm
 from pipeline.checkpoint import architecture_diff, load_checkpoint, load_policy_state, save_checkpoint
 from pipeline.config import RunConfig
@@ -259,9 +259,7 @@ def run_lifelong(
             )
             # The first stage's frames fix the input standardisation for the whole run (a
             # lifelong learner cannot see later stages); a resumed run reloads it with the weights.
-            policy.fit_input_normalization(
-                {"agentview": dataset.agentview, "eye_in_hand": dataset.eye_in_hand, "proprio": dataset.proprio}
-            )
+            policy.fit_input_normalization({name: getattr(dataset, name) for name in NORMALIZED_INPUTS})
             algorithm = make_algorithm(cfg.train.algorithm, policy, cfg.train)
             if state is not None:
                 load_policy_state(policy, state, source=f"checkpoint {resume_path}")

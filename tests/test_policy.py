@@ -8,7 +8,7 @@ import numpy as np
 import pytest
 import torch
 
-from models.policy import GMM, BCTransformerPolicy, PolicyRunner, attention_mask, weighted_nll
+from models.policy import NORMALIZED_INPUTS, GMM, BCTransformerPolicy, PolicyRunner, attention_mask, weighted_nll
 from pipeline.checkpoint import load_policy, save_checkpoint
 from pipeline.config import PolicyConfig, TrainConfig
 from pipeline.data import WindowDataset, concat_batches, synthetic_frame_arrays, window_offsets
@@ -293,7 +293,7 @@ def test_checkpoint_predating_input_normalization_loads_unnormalized(tmp_path):
 
 
 def _frame_inputs(ds: WindowDataset) -> dict[str, torch.Tensor]:
-    return {"agentview": ds.agentview, "eye_in_hand": ds.eye_in_hand, "proprio": ds.proprio}
+    return {name: getattr(ds, name) for name in NORMALIZED_INPUTS}
 
 
 def test_standardized_policy_is_invariant_to_an_affine_rescaling_of_its_inputs(tmp_path, frames):
