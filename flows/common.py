@@ -8,10 +8,12 @@ from __future__ import annotations
 
 import base64
 import hashlib
+import contextlib
 import json
+import logging
 import os
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 from pipeline.config import RunConfig
 from pipeline.errors import LifelongError
@@ -189,6 +191,38 @@ def publish_files(key: str, title: str, paths: Iterable[str | os.PathLike]) -> N
         if p.suffix == ".md" and p.stat().st_size < 50_000:
             parts.append(p.read_text())
     publish_markdown(key, "\n".join(parts), description=title)
+
+
+class _RunLoggerHandler(logging.Handler):
+    """Re-emits a record of a ``pipeline`` logger on the current Prefect run's logger."""
+
+    def __init__(self, run_logger: Any) -> None:
+        super().__init__(logging.INFO)
+        self.run_logger = run_logger
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.run_logger.log(record.levelno, record.getMessage())
+
+
+@contextlib.contextmanager
+def forward_logs(logger_name: str = "pipeline") -> Iterator[None]:
+    """Within a task or flow run: INFO lines of ``logger_name`` (and its children) also go to the
+    run's Prefect log, so the UI shows a long task's phases.  Explicit rather than through
+    ``PREFECT_LOGGING_EXTRA_LOGGERS``, which only takes effect if set before Prefect is imported in
+    every worker process."""
+    from prefect import get_run_logger
+
+    source = logging.getLogger(logger_name)
+    handler = _RunLoggerHandler(get_run_logger())
+    old_level = source.level
+    if source.getEffectiveLevel() > logging.INFO:
+        source.setLevel(logging.INFO)
+    source.addHandler(handler)
+    try:
+        yield
+    finally:
+        source.removeHandler(handler)
+        source.setLevel(old_level)
 
 
 class Progress:

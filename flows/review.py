@@ -23,6 +23,7 @@ from flows.common import (
     base_run_dir,
     cfg_of,
     flow_config,
+    forward_logs,
     publish_image,
     publish_markdown,
     publish_table,
@@ -48,7 +49,8 @@ def review_scenario_task(checkpoint: str, cfg: dict[str, Any], task_index: int, 
     run_cfg = cfg_of(cfg)
     torch.set_num_threads(run_cfg.train.num_threads)
     store = MemoryStore.open(run_cfg.store.uri, create=False)
-    results = review_run(checkpoint, store, run_cfg, tasks=[task_index], sweep=sweep, progress=False)
+    with forward_logs():  # no progress bars in a worker: one log line per review phase instead
+        results = review_run(checkpoint, store, run_cfg, tasks=[task_index], sweep=sweep, progress=False)
     return [
         json_safe({**r.summary(), "result_dir": str(variant_dir(run_cfg.run_dir, r, sweep)), "worker": worker_name()})
         for r in results

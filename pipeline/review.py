@@ -37,6 +37,7 @@ import copy
 import dataclasses
 import hashlib
 import json
+import logging
 import os
 import tempfile
 import time
@@ -62,6 +63,11 @@ from pipeline.rollout import (
     worker_meta,
 )
 from pipeline.weighting import WeightingResult, demo_weighting, embedding_distance_matrix
+
+#: One INFO line per phase of a scenario (rollouts, retrieval, weighting, adaptation, tests), so a
+#: review that runs for an hour without progress bars (in a flow worker) still shows where it is.
+#: ``flows.common.forward_logs`` sends these lines to the Prefect run's log.
+logger = logging.getLogger(__name__)
 
 
 @dataclass(frozen=True)
@@ -295,6 +301,8 @@ def collect_review(
     )  # fmt: skip
     if not episodes:
         raise ValidationError(f"{scenario.task_name}: n_review_rollouts must be >= 1 to get a scene key")
+    logger.info("%s: %d review rollouts, %d failed (%.0f s)", scenario.task_name, len(episodes),
+                sum(not e.success for e in episodes), time.perf_counter() - start)
     scene_emb = episodes[0].agentview_emb[0]
     alpha_v, alpha_l = cfg.review.alphas(scenario.suite)
     retrieved, retrieval_path = retrieve_from_memory(store, memory_ids, scene_emb, lang_emb, cfg.review.k, alpha_v, alpha_l)
@@ -303,12 +311,18 @@ def collect_review(
     ids = [r.demo_id for r in retrieved]
     frames = store.load_frames(ids)
     gt = gt_tasks_of(store, ids)
+    accuracy = retrieval_accuracy([gt[d] for d in ids], gt_task_label(scenario.suite, scenario.task_name))
+    logger.info("%s: retrieved %d demos from M (%s), retrieval accuracy %.2f", scenario.task_name, len(ids),
+                retrieval_path, accuracy)
     base_tests = None
     if cfg.review.test_base:
+        t0 = time.perf_counter()
         base_tests = run_episodes(
             base, scenario.suite, scenario.task, list(scenario.test_init_states), scenario.description, cfg,
             progress=progress, image_encoder_id=enc_id, pool=pool, language_emb=lang_emb,
         )  # fmt: skip
+        logger.info("%s: base policy tests %d/%d (%.0f s)", scenario.task_name, sum(e.success for e in base_tests),
+                    len(base_tests), time.perf_counter() - t0)
     return ReviewData(
         scenario=scenario,
         review_episodes=episodes,
@@ -317,7 +331,7 @@ def collect_review(
         retrieved=retrieved,
         demo_embs=per_demo_embeddings(frames, ids),
         frames=frames,
-        retrieval_accuracy=retrieval_accuracy([gt[d] for d in ids], gt_task_label(scenario.suite, scenario.task_name)),
+        retrieval_accuracy=accuracy,
         gt_tasks=gt,
         base_tests=base_tests,
         retrieval_path=retrieval_path,
@@ -343,10 +357,17 @@ def adapt_and_test(
     start_digest = param_digest(base_policy)
     seed = scenario_seed(cfg, scenario)
     t1 = time.perf_counter()
+    base_method, method = method_names(meta, cfg)
+    logger.info("%s %s: weights from %d failed rollout(s) over %d demos, %d demo/rollout pairs without a band",
+                scenario.task_name, method, len(data.failed_embs), len(weighting),
+                sum(w.n_no_band for w in weighting.values()))
     adapted, losses = adapt_policy(base_policy, data.frames, weights, cfg, cfg.review.adapt_epochs, seed, progress)
     if param_digest(base_policy) != start_digest:  # a guard: theta must survive every adaptation
         raise RuntimeError(f"{scenario.task_name}: local adaptation modified the base policy theta")
     t2 = time.perf_counter()
+    logger.info("%s %s: adapted %d epochs, loss %.3f -> %.3f (%.0f s)", scenario.task_name, method,
+                cfg.review.adapt_epochs, losses[0] if losses else float("nan"), losses[-1] if losses else float("nan"),
+                t2 - t1)
     source = save_policy_module(adapted, worker_meta(meta), scratch_dir)
     tests = run_episodes(
         source, scenario.suite, scenario.task, list(scenario.test_init_states), scenario.description, cfg,
@@ -354,7 +375,8 @@ def adapt_and_test(
         image_encoder_id=data.image_encoder_id,
     )  # fmt: skip
     t3 = time.perf_counter()
-    base_method, method = method_names(meta, cfg)
+    logger.info("%s %s: adapted policy tests %d/%d (%.0f s)", scenario.task_name, method,
+                sum(e.success for e in tests), len(tests), t3 - t2)
     first_demo = next(iter(data.demo_embs))
     failed = data.failed_embs
     edm = embedding_distance_matrix(data.demo_embs[first_demo], failed[0]).astype(np.float32) if failed else None

@@ -93,6 +93,16 @@ def artifacts_with_key_prefix(prefix: str) -> list:
         return client.read_artifacts(artifact_filter=ArtifactFilter(key=ArtifactFilterKey(like_=prefix)))
 
 
+def run_log_messages() -> list[str]:
+    """Every log message the harness's API holds (after flushing this process's log handler)."""
+    from prefect.client.orchestration import get_client
+    from prefect.logging.handlers import APILogWorker
+
+    APILogWorker.drain_all(timeout=10)
+    with get_client(sync_client=True) as client:
+        return [log.message for log in client.read_logs()]
+
+
 def task_run_states(name: str) -> list[str]:
     """State names of the task runs called ``name``, oldest first."""
     from prefect.client.orchestration import get_client
@@ -144,6 +154,11 @@ def test_review_flow_writes_results_and_report(trained):
     report = Path(result["report_files"][0])
     assert report.name == "report.md" and "ER-RWLA" in report.read_text()
     assert artifacts_with_key_prefix("review-libero-object-smoke-seed1-report%")
+    # The scenario's phases reach the run log (pipeline.review's logger, forwarded by the task).
+    messages = run_log_messages()
+    name = row["task_name"]
+    for phase in ("review rollouts", "retrieved", "pairs without a band", "adapted 1 epochs", "adapted policy tests"):
+        assert any(m.startswith(name) and phase in m for m in messages), phase
 
 
 @pytest.mark.sim
