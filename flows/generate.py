@@ -13,6 +13,7 @@ from typing import Any
 from prefect import flow, get_run_logger, task
 
 from flows.common import SIM_RETRIES, Progress, cfg_of, flow_config, markdown_table, publish_markdown
+from pipeline.workers import exit_with_parent
 
 
 def task_indices(cfg) -> list[int]:
@@ -25,6 +26,7 @@ def task_indices(cfg) -> list[int]:
 @task(name="generate-task-demos", tags=["sim", "demos"], **SIM_RETRIES)
 def generate_task_demos(cfg: dict[str, Any], task_index: int) -> dict[str, Any]:
     """Demos of one task; returns the generation report as a dict (paths and counts only)."""
+    exit_with_parent()  # in a process-runner worker: do not outlive a killed flow
     from pipeline.demos import generate_demos
 
     run_cfg = cfg_of(cfg)

@@ -29,6 +29,7 @@ from flows.common import (
 from flows.generate import task_indices
 from flows.review import base_for_review, review_flow
 from flows.runners import make_task_runner, on_runner, run_mapped
+from pipeline.workers import exit_with_parent
 
 
 def below_threshold(success: dict[int, float], threshold: float) -> list[int]:
@@ -40,6 +41,7 @@ def below_threshold(success: dict[int, float], threshold: float) -> list[int]:
 def evaluate_task(checkpoint: str, suite: str, task_index: int, init_states: list[int],
                   cfg: dict[str, Any]) -> dict[str, Any]:
     """Success of ``checkpoint`` on one task's deployment init states (episodes in this process)."""
+    exit_with_parent()  # in a process-runner worker: do not outlive a killed flow
     from pipeline.rollout import run_episodes, success_rate
     from pipeline.suites import get_task
 

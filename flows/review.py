@@ -32,6 +32,7 @@ from flows.common import (
 )
 from flows.generate import json_safe, task_indices
 from flows.runners import make_task_runner, on_runner, run_mapped
+from pipeline.workers import exit_with_parent
 
 #: Columns of the per-scenario table artifact (ReviewResult summary fields).
 SUMMARY_COLUMNS = ("task", "task_name", "method", "base_method", "seed", "base_asr", "adapted_asr",
@@ -41,6 +42,7 @@ SUMMARY_COLUMNS = ("task", "task_name", "method", "base_method", "seed", "base_a
 @task(name="review-scenario", tags=["sim", "review"], **SIM_RETRIES)
 def review_scenario_task(checkpoint: str, cfg: dict[str, Any], task_index: int, sweep: str) -> list[dict[str, Any]]:
     """Review one scenario; returns the JSON summaries of its results (one per variant)."""
+    exit_with_parent()  # in a process-runner worker: do not outlive a killed flow
     import torch
 
     from pipeline.review import review_run, variant_dir

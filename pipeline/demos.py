@@ -62,6 +62,7 @@ from pipeline.demos_hdf5 import (
 )
 from pipeline.errors import DemoFileError, ValidationError
 from pipeline.suites import SUITES, TaskInfo, get_init_state, get_task, list_tasks, load_init_states
+from pipeline.workers import exit_with_parent
 
 __all__ = [
     "Demo",
@@ -860,7 +861,8 @@ def _run_jobs(
     ctx = multiprocessing.get_context("spawn")  # EGL/GL contexts do not survive fork
     with ctx.Manager() as manager:
         events = manager.Queue()
-        with futures.ProcessPoolExecutor(max_workers=min(n_workers, len(jobs)), mp_context=ctx) as pool:
+        with futures.ProcessPoolExecutor(max_workers=min(n_workers, len(jobs)), mp_context=ctx,
+                                         initializer=exit_with_parent) as pool:
             pending = {pool.submit(_run_job, job, cfg_dict, out_dir, factory, events): job for job in jobs}
             while pending:
                 done, _ = futures.wait(pending, timeout=0.5, return_when=futures.FIRST_COMPLETED)
