@@ -115,3 +115,68 @@ def test_wilson_interval_matches_hand_computation():
     assert wilson_interval(0, 0) == (0.0, 1.0)
     with pytest.raises(ValidationError):
         wilson_interval(3, 2)
+
+
+# ---- the lifelong phase's report --------------------------------------------------------------
+
+
+def test_lifelong_metrics_match_a_hand_computation():
+    from pipeline.report import lifelong_metrics
+
+    nan = np.nan
+    c = np.array([[0.8, nan, nan],
+                  [0.4, 0.9, nan],
+                  [0.2, 0.6, 1.0]])  # fmt: skip
+    m = lifelong_metrics(c)
+    assert m["fwt"] == pytest.approx((0.8 + 0.9 + 1.0) / 3)
+    # NBT_0 = mean(0.8-0.4, 0.8-0.2) = 0.5; NBT_1 = 0.9-0.6 = 0.3
+    assert m["nbt"] == pytest.approx((0.5 + 0.3) / 2)
+    # AUC_0 = (0.8+0.4+0.2)/3, AUC_1 = (0.9+0.6)/2, AUC_2 = 1.0
+    assert m["auc"] == pytest.approx(((0.8 + 0.4 + 0.2) / 3 + 0.75 + 1.0) / 3)
+    joint = lifelong_metrics(np.array([[0.5, 0.7, 0.9]]))
+    assert joint["fwt"] == joint["auc"] == pytest.approx(0.7) and np.isnan(joint["nbt"])
+    with pytest.raises(ValidationError, match="diagonal"):
+        lifelong_metrics(np.array([[nan, nan], [0.5, 0.5]]))
+    with pytest.raises(ValidationError, match="K x K"):
+        lifelong_metrics(np.zeros((2, 3)))
+
+
+def test_lifelong_report_has_the_matrix_metrics_and_reference_rows(tmp_path):
+    import json
+
+    from pipeline.report import expert_task_success, final_task_success, write_lifelong_report
+
+    run = tmp_path / "er"
+    run.mkdir()
+    (run / "success_matrix.json").write_text(json.dumps(
+        {"stage_tasks": [0, 1], "rows": [[0.5, None], [0.25, 1.0]], "eval_log": []}))
+    multitask = tmp_path / "mt.json"
+    multitask.write_text(json.dumps({"stage_tasks": [0, 1], "rows": [[0.75, 0.5]], "eval_log": []}))
+    records = tmp_path / "expert.jsonl"
+    lines = [{"suite": "libero_object", "task": t, "task_name": "x", "init_state": i, "success": not (t == 1 and i == 31),
+              "length": 100} for t in (0, 1) for i in (5, 30, 31)]  # fmt: skip
+    records.write_text("\n".join(json.dumps(r) for r in lines) + "\n")
+    expert = expert_task_success(records, "libero_object", init_states=[30, 31])
+    assert expert == {0: 1.0, 1: 0.5}  # init 5 is not a deployment state: left out
+    refs = {"multitask": final_task_success(multitask), "scripted expert": expert}
+    path = write_lifelong_report(run, refs, n_episodes=4)
+    text = path.read_text()
+    assert "| stage 0 | 50 (15-85) | - | 50.0 |" in text  # 2/4 with its Wilson interval
+    assert "| stage 1 | 25 (5-70) | 100 (51-100) | 62.5 |" in text
+    assert "| multitask | 75 | 50 | 62.5 |" in text and "| scripted expert | 100 | 50 | 75.0 |" in text
+    # FWT (50+100)/2, NBT 50-25, AUC ((50+25)/2 + 100)/2
+    assert "FWT 75.0, NBT 25.0" in text and "AUC 68.8" in text
+    csv = pd.read_csv(path.parent / "lifelong.csv")
+    assert list(csv["row"]) == ["stage 0", "stage 1", "multitask", "scripted expert"]
+
+
+def test_lifelong_report_refuses_a_run_without_evaluation(tmp_path):
+    import json
+
+    from pipeline.report import write_lifelong_report
+
+    with pytest.raises(ValidationError, match="no success matrix"):
+        write_lifelong_report(tmp_path)
+    (tmp_path / "success_matrix.json").write_text(json.dumps({"stage_tasks": [0], "rows": [], "eval_log": []}))
+    with pytest.raises(ValidationError, match="--evaluate"):
+        write_lifelong_report(tmp_path)
