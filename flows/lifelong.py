@@ -23,6 +23,7 @@ from flows.common import (
     cfg_of,
     file_digest,
     flow_config,
+    forward_logs,
     markdown_table,
     publish_image,
     publish_markdown,
@@ -60,7 +61,8 @@ def train_lifelong(cfg: dict[str, Any]) -> dict[str, Any]:
 
         evaluator = make_evaluator(run_cfg, n_workers=run_cfg.review.n_workers, image_encoder_id=store.image_encoder_id)
     try:
-        result = run_lifelong(run_cfg, store, evaluator=evaluator, progress=False)
+        with forward_logs():  # no progress bars in a flow: one log line per epoch instead
+            result = run_lifelong(run_cfg, store, evaluator=evaluator, progress=False)
     finally:
         if evaluator is not None:
             evaluator.close()

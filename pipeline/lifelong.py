@@ -22,6 +22,7 @@ from __future__ import annotations
 import argparse
 import copy
 import json
+import logging
 import os
 import random
 from dataclasses import dataclass, field
@@ -39,6 +40,10 @@ from pipeline.config import RunConfig
 from pipeline.data import WindowDataset
 from pipeline.errors import CheckpointError, StoreError
 from pipeline.provenance import write_provenance
+
+#: One INFO line per epoch and per evaluation (``flows.common.forward_logs`` sends them to the
+#: Prefect run's log, where no progress bar shows).
+logger = logging.getLogger(__name__)
 
 #: ``evaluator(policy, tasks, meta) -> {task index: success rate}`` (pipeline.rollout.make_evaluator).
 Evaluator = Callable[..., dict[int, float]]
@@ -274,12 +279,16 @@ def run_lifelong(
 
         def on_epoch_end(epoch: int, loss: float, _pos: int = position) -> None:
             loss_curve.append({"stage": _pos, "epoch": epoch, "loss": loss})
+            logger.info("%s stage %d/%d epoch %d/%d: loss %.4f", cfg.train.algorithm, _pos + 1, len(groups), epoch,
+                        cfg.train.n_epochs, loss)
             if evaluator is None or cfg.train.eval_every <= 0:
                 return
             if epoch % cfg.train.eval_every != 0 and epoch != cfg.train.n_epochs:
                 return
             success = evaluate_seen(evaluator, algorithm, seen, tasks, {**encoder_meta, "stage": _pos, "epoch": epoch})
             eval_log.append({"stage": _pos, "epoch": epoch, "success": {tasks[p]: v for p, v in success.items()}})
+            logger.info("%s stage %d epoch %d: success %s", cfg.train.algorithm, _pos + 1, epoch,
+                        {tasks[p]: round(v, 3) for p, v in success.items()})
             score = float(np.mean(list(success.values())))
             if score > best["score"]:  # keep the first of equally good versions
                 best.update(score=score, state=copy.deepcopy(policy.state_dict()), success=success, epoch=epoch)

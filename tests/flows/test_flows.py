@@ -128,6 +128,9 @@ def test_lifelong_flow_ends_with_base_checkpoint_and_memory(trained):
     assert (Path(run["run_dir"]) / "loss_curve.png").is_file()
     assert artifacts_with_key_prefix("lifelong-libero-object-smoke-er-seed1%")
     assert artifacts_with_key_prefix("ingest-libero-object-smoke%")
+    # Each epoch of each stage reaches the run log (pipeline.lifelong's logger, forwarded).
+    messages = run_log_messages()
+    assert any(m.startswith("er stage 2/2 epoch 1/1: loss") for m in messages)
 
 
 def test_ingest_and_lifelong_twice_duplicate_nothing(trained):
