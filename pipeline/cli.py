@@ -28,6 +28,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import logging
 import sys
 from typing import Sequence
 
@@ -95,6 +96,19 @@ def build_parser(modules: Sequence[str] = COMMAND_MODULES) -> tuple[argparse.Arg
     return parser, missing
 
 
+def log_to_stderr_without_progress(args: argparse.Namespace) -> logging.Handler | None:
+    """With ``--no-progress`` (a log file, a batch job) the ``pipeline`` loggers' per-epoch and
+    per-phase INFO lines go to stderr instead of the progress bars; returns the handler added."""
+    if not getattr(args, "no_progress", False):
+        return None
+    handler = logging.StreamHandler(sys.stderr)
+    handler.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s", "%H:%M:%S"))
+    source = logging.getLogger("pipeline")
+    source.addHandler(handler)
+    source.setLevel(logging.INFO)
+    return handler
+
+
 def main(argv: Sequence[str] | None = None) -> int:
     parser, _ = build_parser()
     args = parser.parse_args(argv)
@@ -102,12 +116,16 @@ def main(argv: Sequence[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return 2
+    handler = log_to_stderr_without_progress(args)
     try:
         status = func(args)
     except LifelongError as exc:
         # Our own errors name the offending thing; a traceback adds nothing for the user.
         print(f"lifelong {args.command}: error: {exc}", file=sys.stderr)
         return 1
+    finally:
+        if handler is not None:
+            logging.getLogger("pipeline").removeHandler(handler)
     return 0 if status is None else int(status)
 
 

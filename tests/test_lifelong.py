@@ -222,8 +222,14 @@ def test_train_cli_runs_and_resumes(store, tmp_path, capsys):
     argv = ["train", "--config", str(config_path), "--store", store.uri, "--run-dir", str(tmp_path / "cli-run"),
             "--algorithm", "agem", "--seed", "9", "--no-progress"]
     assert main(argv) == 0
-    out = capsys.readouterr().out
+    captured = capsys.readouterr()
+    out = captured.out
     assert "final checkpoint" in out and "stage_01.pt" in out
+    # --no-progress: per-epoch log lines on stderr instead of bars, and the handler is removed after.
+    assert "pipeline.lifelong: agem stage 2/2 epoch 1/" in captured.err
+    import logging
+
+    assert not logging.getLogger("pipeline").handlers
     meta = load_checkpoint(tmp_path / "cli-run" / "checkpoints" / "stage_01.pt")
     assert meta["algorithm"] == "agem" and meta["config"]["seed"] == 9
 
