@@ -40,11 +40,14 @@ class Variant:
     n_aug: int = 0  #: augmented embedding variants per frame in its store
 
 
-#: The variants measured before input standardisation became the default pin it off, so that their
-#: rows in results.jsonl stay reproducible; the "norm*" variants pin it on for the same reason
-#: ("norm" is the default set-up).
-RAW = {"input_normalization": "none"}
-STANDARDIZED = {"input_normalization": "standardize"}
+#: Every variant pins what the defaults changed after it was measured, so that its rows in
+#: results.jsonl stay reproducible: the ones measured before input standardisation became the
+#: default pin it off, the "norm*" ones pin it on, and all of them pin the joint + gripper proprio
+#: of the time unless they set their own (the hand position joined the default proprio later:
+#: "norm_ee_pos" is the default set-up now).
+JOINT_GRIPPER = ["joint_states", "gripper_states"]
+RAW = {"input_normalization": "none", "proprio_keys": JOINT_GRIPPER}
+STANDARDIZED = {"input_normalization": "standardize", "proprio_keys": JOINT_GRIPPER}
 
 VARIANTS: dict[str, Variant] = {
     "base": Variant("paper policy (GMM, mode), joint+gripper proprio, raw (unstandardised) inputs", {"policy": RAW}),

@@ -115,6 +115,10 @@ class StoreConfig:
 # --------------------------------------------------------------------------------------------
 
 
+#: The default ``PolicyConfig.proprio_keys`` (and ``WindowDataset``'s).
+DEFAULT_PROPRIO_KEYS: tuple[str, ...] = ("joint_states", "gripper_states", "ee_pos")
+
+
 @dataclass
 class PolicyConfig:
     image_embed_dim: int = 64
@@ -122,9 +126,11 @@ class PolicyConfig:
     proprio_embed_dim: int = 64
     #: Hidden width of the per-modality input MLPs (image, language, proprio -> *_embed_dim).
     input_mlp_hidden: int = 256
-    #: FrameArrays fields concatenated into the proprio input (joint 7 + gripper 2 by default;
-    #: add "ee_pos" / "ee_ori" for end-effector pose).
-    proprio_keys: list[str] = field(default_factory=lambda: ["joint_states", "gripper_states"])
+    #: FrameArrays fields concatenated into the proprio input.  Default: joint 7 + gripper 2 (the
+    #: paper's 9-d proprio) + the hand position 3.  With the position, libero_object task 2 went
+    #: from 0/20 to 11/20 single-task and the multitask reference reached 195/200 (docs/policy.md).
+    #: No "ee_ori": its axis-angle wraps at +-pi (a discontinuity, std 3.1 in our demos).
+    proprio_keys: list[str] = field(default_factory=lambda: list(DEFAULT_PROPRIO_KEYS))
     #: "modality" = one token per modality per step (LIBERO); "concat" = one token per step.
     tokenization: str = "modality"
     #: "none" feeds the embeddings and proprio as stored; "standardize" subtracts the per-dimension

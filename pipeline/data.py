@@ -18,11 +18,11 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from pipeline.config import DEFAULT_PROPRIO_KEYS
 from pipeline.errors import ValidationError
 
 #: Dimensions of the FrameArrays fields that may make up the proprio input.
 PROPRIO_FIELD_DIMS: dict[str, int] = {"joint_states": 7, "gripper_states": 2, "ee_pos": 3, "ee_ori": 3}
-DEFAULT_PROPRIO_KEYS: tuple[str, ...] = ("joint_states", "gripper_states")
 
 Batch = dict[str, Tensor]
 

@@ -69,6 +69,8 @@ def test_agem_projection_removes_conflict_and_leaves_agreement_alone():
 
 def test_agem_step_gradient_never_opposes_the_memory_gradient():
     policy = tiny_policy()
+    # No dropout: the memory gradient computed here must be the one AGEM computes inside.
+    policy.eval()
     algo = make_algorithm("agem", policy, TRAIN)
     current, memory = stage_data(1, "cur"), stage_data(2, "mem")
     params = [p for p in policy.parameters() if p.requires_grad]

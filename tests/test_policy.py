@@ -50,7 +50,8 @@ def test_window_dataset_gathers_consecutive_frames(frames):
     ds = WindowDataset(frames, history=4)
     assert len(ds) == 21
     b = ds.batch([0, 3, 8, 20])  # demo 0 frames 0 and 3; demo 1 frame 1; demo 2 frame 8
-    assert b["agentview"].shape == (4, 4, DIM) and b["proprio"].shape == (4, 4, 9)
+    # default proprio: joint 7 + gripper 2 + hand position 3
+    assert b["agentview"].shape == (4, 4, DIM) and b["proprio"].shape == (4, 4, 12)
     assert b["pad_mask"].tolist() == [[True, True, True, False], [False] * 4, [True, True, False, False], [False] * 4]
     np.testing.assert_array_equal(b["actions"][1].numpy(), frames.actions[0:4])
     np.testing.assert_array_equal(b["actions"][2, 2:].numpy(), frames.actions[7:9])
@@ -185,7 +186,8 @@ def test_policy_runner_matches_the_training_window(frames):
     runner = PolicyRunner(policy, frames.language["demo-002"], 4, "mode", np.random.default_rng(0))
     rows = range(12, 21)  # demo 2, frames 0..8
     for k, row in enumerate(rows):
-        action = runner.act(frames.agentview[row], frames.eye_in_hand[row], frames.joint_states[row], frames.gripper_states[row])
+        action = runner.act(frames.agentview[row], frames.eye_in_hand[row], frames.joint_states[row], frames.gripper_states[row],
+                            frames.ee_pos[row])
         with torch.no_grad():
             want = policy(ds.batch([row])).last_step().mode()[0].numpy()
         np.testing.assert_allclose(action, want, atol=1e-6, err_msg=f"step {k}")
@@ -193,7 +195,8 @@ def test_policy_runner_matches_the_training_window(frames):
     assert len(runner.steps) == 0
     sampler = PolicyRunner(policy, frames.language["demo-002"], 4, "sample", np.random.default_rng(7))
     again = PolicyRunner(policy, frames.language["demo-002"], 4, "sample", np.random.default_rng(7))
-    args = (frames.agentview[12], frames.eye_in_hand[12], frames.joint_states[12], frames.gripper_states[12])
+    args = (frames.agentview[12], frames.eye_in_hand[12], frames.joint_states[12], frames.gripper_states[12],
+            frames.ee_pos[12])
     np.testing.assert_array_equal(sampler.act(*args), again.act(*args))
     with pytest.raises(ValidationError, match="proprio key 'ee_pos'"):
         PolicyRunner(tiny_policy(tiny_cfg(proprio_keys=["joint_states", "ee_pos"])), frames.language["demo-002"]).act(
@@ -319,7 +322,8 @@ def test_standardized_policy_is_invariant_to_an_affine_rescaling_of_its_inputs(t
     with torch.no_grad():
         assert torch.equal(loaded(batch).means, plain(batch).means)
     runner = PolicyRunner(loaded, frames.language["demo-000"], 4, "mode")
-    action = runner.act(frames.agentview[0], frames.eye_in_hand[0], frames.joint_states[0], frames.gripper_states[0])
+    action = runner.act(frames.agentview[0], frames.eye_in_hand[0], frames.joint_states[0], frames.gripper_states[0],
+                        frames.ee_pos[0])
     with torch.no_grad():
         np.testing.assert_allclose(action, plain(ds.batch([0])).last_step().mode()[0].numpy(), atol=1e-6)
 
