@@ -39,7 +39,9 @@ def exit_with_parent(poll_s: float = PARENT_POLL_S, exit_code: int = 70) -> int 
     with _lock:
         if _watched_parent is not None:
             return _watched_parent
-        parent = int(parent_process.pid)
+        # The OS parent, not ``parent_process.pid``: under forkserver they differ, and what
+        # re-parenting changes is the OS parent.
+        parent = os.getppid()
         _watched_parent = parent
 
     def watch() -> None:
