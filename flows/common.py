@@ -7,8 +7,8 @@ the science stays in plain functions of ``pipeline/``, ``store/`` and ``models/`
 from __future__ import annotations
 
 import base64
-import hashlib
 import contextlib
+import hashlib
 import json
 import logging
 import os
@@ -212,17 +212,10 @@ def forward_logs(logger_name: str = "pipeline") -> Iterator[None]:
     every worker process."""
     from prefect import get_run_logger
 
-    source = logging.getLogger(logger_name)
-    handler = _RunLoggerHandler(get_run_logger())
-    old_level = source.level
-    if source.getEffectiveLevel() > logging.INFO:
-        source.setLevel(logging.INFO)
-    source.addHandler(handler)
-    try:
+    from pipeline.logs import logs_to
+
+    with logs_to(_RunLoggerHandler(get_run_logger()), logger_name):
         yield
-    finally:
-        source.removeHandler(handler)
-        source.setLevel(old_level)
 
 
 class Progress:

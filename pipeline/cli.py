@@ -27,12 +27,14 @@ Shared options for building a run's config (``--protocol``, ``--suite``, ``--con
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import logging
 import sys
 from typing import Sequence
 
 from pipeline.errors import LifelongError
+from pipeline.logs import logs_to
 
 #: Modules that contribute commands, in the order ``--help`` lists them.
 COMMAND_MODULES: tuple[str, ...] = (
@@ -96,16 +98,11 @@ def build_parser(modules: Sequence[str] = COMMAND_MODULES) -> tuple[argparse.Arg
     return parser, missing
 
 
-def log_to_stderr_without_progress(args: argparse.Namespace) -> logging.Handler | None:
-    """With ``--no-progress`` (a log file, a batch job) the ``pipeline`` loggers' per-epoch and
-    per-phase INFO lines go to stderr instead of the progress bars; returns the handler added."""
-    if not getattr(args, "no_progress", False):
-        return None
+def stderr_log_handler() -> logging.Handler:
+    """The handler ``--no-progress`` attaches to the ``pipeline`` loggers: their per-epoch and
+    per-phase INFO lines on stderr (a log file, a batch job) instead of progress bars."""
     handler = logging.StreamHandler(sys.stderr)
     handler.setFormatter(logging.Formatter("%(asctime)s %(name)s: %(message)s", "%H:%M:%S"))
-    source = logging.getLogger("pipeline")
-    source.addHandler(handler)
-    source.setLevel(logging.INFO)
     return handler
 
 
@@ -116,16 +113,14 @@ def main(argv: Sequence[str] | None = None) -> int:
     if func is None:
         parser.print_help()
         return 2
-    handler = log_to_stderr_without_progress(args)
+    logs = logs_to(stderr_log_handler()) if getattr(args, "no_progress", False) else contextlib.nullcontext()
     try:
-        status = func(args)
+        with logs:
+            status = func(args)
     except LifelongError as exc:
         # Our own errors name the offending thing; a traceback adds nothing for the user.
         print(f"lifelong {args.command}: error: {exc}", file=sys.stderr)
         return 1
-    finally:
-        if handler is not None:
-            logging.getLogger("pipeline").removeHandler(handler)
     return 0 if status is None else int(status)
 
 

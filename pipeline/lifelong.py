@@ -160,7 +160,8 @@ def _matrix_to_list(rows: list[list[float | None]]) -> list[list[float | None]]:
     return [[None if v is None or (isinstance(v, float) and np.isnan(v)) else float(v) for v in row] for row in rows]
 
 
-def _as_matrix(rows: list[list[float | None]]) -> np.ndarray | None:
+def success_matrix_array(rows: list[list[float | None]]) -> np.ndarray | None:
+    """The success rows as stored in JSON (None = not evaluated) as a float matrix with NaN; None if empty."""
     if not rows:
         return None
     return np.array([[np.nan if v is None else v for v in row] for row in rows], dtype=float)
@@ -343,7 +344,7 @@ def run_lifelong(
         algorithm=cfg.train.algorithm,
         stages=stages,
         stage_tasks=tasks,
-        success_matrix=_as_matrix(success_rows),
+        success_matrix=success_matrix_array(success_rows),
         loss_curve=loss_curve,
         eval_log=eval_log,
         checkpoints=checkpoints,

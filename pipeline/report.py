@@ -415,10 +415,10 @@ def lifelong_metrics(matrix: np.ndarray) -> dict[str, float]:
     A single-stage matrix (multitask) has FWT = AUC = its mean and no NBT (NaN).
     """
     c = np.asarray(matrix, dtype=np.float64)
+    if c.ndim == 2 and c.shape[0] == 1 and c.shape[1] > 0:  # one joint stage over every task
+        mean = float(np.nanmean(c[0]))
+        return {"fwt": mean, "nbt": float("nan"), "auc": mean}
     if c.ndim != 2 or c.shape[0] != c.shape[1] or c.shape[0] == 0:
-        if c.ndim == 2 and c.shape[0] == 1:  # one joint stage over every task
-            mean = float(np.nanmean(c[0]))
-            return {"fwt": mean, "nbt": float("nan"), "auc": mean}
         raise ValidationError(f"a success matrix must be K x K (or 1 x K); got shape {c.shape}")
     k_stages = c.shape[0]
     diag = np.diag(c)
@@ -433,11 +433,13 @@ def load_success_matrix(path: str | os.PathLike) -> tuple[list[int], np.ndarray]
     """(stage tasks, matrix) of a lifelong run's ``success_matrix.json`` (None -> NaN)."""
     import json
 
+    from pipeline.lifelong import success_matrix_array
+
     data = json.loads(Path(path).read_text())
-    rows = data.get("rows") or []
-    if not rows:
+    matrix = success_matrix_array(data.get("rows") or [])
+    if matrix is None:
         raise ValidationError(f"{path} holds no success rows: train with --evaluate (and eval_every > 0)")
-    return list(data["stage_tasks"]), np.array([[np.nan if v is None else v for v in r] for r in rows], dtype=float)
+    return list(data["stage_tasks"]), matrix
 
 
 def final_task_success(path: str | os.PathLike) -> dict[int, float]:

@@ -33,6 +33,7 @@ import numpy as np
 
 from pipeline.config import RunConfig
 from pipeline.errors import CheckpointError, EncoderMismatchError, ValidationError
+from pipeline.workers import exit_with_parent
 
 
 @dataclass
@@ -220,8 +221,6 @@ def _state(num_threads: int = 1) -> _WorkerState:
 
 
 def _worker_init(num_threads: int) -> None:
-    from pipeline.workers import exit_with_parent
-
     exit_with_parent()
     os.environ.setdefault("MUJOCO_GL", "egl")
     os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
