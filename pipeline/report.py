@@ -39,14 +39,18 @@ from pipeline.errors import ValidationError
 # ------------------------------------------------------------------------------------------------
 
 
-def is_default_variant(result: dict[str, Any], defaults: ReviewConfig) -> bool:
-    """Whether a result used the default adaptation epochs and selective-weighting constants."""
+def is_default_variant(result: dict[str, Any], defaults: ReviewConfig, any_band: bool = False) -> bool:
+    """Whether a result used the default adaptation epochs and selective-weighting constants.
+
+    ``any_band``: accept any ``band_reference`` too (tables keyed by method may: a band other than
+    the paper's is its own method, ``ER-RWLA-range``).
+    """
     return (
         int(result.get("adapt_epochs", defaults.adapt_epochs)) == defaults.adapt_epochs
         and math.isclose(float(result.get("low_frac", defaults.low_frac)), defaults.low_frac)
         and math.isclose(float(result.get("high_frac", defaults.high_frac)), defaults.high_frac)
         and int(result.get("pad", defaults.pad)) == defaults.pad
-        and result.get("band_reference", "max") == defaults.band_reference
+        and (any_band or result.get("band_reference", "max") == defaults.band_reference)
     )
 
 
@@ -58,14 +62,17 @@ def result_rows(results: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
         common = {k: r[k] for k in ("suite", "task", "task_name", "seed")}
         variant = {k: r.get(k) for k in ("weighting", "adapt_epochs", "low_frac", "high_frac", "pad")}
         variant["band_reference"] = r.get("band_reference", "max")
-        rows.append({**common, **variant, "method": r["method"], "asr": 100.0 * float(r["adapted_asr"]),
-                     "kind": "adapted", "retrieval_accuracy": r.get("retrieval_accuracy")})  # fmt: skip
+        tests = {"init_states": list(r.get("test_init_states") or [])}
+        rows.append({**common, **variant, **tests, "method": r["method"], "asr": 100.0 * float(r["adapted_asr"]),
+                     "kind": "adapted", "retrieval_accuracy": r.get("retrieval_accuracy"),
+                     "base_method": r.get("base_method"), "outcomes": list(r.get("adapted_successes") or [])})  # fmt: skip
         if r.get("base_asr") is not None:
             key = (r["base_method"], r["suite"], r["task_name"], r["seed"])
             if key not in seen_base:
                 seen_base.add(key)
-                rows.append({**common, "method": r["base_method"], "asr": 100.0 * float(r["base_asr"]),
-                             "kind": "base", "retrieval_accuracy": None})  # fmt: skip
+                rows.append({**common, **tests, "method": r["base_method"], "asr": 100.0 * float(r["base_asr"]),
+                             "kind": "base", "retrieval_accuracy": None,
+                             "outcomes": list(r.get("base_successes") or [])})  # fmt: skip
     return rows
 
 
@@ -84,6 +91,23 @@ def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, flo
     centre = (p + z * z / (2 * n)) / denom
     half = z * math.sqrt(p * (1 - p) / n + z * z / (4 * n * n)) / denom
     return max(0.0, centre - half), min(1.0, centre + half)
+
+
+def paired_difference(adapted: Sequence[bool], base: Sequence[bool], z: float = 1.96) -> dict[str, float]:
+    """Success-rate difference adapted - base over paired episodes (same init states), with the
+    Wald interval of a paired difference: var = (b + c - (b - c)^2 / n) / n^2, where b counts pairs
+    only the adapted policy solved and c pairs only the base policy solved (the discordant pairs;
+    concordant pairs carry no information about the difference)."""
+    if len(adapted) != len(base):
+        raise ValidationError(f"paired outcomes need equal lengths; got {len(adapted)} and {len(base)}")
+    n = len(adapted)
+    if n == 0:
+        return {"n": 0, "b": 0, "c": 0, "diff": float("nan"), "low": float("nan"), "high": float("nan")}
+    b = sum(1 for a, o in zip(adapted, base) if a and not o)
+    c = sum(1 for a, o in zip(adapted, base) if o and not a)
+    diff = (b - c) / n
+    half = z * math.sqrt(max(b + c - (b - c) ** 2 / n, 0.0)) / n
+    return {"n": n, "b": b, "c": c, "diff": diff, "low": max(-1.0, diff - half), "high": min(1.0, diff + half)}
 
 
 def mean_std(values: Sequence[float]) -> tuple[float, float, int]:
@@ -128,7 +152,7 @@ Table = tuple[list[str], list[list[str]], list[dict[str, Any]]]  # markdown head
 
 
 def table1_asr(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
-    picked = [r for r in rows if r["kind"] == "base" or is_default_variant(r, defaults)]
+    picked = [r for r in rows if r["kind"] == "base" or is_default_variant(r, defaults, any_band=True)]
     stats = seed_means(picked, ("suite", "method"))
     suites = sorted({k[0] for k in stats})
     methods = _method_order(k[1] for k in stats)
@@ -166,7 +190,7 @@ def table2_epochs(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Tab
 
 
 def per_task_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
-    picked = [r for r in rows if r["kind"] == "base" or is_default_variant(r, defaults)]
+    picked = [r for r in rows if r["kind"] == "base" or is_default_variant(r, defaults, any_band=True)]
     stats = seed_means(picked, ("suite", "task", "task_name", "method"))
     methods = _method_order(k[3] for k in stats)
     cells, records = [], []
@@ -180,6 +204,43 @@ def per_task_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Ta
                                 "asr_std": sd, "n_seeds": n})  # fmt: skip
         cells.append(line)
     return ["suite", "task", "task_name", *methods], cells, records
+
+
+def pooled_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
+    """Per suite and method: test successes pooled over tasks and seeds with a Wilson interval, and
+    for review variants the paired difference to their base policy on the same init states."""
+    picked = [r for r in rows if r["kind"] == "base" or is_default_variant(r, defaults, any_band=True)]
+    base_of = {(r["method"], r["suite"], r["task_name"], r["seed"]): r for r in picked if r["kind"] == "base"}
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in picked:
+        groups.setdefault((r["suite"], r["method"]), []).append(r)
+    cells, records = [], []
+    order = _method_order(m for _, m in groups)
+    for suite, method in sorted(groups, key=lambda k: (k[0], order.index(k[1]))):
+        group = groups[(suite, method)]
+        outcomes = [bool(o) for r in group for o in r.get("outcomes") or []]
+        wins, n = sum(outcomes), len(outcomes)
+        low, high = wilson_interval(wins, n)
+        record: dict[str, Any] = {"suite": suite, "method": method, "successes": wins, "episodes": n,
+                                  "wilson_low": 100 * low, "wilson_high": 100 * high}  # fmt: skip
+        paired = "-"
+        adapted, base = [], []
+        for r in group:
+            b = base_of.get((r.get("base_method"), r["suite"], r["task_name"], r["seed"])) if r["kind"] == "adapted" else None
+            if b is not None and b.get("init_states") == r.get("init_states"):
+                adapted += [bool(o) for o in r["outcomes"]]
+                base += [bool(o) for o in b["outcomes"]]
+        if adapted:
+            d = paired_difference(adapted, base)
+            paired = f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] (+{d['b']}/-{d['c']} of {d['n']})"
+            record.update({"paired_diff": 100 * d["diff"], "paired_low": 100 * d["low"], "paired_high": 100 * d["high"],
+                           "discordant_gained": d["b"], "discordant_lost": d["c"], "pairs": d["n"]})  # fmt: skip
+        seeds = sorted({r["seed"] for r in group})
+        cells.append([suite, method, f"{wins}/{n}" if n else "-", f"{100 * low:.0f}-{100 * high:.0f}" if n else "-",
+                      paired, ", ".join(map(str, seeds))])  # fmt: skip
+        records.append(record)
+    header = ["suite", "method", "successes", "Wilson 95% (%)", "vs base, paired (points, 95%)", "seeds"]
+    return header, cells, records
 
 
 def retrieval_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
@@ -374,12 +435,22 @@ def write_report(run_dir: str | os.PathLike, defaults: ReviewConfig | None = Non
     t1 = table1_asr(rows, defaults)
     parts.append(_write_table(out, "table1_asr", "Table 1: ASR per suite and method", t1))
     parts.append(_write_table(out, "table2_epochs", "Table 2: RULA vs RWLA by adaptation epochs", table2_epochs(rows, defaults)))
+    parts.append(_write_table(out, "pooled", "Pooled test episodes and paired differences to the base policy",
+                              pooled_table(rows, defaults)))
     parts.append(_write_table(out, "per_task", "Per-task ASR", per_task_table(rows, defaults)))
     parts.append(_write_table(out, "retrieval_accuracy", "Retrieval accuracy per task (metric only)", retrieval_table(rows, defaults)))
     parts.append(_write_table(out, "sensitivity", "Selective-weighting sensitivity", sensitivity_table(rows, defaults)))
-    no_band = sum(int(r.get("n_no_band", 0)) for r in results if r.get("weighting") == "rwla")
-    used = sum(int(r.get("n_failed_used", 0)) for r in results if r.get("weighting") == "rwla")
-    parts.append(f"\nDemo/failed-rollout pairs without a separation band (uniform for that pair): {no_band} of {used}.\n")
+    for ref in sorted({r.get("band_reference", "max") for r in results if r.get("weighting") == "rwla"}):
+        of_ref = [r for r in results if r.get("weighting") == "rwla" and r.get("band_reference", "max") == ref]
+        no_band = sum(int(r.get("n_no_band", 0)) for r in of_ref)
+        used = sum(int(r.get("n_failed_used", 0)) for r in of_ref)
+        parts.append(f"\nDemo/failed-rollout pairs without a separation band (uniform for that pair), band of {ref!r}: "
+                     f"{no_band} of {used}.\n")
+    shared = [r for r in results if r.get("tests_shared_with")]
+    if shared:
+        parts.append(f"\n{len(shared)} result(s) reused the adaptation and tests of a variant with identical weights "
+                     "(e.g. RWLA without any band = RULA): " + ", ".join(
+                         sorted({f"{r['method']} = {r['tests_shared_with']}" for r in shared})) + ".\n")
     if t1[2]:
         plot_asr_bars(t1[2], out / "asr_bars.png")
         parts.append("\n![ASR](asr_bars.png)\n")

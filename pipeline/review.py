@@ -147,6 +147,9 @@ class ReviewResult:
     start_digest: str  #: digest of the weights adaptation started from (= theta's, every scenario)
     band_reference: str = "max"
     retrieval_path: str = "store"
+    #: The method of an earlier variant of this scenario whose adaptation this one reused: its
+    #: weights, epochs and seed were identical, so its adapted policy and tests would be too.
+    tests_shared_with: str | None = None
     adapt_losses: list[float] = field(default_factory=list)
     wall_s: dict[str, float] = field(default_factory=dict)
     #: For plots (not in the JSON summary): demo id -> weights, and one demo/rollout EDM example.
@@ -276,9 +279,30 @@ def scenario_seed(cfg: RunConfig, scenario: Scenario) -> int:
 
 
 def method_names(meta: dict[str, Any], cfg: RunConfig) -> tuple[str, str]:
-    """("ER", "ER-RWLA") from the base checkpoint's algorithm and the weighting."""
+    """("ER", "ER-RWLA") from the base checkpoint's algorithm and the weighting.
+
+    Selective weighting with a band other than the paper's (``band_reference="range"``) is its own
+    method, ``ER-RWLA-range``, so that tables show it beside the paper's ``ER-RWLA``.
+    """
     base = str(meta.get("algorithm") or cfg.train.algorithm).upper()
-    return base, f"{base}-{cfg.review.weighting.upper()}"
+    method = f"{base}-{cfg.review.weighting.upper()}"
+    if cfg.review.weighting == "rwla" and cfg.review.band_reference != "max":
+        method += f"-{cfg.review.band_reference}"
+    return base, method
+
+
+def adaptation_key(weights: dict[str, np.ndarray], epochs: int, seed: int) -> str:
+    """What decides an adaptation on one scenario's retrieved demos: the per-frame weights, the
+    epochs and the seed (everything else is shared by the variants of ``review_variants``).
+
+    Two variants with the same key train the same copy of theta bit for bit (CPU training is
+    deterministic for a seed), so the second one reuses the first one's adapted tests.
+    """
+    h = hashlib.sha256(f"{epochs}/{seed}".encode())
+    for demo_id in sorted(weights):
+        h.update(demo_id.encode())
+        h.update(np.ascontiguousarray(weights[demo_id], dtype=np.float32).tobytes())
+    return h.hexdigest()
 
 
 # ------------------------------------------------------------------------------------------------
@@ -348,8 +372,16 @@ def adapt_and_test(
     pool: RolloutPool,
     scratch_dir: str,
     progress: bool = True,
+    done: dict[str, "ReviewResult"] | None = None,
 ) -> ReviewResult:
-    """Steps 3-5 for one variant (``cfg.review``) on collected review data."""
+    """Steps 3-5 for one variant (``cfg.review``) on collected review data.
+
+    ``done`` maps ``adaptation_key`` -> the result of an earlier variant of the same scenario; a
+    variant whose key is there reuses that adaptation and its tests (``tests_shared_with`` says
+    whose) instead of running them again.  RWLA with no band on any pair has RULA's uniform
+    weights, and this saves its test episodes, the expensive part of a review.  New results are
+    added to ``done``.
+    """
     scenario = data.scenario
     t0 = time.perf_counter()
     weighting = compute_weights(data, cfg.review)
@@ -361,27 +393,37 @@ def adapt_and_test(
     logger.info("%s %s: weights from %d failed rollout(s) over %d demos, %d demo/rollout pairs without a band",
                 scenario.task_name, method, len(data.failed_embs), len(weighting),
                 sum(w.n_no_band for w in weighting.values()))
-    adapted, losses = adapt_policy(base_policy, data.frames, weights, cfg, cfg.review.adapt_epochs, seed, progress)
-    if param_digest(base_policy) != start_digest:  # a guard: theta must survive every adaptation
-        raise RuntimeError(f"{scenario.task_name}: local adaptation modified the base policy theta")
-    t2 = time.perf_counter()
-    logger.info("%s %s: adapted %d epochs, loss %.3f -> %.3f (%.0f s)", scenario.task_name, method,
-                cfg.review.adapt_epochs, losses[0] if losses else float("nan"), losses[-1] if losses else float("nan"),
-                t2 - t1)
-    source = save_policy_module(adapted, worker_meta(meta), scratch_dir)
-    tests = run_episodes(
-        source, scenario.suite, scenario.task, list(scenario.test_init_states), scenario.description, cfg,
-        progress=progress, pool=pool, language_emb=data.lang_emb,
-        image_encoder_id=data.image_encoder_id,
-    )  # fmt: skip
-    t3 = time.perf_counter()
-    logger.info("%s %s: adapted policy tests %d/%d (%.0f s)", scenario.task_name, method,
-                sum(e.success for e in tests), len(tests), t3 - t2)
+    key = adaptation_key(weights, cfg.review.adapt_epochs, seed)
+    earlier = done.get(key) if done is not None else None
+    if earlier is not None:
+        losses, adapted_successes, shared_with = list(earlier.adapt_losses), list(earlier.adapted_successes), earlier.method
+        t2 = t3 = time.perf_counter()
+        logger.info("%s %s: same weights, epochs and seed as %s: its adaptation and tests %d/%d are reused",
+                    scenario.task_name, method, shared_with, sum(adapted_successes), len(adapted_successes))
+    else:
+        shared_with = None
+        adapted, losses = adapt_policy(base_policy, data.frames, weights, cfg, cfg.review.adapt_epochs, seed, progress)
+        if param_digest(base_policy) != start_digest:  # a guard: theta must survive every adaptation
+            raise RuntimeError(f"{scenario.task_name}: local adaptation modified the base policy theta")
+        t2 = time.perf_counter()
+        logger.info("%s %s: adapted %d epochs, loss %.3f -> %.3f (%.0f s)", scenario.task_name, method,
+                    cfg.review.adapt_epochs, losses[0] if losses else float("nan"),
+                    losses[-1] if losses else float("nan"), t2 - t1)
+        source = save_policy_module(adapted, worker_meta(meta), scratch_dir)
+        tests = run_episodes(
+            source, scenario.suite, scenario.task, list(scenario.test_init_states), scenario.description, cfg,
+            progress=progress, pool=pool, language_emb=data.lang_emb,
+            image_encoder_id=data.image_encoder_id,
+        )  # fmt: skip
+        adapted_successes = [e.success for e in tests]
+        t3 = time.perf_counter()
+        logger.info("%s %s: adapted policy tests %d/%d (%.0f s)", scenario.task_name, method,
+                    sum(adapted_successes), len(adapted_successes), t3 - t2)
     first_demo = next(iter(data.demo_embs))
     failed = data.failed_embs
     edm = embedding_distance_matrix(data.demo_embs[first_demo], failed[0]).astype(np.float32) if failed else None
     base_successes = [e.success for e in data.base_tests] if data.base_tests is not None else None
-    return ReviewResult(
+    result = ReviewResult(
         method=method,
         base_method=base_method,
         seed=cfg.seed,
@@ -402,13 +444,14 @@ def adapt_and_test(
         n_failed_used=sum(w.n_failed_used for w in weighting.values()),
         n_no_band=sum(w.n_no_band for w in weighting.values()),
         test_init_states=list(scenario.test_init_states),
-        adapted_successes=[e.success for e in tests],
+        adapted_successes=adapted_successes,
         base_successes=base_successes,
-        adapted_asr=success_rate(tests),
+        adapted_asr=float(np.mean(adapted_successes)) if adapted_successes else float("nan"),
         base_asr=success_rate(data.base_tests) if data.base_tests is not None else None,
         start_digest=start_digest,
         band_reference=cfg.review.band_reference,
         retrieval_path=data.retrieval_path,
+        tests_shared_with=shared_with,
         adapt_losses=losses,
         wall_s={
             "review_and_base_tests": data.wall_s,
@@ -421,6 +464,9 @@ def adapt_and_test(
         edm_example=edm,
         edm_example_demo=first_demo if edm is not None else None,
     )
+    if done is not None and earlier is None:
+        done[key] = result
+    return result
 
 
 def review_variants(
@@ -451,7 +497,8 @@ def review_variants(
     try:
         with tempfile.TemporaryDirectory(prefix="rwla-review-") as scratch:
             data = collect_review(source, store, scenario, cfg, pool, progress, memory_ids=memory_ids)
-            return [adapt_and_test(base_policy, meta, data, v, pool, scratch, progress) for v in variants]
+            done: dict[str, ReviewResult] = {}
+            return [adapt_and_test(base_policy, meta, data, v, pool, scratch, progress, done) for v in variants]
     finally:
         if own_pool:
             pool.close()
@@ -481,10 +528,16 @@ def _with_review(cfg: RunConfig, **fields: Any) -> RunConfig:
     return out
 
 
+#: The sweeps ``variant_configs`` knows.
+SWEEPS = ("none", "rula", "band", "epochs", "sensitivity")
+
+
 def variant_configs(cfg: RunConfig, sweep: str) -> list[RunConfig]:
     """The variant configs of a sweep.
 
-    ``none``: ``cfg`` itself.  ``rula``: RWLA and RULA.  ``epochs``: RWLA and RULA x
+    ``none``: ``cfg`` itself.  ``rula``: RWLA and RULA.  ``band``: RWLA, RULA and RWLA with the
+    ``range`` band (``ER-RWLA-range``; for encoders whose curves never fall into the paper's band,
+    docs/review.md).  ``epochs``: RWLA and RULA x
     ``sweep_adapt_epochs`` (Table 2).  ``sensitivity``: ``low_frac``, ``high_frac`` and ``pad`` each
     varied over its sweep list with the others at their defaults (the appendix figure).
     """
@@ -493,6 +546,9 @@ def variant_configs(cfg: RunConfig, sweep: str) -> list[RunConfig]:
         return [cfg]
     if sweep == "rula":
         return [_with_review(cfg, weighting=w) for w in ("rwla", "rula")]
+    if sweep == "band":
+        return [_with_review(cfg, weighting="rwla", band_reference="max"), _with_review(cfg, weighting="rula"),
+                _with_review(cfg, weighting="rwla", band_reference="range")]  # fmt: skip
     if sweep == "epochs":
         return [_with_review(cfg, weighting=w, adapt_epochs=e) for w in ("rula", "rwla") for e in r.sweep_adapt_epochs]
     if sweep == "sensitivity":
@@ -505,7 +561,7 @@ def variant_configs(cfg: RunConfig, sweep: str) -> list[RunConfig]:
             for lo, hi, p in sorted(points)
             if lo <= hi
         ]
-    raise ValidationError(f"unknown sweep {sweep!r}; known: none, rula, epochs, sensitivity")
+    raise ValidationError(f"unknown sweep {sweep!r}; known: {', '.join(SWEEPS)}")
 
 
 def variant_dir(run_dir: str | os.PathLike, result: ReviewResult, sweep: str) -> Path:
@@ -606,7 +662,7 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--checkpoint", required=True, help="base policy checkpoint (theta) of the lifelong phase")
     add_store_argument(parser)
     parser.add_argument("--tasks", type=int, nargs="*", default=None, help="task indices (default: the config's tasks)")
-    parser.add_argument("--sweep", default="none", choices=["none", "rula", "epochs", "sensitivity"])
+    parser.add_argument("--sweep", default="none", choices=list(SWEEPS))
     parser.add_argument("--no-progress", action="store_true")
     parser.set_defaults(func=_cli_review)
     return parser

@@ -8,7 +8,7 @@ import pytest
 
 from pipeline.config import ReviewConfig
 from pipeline.errors import ValidationError
-from pipeline.report import format_cell, mean_std, result_rows, write_report
+from pipeline.report import format_cell, mean_std, paired_difference, result_rows, write_report
 from pipeline.review import ReviewResult
 from pipeline.weighting import demo_weighting, embedding_distance_matrix
 from tests.test_weighting import _demo, _failed_rollout
@@ -51,8 +51,11 @@ def test_report_tables_and_plots(tmp_path):
             for e in (15, 25):
                 results.append(_result("ER-RWLA", "rwla", seed, task, 0.25, base, epochs=e))
             results.append(_result("ER-RWLA", "rwla", seed, task, 0.0, base, low=1 / 16))
+            ranged = _result("ER-RWLA-range", "rwla", seed, task, base, base)
+            ranged.band_reference = "range"
+            results.append(ranged)
     for r in results:
-        tag = f"{r.weighting}_e{r.adapt_epochs}_lo{r.low_frac:.3f}"
+        tag = f"{r.method}_{r.weighting}_e{r.adapt_epochs}_lo{r.low_frac:.3f}"
         r.write(run / "review" / tag / f"seed{r.seed}")
     rows = result_rows([r.summary() for r in results])
     assert sum(r["kind"] == "base" for r in rows) == 4  # base tests counted once per task and seed
@@ -65,6 +68,16 @@ def test_report_tables_and_plots(tmp_path):
     assert t1.loc["ER-RWLA", "asr_std"] == pytest.approx(np.std([62.5, 75.0], ddof=1))
     assert t1.loc["ER", "asr_mean"] == pytest.approx((37.5 + 50.0) / 2)
     assert t1.loc["ER-RULA", "asr_mean"] == pytest.approx(68.75 - 25)
+    # The range band is its own method (the paper's band stays ER-RWLA) with default epochs/fractions.
+    assert t1.loc["ER-RWLA-range", "asr_mean"] == pytest.approx((37.5 + 50.0) / 2)
+    pooled = pd.read_csv(out / "pooled.csv").set_index("method")
+    # ER-RWLA: 3 + 2 + 4 + 2 of 16; its base ER: 2 + 1 + 2 + 2 of 16, every base success kept.
+    assert pooled.loc["ER-RWLA", ["successes", "episodes"]].tolist() == [11, 16]
+    assert pooled.loc["ER", ["successes", "episodes"]].tolist() == [7, 16]
+    assert pooled.loc["ER-RWLA", "paired_diff"] == pytest.approx(25.0)
+    assert pooled.loc["ER-RWLA", "paired_high"] - 25.0 == pytest.approx(100 * 1.96 * np.sqrt(4 - 16 / 16) / 16)
+    assert pooled.loc["ER-RWLA-range", "paired_diff"] == pytest.approx(0.0)
+    assert np.isnan(pooled.loc["ER", "paired_diff"])
     t2 = pd.read_csv(out / "table2_epochs.csv")
     rwla = t2[t2.method == "ER-RWLA"].set_index("adapt_epochs")["asr_mean"]
     assert rwla.loc[15] == pytest.approx(25.0) and rwla.loc[20] == pytest.approx(68.75)
@@ -78,8 +91,23 @@ def test_report_tables_and_plots(tmp_path):
     assert "Table 1" in text and "68.8 ± 8.8 (n=2)" in text
     for png in ("asr_bars.png", "edm_example.png", "weights.png"):
         assert (out / png).stat().st_size > 10_000
-    for md in ("table1_asr.md", "table2_epochs.md", "per_task.md", "retrieval_accuracy.md", "sensitivity.md"):
+    assert "band of 'range'" in text and "band of 'max'" in text
+    for md in ("table1_asr.md", "pooled.md", "table2_epochs.md", "per_task.md", "retrieval_accuracy.md", "sensitivity.md"):
         assert (out / md).read_text().startswith("## ")
+
+
+def test_paired_difference_matches_hand_computation():
+    adapted = [True, True, False, True, False, True]
+    base = [False, True, True, False, False, True]
+    d = paired_difference(adapted, base)
+    # Discordant: 2 gained (0, 3), 1 lost (2); diff = 1/6; var = (3 - 1/6) / 36.
+    assert (d["b"], d["c"], d["n"]) == (2, 1, 6)
+    assert d["diff"] == pytest.approx(1 / 6)
+    assert d["high"] - d["diff"] == pytest.approx(1.96 * np.sqrt(3 - 1 / 6) / 6)
+    same = paired_difference(base, base)
+    assert same["diff"] == 0 and same["low"] == same["high"] == 0  # no discordant pair: no spread
+    with pytest.raises(ValidationError):
+        paired_difference([True], [True, False])
 
 
 def test_report_without_results_is_an_error(tmp_path):

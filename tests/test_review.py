@@ -11,8 +11,11 @@ import torch
 
 from pipeline.config import RunConfig
 from pipeline.review import (
+    ReviewData,
     ReviewResult,
+    adapt_and_test,
     adapt_policy,
+    adaptation_key,
     load_review_results,
     make_scenario,
     param_digest,
@@ -90,6 +93,10 @@ def test_adaptation_never_modifies_theta_and_each_scenario_starts_from_it():
 def test_variant_configs_and_scenarios():
     cfg = RunConfig()
     assert [v.review.weighting for v in variant_configs(cfg, "rula")] == ["rwla", "rula"]
+    band = variant_configs(cfg, "band")
+    assert [(v.review.weighting, v.review.band_reference) for v in band] == [
+        ("rwla", "max"), ("rula", "max"), ("rwla", "range")
+    ]  # fmt: skip
     epochs = variant_configs(cfg, "epochs")
     assert [(v.review.weighting, v.review.adapt_epochs) for v in epochs] == [
         ("rula", 15), ("rula", 20), ("rula", 25), ("rwla", 15), ("rwla", 20), ("rwla", 25)
@@ -105,6 +112,73 @@ def test_variant_configs_and_scenarios():
     assert set(sc.review_init_states) <= set(cfg.env.deploy_init_states)
     assert len(sc.review_init_states) == 10 and len(sc.test_init_states) == 20
     assert sc.description  # the task's instruction by default
+
+
+def curve_far_from_the_demo(length: int, offset: float = 10.0) -> np.ndarray:
+    """Demo embeddings whose distance to a one-frame rollout at the origin rises from ``offset`` to
+    ~``offset`` + 0.02: never inside the paper's band (>= max / 3), always inside the range band."""
+    emb = np.zeros((length, DIM), np.float32)
+    emb[:, 0] = offset
+    emb[:, 1] = np.linspace(0.0, 2.0, length)
+    return emb
+
+
+def test_variants_with_identical_weights_share_one_adaptation_and_its_tests(monkeypatch, tmp_path):
+    from pipeline import review
+    from pipeline.rollout import EpisodeResult
+
+    cfg = tiny_cfg()
+    cfg.train.batch_size = 8
+    cfg.review.adapt_epochs = 2
+    cfg.review.n_test_episodes = 3
+    theta = tiny_policy(cfg, dim=DIM)
+    scenario = make_scenario("libero_object", 0, cfg)
+    frames = synthetic_frames(lengths=(60, 45))  # longer than 2 x pad, or the padded block is all of a demo
+    failed = EpisodeResult("libero_object", scenario.task_name, 30, False, 1, np.zeros((1, DIM), np.float32))
+    data = ReviewData(
+        scenario=scenario, review_episodes=[failed], scene_emb=np.zeros(DIM, np.float32),
+        lang_emb=np.zeros(384, np.float32), retrieved=[], frames=frames, retrieval_accuracy=1.0, gt_tasks={},
+        demo_embs={"demo0": curve_far_from_the_demo(60), "demo1": curve_far_from_the_demo(45)},
+    )  # fmt: skip
+    calls: list[list[int]] = []
+
+    def fake_tests(source, suite, task, init_states, *args, **kwargs):
+        calls.append(list(init_states))
+        # Outcomes that depend on the adapted weights, so a wrongly shared result would show.
+        policy, _ = review.load_policy_source(source)
+        digest = int(param_digest(policy)[:8], 16)
+        return [EpisodeResult(suite, scenario.task_name, s, bool((digest >> n) & 1), 5, np.zeros((5, DIM), np.float32))
+                for n, s in enumerate(init_states)]  # fmt: skip
+
+    monkeypatch.setattr(review, "run_episodes", fake_tests)
+    rwla, rula, rwla_range = variant_configs(cfg, "band")
+    done: dict = {}
+    meta = {"algorithm": "er"}
+    first = adapt_and_test(theta, meta, data, rwla, None, str(tmp_path), False, done)
+    assert first.method == "ER-RWLA" and first.n_no_band == 2 and first.tests_shared_with is None
+    second = adapt_and_test(theta, meta, data, rula, None, str(tmp_path), False, done)
+    # No band on any pair: RWLA's weights are RULA's uniform ones, so RULA reuses RWLA's tests.
+    assert second.method == "ER-RULA" and second.tests_shared_with == "ER-RWLA"
+    assert second.adapted_successes == first.adapted_successes and second.adapt_losses == first.adapt_losses
+    assert len(calls) == 1
+    # The reused result is what a real adaptation gives (CPU training is deterministic for a seed).
+    alone = adapt_and_test(theta, meta, data, rula, None, str(tmp_path), False, None)
+    assert alone.tests_shared_with is None and alone.adapted_successes == first.adapted_successes
+    assert alone.adapt_losses == first.adapt_losses
+    # The range band finds a block on these curves: other weights, its own adaptation and tests.
+    third = adapt_and_test(theta, meta, data, rwla_range, None, str(tmp_path), False, done)
+    assert third.method == "ER-RWLA-range" and third.n_no_band == 0 and third.tests_shared_with is None
+    assert len(calls) == 3
+    assert not np.allclose(third.weights["demo0"], first.weights["demo0"])
+
+
+def test_adaptation_key_changes_with_weights_epochs_and_seed():
+    w = {"a": np.ones(5, np.float32), "b": np.ones(3, np.float32)}
+    key = adaptation_key(w, 20, 1)
+    assert adaptation_key({"b": w["b"].copy(), "a": w["a"].copy()}, 20, 1) == key  # order-free
+    assert adaptation_key({**w, "a": np.array([1, 1, 1, 1, 1.001], np.float32)}, 20, 1) != key
+    assert adaptation_key(w, 15, 1) != key and adaptation_key(w, 20, 21) != key
+    assert adaptation_key({"a": w["a"]}, 20, 1) != key
 
 
 def test_retrieval_accuracy_metric():
