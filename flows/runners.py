@@ -32,6 +32,13 @@ RUNNER_KINDS = ("process", "inline", "dask")
 #: Environment variable naming a Dask scheduler; used when ``address`` is not given.
 DASK_ADDRESS_ENV = "LIFELONG_DASK_ADDRESS"
 
+#: Seconds the Dask client waits to connect; closing waits twice as long (distributed's rule).
+#: distributed's default is 30 s, so a client gives up closing after 60 s and raises TimeoutError,
+#: which Prefect reports as a TimedOut flow although every task finished.  Workers that render and
+#: run torch on a loaded box (two training jobs beside a two-worker cluster here) took longer
+#: than that to shut down.
+DASK_CLIENT_TIMEOUT_S = 300
+
 
 def make_task_runner(kind: str = "process", *, max_workers: int | None = None, address: str | None = None) -> Any:
     """A fresh Prefect task runner of ``kind`` (``process`` or ``dask``); None for ``inline``."""
@@ -47,12 +54,14 @@ def make_task_runner(kind: str = "process", *, max_workers: int | None = None, a
     from prefect_dask import DaskTaskRunner
 
     address = address or os.environ.get(DASK_ADDRESS_ENV) or None
+    client_kwargs = {"timeout": DASK_CLIENT_TIMEOUT_S}
     if address:
-        return DaskTaskRunner(address=address)
+        return DaskTaskRunner(address=address, client_kwargs=client_kwargs)
     # One thread per worker: each worker renders and runs torch single-threaded.
     return DaskTaskRunner(
         cluster_class="distributed.LocalCluster",
         cluster_kwargs={"n_workers": workers, "threads_per_worker": 1, "processes": True, "dashboard_address": None},
+        client_kwargs=client_kwargs,
     )
 
 

@@ -6,7 +6,7 @@ import pytest
 
 from flows.common import artifact_key, content_cache_key, file_digest, is_transient_sim_error, markdown_table
 from flows.monitor import below_threshold
-from flows.runners import make_task_runner
+from flows.runners import DASK_CLIENT_TIMEOUT_S, make_task_runner
 from pipeline.errors import CheckpointError, UnknownNameError
 
 
@@ -48,6 +48,11 @@ def test_runner_kinds():
     assert type(make_task_runner("process", max_workers=2)).__name__ == "ProcessPoolTaskRunner"
     dask = make_task_runner("dask", address="tcp://10.0.0.1:8786")
     assert type(dask).__name__ == "DaskTaskRunner" and dask.address == "tcp://10.0.0.1:8786"
+    # Both forms give the client distributed's 30 s default x 10: its close waits 2 x this.
+    local = make_task_runner("dask", max_workers=2)
+    for runner in (dask, local):
+        assert runner.client_kwargs["timeout"] == DASK_CLIENT_TIMEOUT_S >= 300
+    assert local.cluster_kwargs["n_workers"] == 2 and local.cluster_kwargs["threads_per_worker"] == 1
     with pytest.raises(UnknownNameError, match="'thread'.*process, inline, dask"):
         make_task_runner("thread")
 
