@@ -160,6 +160,15 @@ class WindowDataset(torch.utils.data.Dataset):
     ``__getitem__`` returns one window without the batch axis, for torch's DataLoader.
     """
 
+    @classmethod
+    def for_policy(
+        cls, frames: FrameArraysLike, policy_cfg: Any, weights: Mapping[str, np.ndarray] | None = None
+    ) -> "WindowDataset":
+        """Windows shaped for a policy built with ``policy_cfg`` (its ``history`` and
+        ``proprio_keys``).  Fine-tuning an existing policy passes the policy's own config, not the
+        run's: a checkpoint keeps the proprio it was trained with when the defaults change."""
+        return cls(frames, policy_cfg.history, weights=weights, proprio_keys=policy_cfg.proprio_keys)
+
     def __init__(
         self,
         frames: FrameArraysLike,

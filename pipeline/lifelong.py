@@ -199,7 +199,7 @@ def _stage_groups(store, algorithm_cls: type[Algorithm]) -> tuple[list[int], lis
 
 
 def _dataset(store, demo_ids: list[str], cfg: RunConfig) -> WindowDataset:
-    return WindowDataset(store.load_frames(demo_ids), cfg.policy.history, proprio_keys=cfg.policy.proprio_keys)
+    return WindowDataset.for_policy(store.load_frames(demo_ids), cfg.policy)
 
 
 def run_lifelong(

@@ -176,7 +176,7 @@ def lora_finetune(pretrained: nn.Module, frames, cfg: RunConfig, seed: int, prog
     r = cfg.review
     tuned = apply_lora(pretrained, r.lora_rank, r.lora_alpha, seed=seed)
     torch.manual_seed(seed)
-    dataset = WindowDataset(frames, cfg.policy.history, proprio_keys=cfg.policy.proprio_keys)
+    dataset = WindowDataset.for_policy(frames, pretrained.cfg)
     result = train_epochs(tuned, dataset, cfg.train, r.lora_epochs, np.random.default_rng(seed), progress=progress,
                           desc="lora-ft")  # fmt: skip
     return merge_lora(tuned), [float(x) for x in result.epoch_losses]

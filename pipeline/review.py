@@ -264,7 +264,7 @@ def adapt_policy(
     adapted = copy.deepcopy(base_policy)
     adapted.train()
     torch.manual_seed(seed)
-    dataset = WindowDataset(frames, cfg.policy.history, weights=weights, proprio_keys=cfg.policy.proprio_keys)
+    dataset = WindowDataset.for_policy(frames, base_policy.cfg, weights)
     result = train_epochs(
         adapted, dataset, cfg.train, epochs, np.random.default_rng(seed), progress=progress, desc="adapt"
     )

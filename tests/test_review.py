@@ -90,6 +90,20 @@ def test_adaptation_never_modifies_theta_and_each_scenario_starts_from_it():
     assert param_digest(adapted3) != param_digest(adapted1)
 
 
+def test_adaptation_fits_the_policys_own_proprio_not_the_runs():
+    # A checkpoint trained with the 9-d proprio of before keeps it under today's 12-d default.
+    old = tiny_cfg()
+    old.policy.proprio_keys = ["joint_states", "gripper_states"]
+    theta = tiny_policy(old, dim=DIM)
+    run_cfg = tiny_cfg()
+    run_cfg.train.batch_size = 8
+    assert len(run_cfg.policy.proprio_keys) == 3  # joint + gripper + hand position
+    weights = {"demo0": np.ones(14, np.float32), "demo1": np.ones(9, np.float32)}
+    adapted, losses = adapt_policy(theta, synthetic_frames(), weights, run_cfg, epochs=1, seed=3)
+    assert len(losses) == 1 and np.isfinite(losses[0])
+    assert adapted.cfg.proprio_keys == ["joint_states", "gripper_states"]
+
+
 def test_variant_configs_and_scenarios():
     cfg = RunConfig()
     assert [v.review.weighting for v in variant_configs(cfg, "rula")] == ["rwla", "rula"]
