@@ -168,6 +168,11 @@ class TrainConfig:
     grad_clip: float = 100.0
     #: Cosine schedule per stage (LIBERO: T_max = epochs of the stage, eta_min 1e-5).
     lr_min: float = 1e-5
+    #: Linear learning-rate warmup over the first steps of every ``train_epochs`` call (0 = none,
+    #: the paper's and LIBERO's).  A fresh AdamW moves every weight by ~lr on its first step; from
+    #: a converged GMM policy that throws the NLL from -25 to +1342 on step 1 of a review's local
+    #: adaptation (docs/review.md), so the adaptation first re-learns what theta already knew.
+    warmup_steps: int = 0
     n_epochs: int = 50
     #: Epochs between success evaluations during a stage (0 disables evaluation).
     eval_every: int = 10

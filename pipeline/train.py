@@ -67,6 +67,20 @@ def make_scheduler(optimizer: torch.optim.Optimizer, cfg: TrainConfig, epochs: i
     return torch.optim.lr_scheduler.CosineAnnealingLR(optimizer, T_max=max(1, epochs), eta_min=cfg.lr_min)
 
 
+def warmup_step(optimizer: torch.optim.Optimizer, factor: float) -> None:
+    """One optimizer step at ``factor`` x each group's current learning rate.  The rate is put
+    back afterwards, so the epoch-level cosine schedule (chainable: it updates the groups' own
+    ``lr``) continues exactly as without warmup."""
+    saved = [group["lr"] for group in optimizer.param_groups]
+    for group in optimizer.param_groups:
+        group["lr"] = group["lr"] * factor
+    try:
+        optimizer.step()
+    finally:
+        for group, lr in zip(optimizer.param_groups, saved):
+            group["lr"] = lr
+
+
 def train_epochs(
     policy: nn.Module,
     dataset: WindowDataset,
@@ -97,6 +111,8 @@ def train_epochs(
     optimizer = make_optimizer(policy, cfg)
     scheduler = make_scheduler(optimizer, cfg, epochs)
     use_memory = memory is not None and len(memory) > 0
+    warmup = max(0, int(cfg.warmup_steps))
+    step = 0
     result = TrainResult()
     policy.train()
     bar = tqdm(range(1, epochs + 1), desc=desc, disable=not progress, leave=False)
@@ -112,7 +128,11 @@ def train_epochs(
             optimizer.zero_grad(set_to_none=True)
             loss = rule.backward(policy, batch, memory_batch)
             torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip)
-            optimizer.step()
+            if step < warmup:
+                warmup_step(optimizer, (step + 1) / warmup)
+            else:
+                optimizer.step()
+            step += 1
             rule.after_step()
             losses.append(float(loss))
         scheduler.step()

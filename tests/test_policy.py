@@ -13,7 +13,7 @@ from pipeline.checkpoint import load_policy, save_checkpoint
 from pipeline.config import PolicyConfig, TrainConfig
 from pipeline.data import WindowDataset, concat_batches, synthetic_frame_arrays, window_offsets
 from pipeline.errors import CheckpointError, ValidationError
-from pipeline.train import train_epochs
+from pipeline.train import train_epochs, warmup_step
 
 DIM = 24
 
@@ -178,6 +178,36 @@ def test_tiny_policy_overfits_small_dataset():
     end = policy.eval().loss(ds.batch(np.arange(len(ds)))).item()
     assert len(result.epoch_losses) == 60 and result.optimizer_state is not None
     assert end < start - 8.0, (start, end)
+
+
+def test_warmup_scales_the_first_adam_steps_and_leaves_the_schedule_alone():
+    # Adam's first update is lr * m_hat / (sqrt(v_hat) + eps): linear in the learning rate, so a
+    # warmup step at factor f moves every weight by f x the plain step (for the same gradient).
+    moved = {}
+    for factor in (1.0, 0.25):
+        torch.manual_seed(0)
+        layer = torch.nn.Linear(3, 2)
+        start = layer.weight.detach().clone()
+        opt = torch.optim.AdamW(layer.parameters(), lr=1e-2, weight_decay=0.0)
+        layer(torch.ones(4, 3)).pow(2).sum().backward()
+        warmup_step(opt, factor)
+        moved[factor] = layer.weight.detach() - start
+        assert opt.param_groups[0]["lr"] == 1e-2  # put back for the scheduler
+    assert torch.allclose(moved[0.25], 0.25 * moved[1.0], rtol=1e-5, atol=1e-9)
+
+    data = synthetic_frame_arrays([12, 12], np.random.default_rng(5), agentview_dim=DIM, eye_in_hand_dim=DIM)
+    ds = WindowDataset(data, 4)
+    runs = {}
+    for warmup in (0, 3):
+        policy = tiny_policy(tiny_cfg(dropout=0.0))
+        cfg = TrainConfig(batch_size=8, warmup_steps=warmup)
+        result = train_epochs(policy, ds, cfg, 3, np.random.default_rng(0), progress=False)
+        runs[warmup] = (result, policy)
+    # Other first steps; the same per-epoch cosine schedule afterwards (the optimizers' final lr).
+    assert runs[0][0].step_losses[0] == runs[3][0].step_losses[0]  # step 1's loss precedes its update
+    assert runs[0][0].step_losses[1] != runs[3][0].step_losses[1]
+    lrs = [r.optimizer_state["param_groups"][0]["lr"] for r, _ in runs.values()]
+    assert lrs[0] == pytest.approx(lrs[1])
 
 
 def test_policy_runner_matches_the_training_window(frames):
