@@ -7,8 +7,9 @@ A review fine-tunes a copy of the base policy theta with a fresh optimiser (``pi
 -> ``pipeline.train.train_epochs``).  For every task whose demos the run's memory M holds, this script
 adapts copies of theta on those demos (uniform weights, as RULA) once per ``--warmup`` value
 (``TrainConfig.warmup_steps``), all from the same seed, and prints side by side: theta's own NLL on the
-demos, the worst step loss and the first-epoch mean of each setting, and how many steps each took to
-get back to theta's NLL.  No simulator, seconds to minutes on a CPU.
+demos (eval mode), and for each setting the worst step loss after the first update and the mean loss
+of every epoch (train mode, so with dropout: a little above theta's eval-mode NLL even without any
+spike).  No simulator, about a minute per task on one CPU core.
 """
 
 from __future__ import annotations
@@ -23,14 +24,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
-
-
-def steps_to_recover(step_losses: list[float], target: float) -> int | None:
-    """Steps after the first (whose loss precedes any update) until a loss is <= ``target`` again."""
-    for n, loss in enumerate(step_losses[1:], start=1):
-        if loss <= target:
-            return n
-    return None
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -60,7 +53,8 @@ def main(argv: list[str] | None = None) -> int:
     for demo_id, label in zip(memory, labels):
         by_task.setdefault(str(label), []).append(demo_id)
 
-    header = ["task (metrics label)", "demos", "theta NLL", *[f"warmup {w}: worst step / epoch-1 mean / steps back" for w in warmups]]
+    header = ["task (metrics label)", "demos", "theta NLL (eval mode)",
+              *[f"warmup {w}: worst step / epoch means (train mode)" for w in warmups]]
     print(f"| {' | '.join(header)} |\n|{'---|' * len(header)}", flush=True)
     rows = []
     for label, ids in sorted(by_task.items()):
@@ -73,9 +67,7 @@ def main(argv: list[str] | None = None) -> int:
             torch.manual_seed(args.seed)
             cfg = TrainConfig(warmup_steps=warmup)
             result = train_epochs(copy_, dataset, cfg, args.epochs, np.random.default_rng(args.seed), progress=False)
-            back = steps_to_recover(result.step_losses, base_nll)
-            cells.append(f"{max(result.step_losses):.1f} / {result.epoch_losses[0]:.1f} / "
-                         f"{back if back is not None else f'>{len(result.step_losses) - 1}'}")
+            cells.append(f"{max(result.step_losses[1:]):.1f} / " + " / ".join(f"{x:.1f}" for x in result.epoch_losses))
         rows.append(cells)
         print(f"| {' | '.join(cells)} |", flush=True)  # row by row: each task takes a while on a loaded CPU
     return 0
