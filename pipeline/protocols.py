@@ -35,9 +35,10 @@ generator would otherwise mix a 2-demo smoke file into a 30-demo paper run).
     band, ``pipeline.review.adaptation_key``; with pooled EfficientNet-Lite0 features none has).
     Measured 2026-12-16 the estimate was optimistic: failed 280-step episodes took 60-100 s each
     with three or four simulations sharing the 2 cores, and one scenario's review (5 rollouts,
-    10 base tests, a 20-epoch adaptation, 10 adapted tests) took 25-35 minutes; 5 of the 6 planned
-    (task, seed) scenarios finished, as three processes in ~85 minutes of wall time, after ~60
-    minutes of demos, ingestion and training (docs/review.md).  Budget ~2.5 hours on 2 cores.  Why this still measures ER vs ER-RWLA: the base (ER) and the adapted
+    10 base tests, a 20-epoch adaptation, 10 adapted tests) took 25-35 minutes that way; 5 of the
+    6 (task, seed) scenarios ran as three processes in ~85 minutes of wall time, after ~60 minutes
+    of demos, ingestion and training, and the sixth alone (2 workers) in ~11.5 minutes
+    (docs/review.md).  Budget ~2.5 hours on 2 cores.  Why this still measures ER vs ER-RWLA: the base (ER) and the adapted
     (ER-RWLA) policy are tested on the *same* init states (``review.test_base``), so the
     comparison is paired (per episode), 3 scenarios x 10 episodes x 2 seeds = 60 paired episodes
     per arm.  With 60 paired Bernoulli outcomes the 95 % interval of a success-rate difference is
