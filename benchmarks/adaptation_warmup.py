@@ -25,7 +25,6 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 
-
 def main(argv: list[str] | None = None) -> int:
     from pipeline.checkpoint import load_policy
     from pipeline.config import TrainConfig
@@ -56,7 +55,6 @@ def main(argv: list[str] | None = None) -> int:
     header = ["task (metrics label)", "demos", "theta NLL (eval mode)",
               *[f"warmup {w}: worst step / epoch means (train mode)" for w in warmups]]
     print(f"| {' | '.join(header)} |\n|{'---|' * len(header)}", flush=True)
-    rows = []
     for label, ids in sorted(by_task.items()):
         dataset = WindowDataset.for_policy(store.load_frames(ids), theta.cfg)
         with torch.no_grad():
@@ -68,7 +66,6 @@ def main(argv: list[str] | None = None) -> int:
             cfg = TrainConfig(warmup_steps=warmup)
             result = train_epochs(copy_, dataset, cfg, args.epochs, np.random.default_rng(args.seed), progress=False)
             cells.append(f"{max(result.step_losses[1:]):.1f} / " + " / ".join(f"{x:.1f}" for x in result.epoch_losses))
-        rows.append(cells)
         print(f"| {' | '.join(cells)} |", flush=True)  # row by row: each task takes a while on a loaded CPU
     return 0
 

@@ -151,8 +151,14 @@ def seed_means(rows: Sequence[dict[str, Any]], group: Sequence[str], value: str 
 Table = tuple[list[str], list[list[str]], list[dict[str, Any]]]  # markdown header, cells, CSV records
 
 
+def default_rows(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> list[dict[str, Any]]:
+    """Base rows and the adapted rows of the default review settings, any band (its own method):
+    what the method-keyed tables (Table 1, pooled, per task) compare."""
+    return [r for r in rows if r["kind"] == "base" or is_default_variant(r, defaults, any_band=True)]
+
+
 def table1_asr(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
-    picked = [r for r in rows if r["kind"] == "base" or is_default_variant(r, defaults, any_band=True)]
+    picked = default_rows(rows, defaults)
     stats = seed_means(picked, ("suite", "method"))
     suites = sorted({k[0] for k in stats})
     methods = _method_order(k[1] for k in stats)
@@ -190,7 +196,7 @@ def table2_epochs(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Tab
 
 
 def per_task_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
-    picked = [r for r in rows if r["kind"] == "base" or is_default_variant(r, defaults, any_band=True)]
+    picked = default_rows(rows, defaults)
     stats = seed_means(picked, ("suite", "task", "task_name", "method"))
     methods = _method_order(k[3] for k in stats)
     cells, records = [], []
@@ -209,7 +215,7 @@ def per_task_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Ta
 def pooled_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
     """Per suite and method: test successes pooled over tasks and seeds with a Wilson interval, and
     for review variants the paired difference to their base policy on the same init states."""
-    picked = [r for r in rows if r["kind"] == "base" or is_default_variant(r, defaults, any_band=True)]
+    picked = default_rows(rows, defaults)
     base_of = {(r["method"], r["suite"], r["task_name"], r["seed"]): r for r in picked if r["kind"] == "base"}
     groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
     for r in picked:
@@ -226,10 +232,10 @@ def pooled_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Tabl
         paired = "-"
         adapted, base = [], []
         for r in group:
-            b = base_of.get((r.get("base_method"), r["suite"], r["task_name"], r["seed"])) if r["kind"] == "adapted" else None
-            if b is not None and b.get("init_states") == r.get("init_states"):
+            base_row = base_of.get((r.get("base_method"), r["suite"], r["task_name"], r["seed"])) if r["kind"] == "adapted" else None
+            if base_row is not None and base_row.get("init_states") == r.get("init_states"):
                 adapted += [bool(o) for o in r["outcomes"]]
-                base += [bool(o) for o in b["outcomes"]]
+                base += [bool(o) for o in base_row["outcomes"]]
         if adapted:
             d = paired_difference(adapted, base)
             paired = f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] (+{d['b']}/-{d['c']} of {d['n']})"

@@ -397,6 +397,7 @@ def adapt_and_test(
     earlier = done.get(key) if done is not None else None
     if earlier is not None:
         losses, adapted_successes, shared_with = list(earlier.adapt_losses), list(earlier.adapted_successes), earlier.method
+        adapted_asr = earlier.adapted_asr
         t2 = t3 = time.perf_counter()
         logger.info("%s %s: same weights, epochs and seed as %s: its adaptation and tests %d/%d are reused",
                     scenario.task_name, method, shared_with, sum(adapted_successes), len(adapted_successes))
@@ -416,6 +417,7 @@ def adapt_and_test(
             image_encoder_id=data.image_encoder_id,
         )  # fmt: skip
         adapted_successes = [e.success for e in tests]
+        adapted_asr = success_rate(tests)
         t3 = time.perf_counter()
         logger.info("%s %s: adapted policy tests %d/%d (%.0f s)", scenario.task_name, method,
                     sum(adapted_successes), len(adapted_successes), t3 - t2)
@@ -446,7 +448,7 @@ def adapt_and_test(
         test_init_states=list(scenario.test_init_states),
         adapted_successes=adapted_successes,
         base_successes=base_successes,
-        adapted_asr=float(np.mean(adapted_successes)) if adapted_successes else float("nan"),
+        adapted_asr=adapted_asr,
         base_asr=success_rate(data.base_tests) if data.base_tests is not None else None,
         start_digest=start_digest,
         band_reference=cfg.review.band_reference,
