@@ -48,6 +48,9 @@ class Variant:
 JOINT_GRIPPER = ["joint_states", "gripper_states"]
 RAW = {"input_normalization": "none", "proprio_keys": JOINT_GRIPPER}
 STANDARDIZED = {"input_normalization": "standardize", "proprio_keys": JOINT_GRIPPER}
+#: The default set-up since 2026-12-15 (standardised inputs, joint + gripper + hand position), pinned
+#: so that the levers measured on top of it stay reproducible if the defaults move again.
+NORM_EE_POS = {**STANDARDIZED, "proprio_keys": ["joint_states", "gripper_states", "ee_pos"]}
 
 VARIANTS: dict[str, Variant] = {
     "base": Variant("paper policy (GMM, mode), joint+gripper proprio, raw (unstandardised) inputs", {"policy": RAW}),
@@ -63,7 +66,12 @@ VARIANTS: dict[str, Variant] = {
     "norm": Variant("inputs standardised per dimension (embeddings and proprio; stats of the training frames)",
                     {"policy": STANDARDIZED}),
     "norm_ee_pos": Variant("standardised inputs + end-effector position (no axis-angle: it wraps at +-pi)",
-                           {"policy": {**STANDARDIZED, "proprio_keys": ["joint_states", "gripper_states", "ee_pos"]}}),
+                           {"policy": NORM_EE_POS}),
+    "norm_ee_pos_deterministic": Variant("the default set-up with a deterministic (MSE) head instead of the GMM",
+                                         {"policy": {**NORM_EE_POS, "head": "deterministic"}}),
+    "norm_ee_pos_history5": Variant("the default set-up with history 5 instead of 10",
+                                    {"policy": {**NORM_EE_POS, "history": 5}}),
+    "norm_ee_pos_dart": Variant("the default set-up trained on DART demos", {"policy": NORM_EE_POS}, demos="dart"),
     "norm_history2": Variant("standardised inputs, history 2 (less room to copy the previous actions)",
                              {"policy": {**STANDARDIZED, "history": 2}}),
     "norm_dart": Variant("standardised inputs + DART demos", {"policy": STANDARDIZED},
@@ -82,7 +90,7 @@ def parse_demo_sets(items: list[str]) -> dict[str, Path]:
     return sets
 
 
-def store_for(work: Path, demo_dir: Path, demo_set: str, task: int, cfg) -> Any:
+def store_for(work: Path, demo_dir: Path, demo_set: str, task: int, cfg, progress: bool = True) -> Any:
     """The store of one (demo set, task, ``cfg.store.n_aug``), ingested on first use."""
     from pipeline.ingest import ingest_from_config
     from pipeline.suites import get_task
@@ -95,7 +103,7 @@ def store_for(work: Path, demo_dir: Path, demo_set: str, task: int, cfg) -> Any:
         path = demo_dir / cfg.suite / f"{info.name}_demo.hdf5"
         if not path.exists():
             raise SystemExit(f"no demos for {cfg.suite}/{info.name} at {path}: run `lifelong generate` first")
-        ingest_from_config([path], cfg, stage=0, store=store)
+        ingest_from_config([path], cfg, stage=0, store=store, progress=progress)
     return store
 
 
@@ -120,7 +128,7 @@ def run_one(args, variant_name: str, task: int, seed: int, demo_sets: dict[str, 
     cfg.run_dir = str(args.work / "runs" / variant_name / f"task{task}" / f"seed{seed}")
     if variant.demos not in demo_sets:
         raise SystemExit(f"variant {variant_name!r} needs --demos {variant.demos}=DIR")
-    store = store_for(args.work, demo_sets[variant.demos], variant.demos, task, cfg)
+    store = store_for(args.work, demo_sets[variant.demos], variant.demos, task, cfg, progress=not args.no_progress)
 
     t0 = time.perf_counter()
     result = run_lifelong(cfg, store, progress=not args.no_progress)

@@ -390,9 +390,11 @@ def adapt_and_test(
     seed = scenario_seed(cfg, scenario)
     t1 = time.perf_counter()
     base_method, method = method_names(meta, cfg)
-    logger.info("%s %s: weights from %d failed rollout(s) over %d demos, %d demo/rollout pairs without a band",
-                scenario.task_name, method, len(data.failed_embs), len(weighting),
-                sum(w.n_no_band for w in weighting.values()))
+    # RULA computes no band, so a count of band-less pairs would read as a finding; say uniform.
+    band_note = (f"{sum(w.n_no_band for w in weighting.values())} demo/rollout pairs without a band"
+                 if cfg.review.weighting == "rwla" else "uniform weights (no band)")
+    logger.info("%s %s: weights from %d failed rollout(s) over %d demos, %s",
+                scenario.task_name, method, len(data.failed_embs), len(weighting), band_note)
     key = adaptation_key(weights, cfg.review.adapt_epochs, seed)
     earlier = done.get(key) if done is not None else None
     if earlier is not None:

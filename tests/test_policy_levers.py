@@ -42,3 +42,11 @@ def test_table_rows_carry_intervals(levers):
 def test_demo_sets_parse_named_and_default(levers):
     sets = levers.parse_demo_sets(["data/a", "dart=data/b"])
     assert sets == {"clean": Path("data/a"), "dart": Path("data/b")}
+
+
+def test_norm_ee_pos_pins_the_current_default_setup(levers):
+    # docs/policy.md reports norm_ee_pos as "the default set-up"; if the defaults move, this
+    # fails and the docs (and the variants built on NORM_EE_POS) need a new name.
+    default = get_protocol("paper", "libero_object").policy
+    for key, value in levers.NORM_EE_POS.items():
+        assert getattr(default, key) == value, key
