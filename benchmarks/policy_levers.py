@@ -125,7 +125,9 @@ def run_one(args, variant_name: str, task: int, seed: int, demo_sets: dict[str, 
     cfg.store.n_aug = variant.n_aug
     cfg.train.num_threads = args.threads
     cfg.encoder.num_threads = args.threads
-    cfg.run_dir = str(args.work / "runs" / variant_name / f"task{task}" / f"seed{seed}")
+    # epochs are part of the row key, so they are part of the run dir: a 60-epoch run must not
+    # resume (and be refused by) the 30-epoch run of the same variant, task and seed.
+    cfg.run_dir = str(args.work / "runs" / variant_name / f"task{task}" / f"seed{seed}-epochs{args.epochs}")
     if variant.demos not in demo_sets:
         raise SystemExit(f"variant {variant_name!r} needs --demos {variant.demos}=DIR")
     store = store_for(args.work, demo_sets[variant.demos], variant.demos, task, cfg, progress=not args.no_progress)
