@@ -1,6 +1,6 @@
 """Trace one closed-loop episode of a policy checkpoint: hand, goal object and gripper per step.
 
-    .venv/bin/python benchmarks/trace_episode.py runs/levers/runs/base/task1/seed1/checkpoints/stage_00.pt \\
+    .venv/bin/python benchmarks/trace_episode.py runs/levers/runs/base/task1/seed1-epochs30/checkpoints/stage_00.pt \\
         --suite libero_object --task 1 --init 30 --every 5
 
 Prints, every ``--every`` steps: the end-effector position, the position of the first goal

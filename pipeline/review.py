@@ -248,6 +248,16 @@ def compute_weights(data: ReviewData, review_cfg: ReviewConfig) -> dict[str, Wei
     return {d: demo_weighting(emb, failed, review_cfg) for d, emb in data.demo_embs.items()}
 
 
+def band_note(weighting: dict[str, WeightingResult]) -> str:
+    """How many compared demo/rollout pairs had no band, for the review log.  Derived from what
+    the weighting did, not from its name: one that compared no pair (RULA, or RWLA without a
+    failed rollout) computed no band that could be missing."""
+    pairs = sum(w.n_failed_used for w in weighting.values())
+    if not pairs:
+        return "uniform weights (no demo/rollout pair compared)"
+    return f"{sum(w.n_no_band for w in weighting.values())}/{pairs} demo/rollout pairs without a band"
+
+
 def adapt_policy(
     base_policy, frames, weights: dict[str, np.ndarray], cfg: RunConfig, epochs: int, seed: int, progress: bool = False
 ):
@@ -390,11 +400,8 @@ def adapt_and_test(
     seed = scenario_seed(cfg, scenario)
     t1 = time.perf_counter()
     base_method, method = method_names(meta, cfg)
-    # RULA computes no band, so a count of band-less pairs would read as a finding; say uniform.
-    band_note = (f"{sum(w.n_no_band for w in weighting.values())} demo/rollout pairs without a band"
-                 if cfg.review.weighting == "rwla" else "uniform weights (no band)")
     logger.info("%s %s: weights from %d failed rollout(s) over %d demos, %s",
-                scenario.task_name, method, len(data.failed_embs), len(weighting), band_note)
+                scenario.task_name, method, len(data.failed_embs), len(weighting), band_note(weighting))
     key = adaptation_key(weights, cfg.review.adapt_epochs, seed)
     earlier = done.get(key) if done is not None else None
     if earlier is not None:

@@ -16,6 +16,7 @@ from pipeline.review import (
     adapt_and_test,
     adapt_policy,
     adaptation_key,
+    band_note,
     load_review_results,
     make_scenario,
     param_digest,
@@ -403,3 +404,20 @@ def test_retrieval_searches_the_reviewed_runs_memory(tmp_path):
     save_checkpoint(tmp_path / "ck" / "resume.pt", tiny_policy(cfg, dim=DIM), lifelong={"memory_ids": ids[1:3]})
     assert run_memory_ids(tmp_path / "ck" / "stage_00.pt") == sorted(ids[1:3])
     assert run_memory_ids(tmp_path / "elsewhere" / "stage_00.pt") is None
+
+
+def test_band_note_counts_compared_pairs_and_says_uniform_when_none_were():
+    from pipeline.config import ReviewConfig
+    from pipeline.weighting import demo_weighting
+
+    rng = np.random.default_rng(0)
+    demos = {f"d{i}": rng.normal(size=(30, 8)) for i in range(2)}
+    failed = [rng.normal(size=(25, 8)) for _ in range(3)]
+    rwla = {d: demo_weighting(e, failed, ReviewConfig(weighting="rwla")) for d, e in demos.items()}
+    missing = sum(w.n_no_band for w in rwla.values())
+    assert band_note(rwla) == f"{missing}/6 demo/rollout pairs without a band"
+    rula = {d: demo_weighting(e, failed, ReviewConfig(weighting="rula")) for d, e in demos.items()}
+    assert band_note(rula) == "uniform weights (no demo/rollout pair compared)"
+    # RWLA with no failed rollout compares nothing either: its weights are uniform
+    no_failures = {d: demo_weighting(e, [], ReviewConfig(weighting="rwla")) for d, e in demos.items()}
+    assert band_note(no_failures) == "uniform weights (no demo/rollout pair compared)"
