@@ -41,6 +41,8 @@ class EpisodeRecord:
     first_success_step: int | None
     seconds: float
     expert: str
+    #: std of the DART noise on the executed actions (0: the clean expert)
+    dart_noise_std: float = 0.0
 
 
 def parse_range(text: str) -> list[int]:
@@ -56,9 +58,14 @@ def parse_range(text: str) -> list[int]:
     return out
 
 
-def run_task(job: tuple[str, int, list[int], int]) -> list[EpisodeRecord]:
-    """All requested init states of one task in one bare env (no cameras)."""
-    suite, task, inits, seed = job
+def run_task(job: tuple[str, int, list[int], int, float]) -> list[EpisodeRecord]:
+    """All requested init states of one task in one bare env (no cameras).
+
+    Episodes go through ``pipeline.demos.run_rollout``, the loop demo generation runs (step cap,
+    DART noise on the executed action), so a DART setting measured here is the one
+    ``lifelong generate --dart-noise`` records with."""
+    suite, task, inits, seed, dart_noise_std = job
+    from pipeline.demos import run_rollout
     from pipeline.envs import LiberoEnv
     from pipeline.experts import make_expert
 
@@ -68,16 +75,19 @@ def run_task(job: tuple[str, int, list[int], int]) -> list[EpisodeRecord]:
     records = []
     for init in inits:
         t0 = time.time()
-        env.reset(init)
-        expert = make_expert(env, np.random.default_rng([seed, task, init]), demo_cfg, max_steps=cap)
-        first = None
-        while not expert.finished:
-            env.step(expert.act())
-            if first is None and env.success():
-                first = expert.n_steps
-        ok = bool(getattr(expert, "succeeded", True)) and env.success()
+        experts = []
+
+        def make_actor(live_env, init=init):
+            experts.append(make_expert(live_env, np.random.default_rng([seed, task, init]), demo_cfg, max_steps=cap))
+            return experts[-1]
+
+        rollout = run_rollout(env, init, make_actor, cap, dart_noise_std, np.random.default_rng([seed, task, init, 1]))
+        expert = experts[-1]
+        ok = bool(getattr(expert, "succeeded", True)) and rollout.kept
+        first = None if rollout.success_step is None else rollout.success_step + 1
         records.append(
-            EpisodeRecord(suite, task, env.task.name, init, ok, expert.n_steps, first, time.time() - t0, type(expert).__name__)
+            EpisodeRecord(suite, task, env.task.name, init, ok, len(rollout.actions), first, time.time() - t0,
+                          type(expert).__name__, dart_noise_std)
         )
     env.close()
     return records
@@ -134,6 +144,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--inits", default="0-9", help="init-state indices, e.g. '0-49'")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
+    ap.add_argument("--dart-noise", type=float, default=0.0,
+                    help="std of DART noise on the executed actions (as `lifelong generate --dart-noise`)")
     ap.add_argument("--out", default=None, help="write the markdown table here")
     ap.add_argument("--json", default=None, help="write per-episode records here")
     ap.add_argument(
@@ -155,11 +167,13 @@ def main(argv: list[str] | None = None) -> int:
     records: list[EpisodeRecord] = []
     if args.records and Path(args.records).exists():
         records = [EpisodeRecord(**json.loads(line)) for line in Path(args.records).read_text().splitlines() if line.strip()]
+    # Records of another noise setting are neither done nor tabulated: one records file can hold both.
+    records = [r for r in records if r.dart_noise_std == args.dart_noise]
     done = {(r.suite, r.task, r.init_state) for r in records}
     wanted = set(selected)
     records = [r for r in records if (r.suite, r.task) in wanted and r.init_state in inits]
     jobs = [] if args.tabulate_only else [
-        (suite, t, todo, args.seed) for suite, t in selected if (todo := [i for i in inits if (suite, t, i) not in done])
+        (suite, t, todo, args.seed, args.dart_noise) for suite, t in selected if (todo := [i for i in inits if (suite, t, i) not in done])
     ]
     from tqdm import tqdm
 
@@ -178,6 +192,8 @@ def main(argv: list[str] | None = None) -> int:
             keep(res)
     rows = summarise(records)
     table = markdown_table(rows)
+    if args.dart_noise:
+        table = f"DART noise std {args.dart_noise} on the executed actions.\n\n{table}"
     print(table)
     if args.tabulate_only:
         print(f"{len(records)} episodes tabulated from {args.records}")
