@@ -29,7 +29,7 @@ from typing import Any
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pipeline.report import markdown_table, wilson_interval  # noqa: E402
+from pipeline.report import markdown_table, paired_difference, wilson_interval  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -149,6 +149,7 @@ def run_one(args, variant_name: str, task: int, seed: int, demo_sets: dict[str, 
         variant=variant_name, task=task, task_name=info.name, seed=seed, epochs=args.epochs,
         n_demos=len(store.demo_ids()), episodes=len(episodes), successes=successes,
         success_inits=[e.init_state_index for e in episodes if e.success],
+        episode_inits=[e.init_state_index for e in episodes],
         mean_length=float(np.mean([e.length for e in episodes])),
         first_loss=losses[0], final_loss=losses[-1], train_s=train_s, rollout_s=rollout_s,
         checkpoint=str(result.checkpoints[-1]),
@@ -170,6 +171,51 @@ def table(rows: list[dict[str, Any]]) -> str:
     return markdown_table(header, cells)
 
 
+def episode_outcomes(row: dict[str, Any]) -> dict[int, bool]:
+    """Init state -> success of one run.  Rows written before ``episode_inits`` was recorded ran
+    ``cycled(EnvConfig().deploy_init_states, episodes)``, as ``run_one`` does."""
+    inits = row.get("episode_inits")
+    if inits is None:
+        from pipeline.config import EnvConfig
+        from pipeline.rollout import cycled
+
+        inits = cycled(EnvConfig().deploy_init_states, row["episodes"])
+    if len(set(inits)) != len(inits):
+        raise SystemExit(f"{row['variant']} task {row['task']} seed {row['seed']}: repeated init states cannot be paired")
+    solved = set(row["success_inits"])
+    return {int(i): i in solved for i in inits}
+
+
+def paired_rows(rows: list[dict[str, Any]], baseline: str, variant: str) -> list[dict[str, Any]]:
+    """``variant`` against ``baseline`` on every (task, seed, epochs) both ran, paired per init
+    state (``pipeline.report.paired_difference``), plus a pooled row over all those pairs."""
+    by_key = {(r["variant"], r["task"], r["seed"], r["epochs"]): r for r in rows}
+    out, pooled_v, pooled_b = [], [], []
+    for (name, task, seed, epochs), row in sorted(by_key.items(), key=lambda kv: kv[0][1:]):
+        base_row = by_key.get((baseline, task, seed, epochs))
+        if name != variant or base_row is None:
+            continue
+        mine, theirs = episode_outcomes(row), episode_outcomes(base_row)
+        shared = sorted(set(mine) & set(theirs))
+        v, b = [mine[i] for i in shared], [theirs[i] for i in shared]
+        pooled_v += v
+        pooled_b += b
+        out.append(dict(task=str(task), seed=str(seed), variant_successes=sum(v), base_successes=sum(b),
+                        **paired_difference(v, b)))
+    if len(out) > 1:
+        out.append(dict(task="all", seed="all", variant_successes=sum(pooled_v), base_successes=sum(pooled_b),
+                        **paired_difference(pooled_v, pooled_b)))
+    return out
+
+
+def paired_table(rows: list[dict[str, Any]], baseline: str, variant: str) -> str:
+    header = ["task", "seed", baseline, variant, "difference (points)", "Wald 95%", "gained", "lost"]
+    cells = [[p["task"], p["seed"], f"{p['base_successes']}/{p['n']}", f"{p['variant_successes']}/{p['n']}",
+              f"{100 * p['diff']:+.0f}", f"[{100 * p['low']:+.0f}, {100 * p['high']:+.0f}]", str(p["b"]), str(p["c"])]
+             for p in paired_rows(rows, baseline, variant)]
+    return markdown_table(header, cells)
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--suite", default="libero_object")
@@ -183,7 +229,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--threads", type=int, default=1, help="torch threads for training and encoding")
     ap.add_argument("--work", type=Path, default=Path("runs/levers"))
     ap.add_argument("--no-progress", action="store_true")
+    ap.add_argument("--paired", action="append", default=[], metavar="BASELINE:VARIANT",
+                    help="also print VARIANT against BASELINE paired per init state on every task and seed both "
+                    "ran (repeatable)")
     args = ap.parse_args(argv)
+    pairs = [tuple(p.split(":", 1)) for p in args.paired]
+    bad = [p for p in args.paired if ":" not in p] + [v for pair in pairs if len(pair) == 2 for v in pair if v not in VARIANTS]
+    if bad:
+        ap.error(f"--paired needs BASELINE:VARIANT of known variants; got {bad}")
     names = [v for v in args.variants.split(",") if v]
     unknown = [v for v in names if v not in VARIANTS]
     if unknown:
@@ -204,6 +257,8 @@ def main(argv: list[str] | None = None) -> int:
                     fh.write(json.dumps(row) + "\n")
                 print(f"{name} task {task} seed {seed}: {row['successes']}/{row['episodes']}", flush=True)
     text = table(rows)
+    for baseline, variant in pairs:
+        text += f"\n\n{variant} against {baseline}, paired per init state:\n\n" + paired_table(rows, baseline, variant)
     (args.work / "levers.md").write_text(text + "\n")
     print(text)
     return 0

@@ -50,3 +50,27 @@ def test_norm_ee_pos_pins_the_current_default_setup(levers):
     default = get_protocol("paper", "libero_object").policy
     for key, value in levers.NORM_EE_POS.items():
         assert getattr(default, key) == value, key
+
+
+def test_paired_rows_pair_by_init_state_and_pool(levers):
+    def row(variant, task, seed, solved, inits=None):
+        r = dict(variant=variant, task=task, seed=seed, epochs=30, episodes=4, success_inits=solved)
+        if inits is not None:
+            r["episode_inits"] = inits
+        return r
+
+    rows = [
+        row("norm_ee_pos", 1, 2, [30], inits=[30, 31, 32, 33]),
+        row("norm_ee_pos_dart", 1, 2, [31, 32, 33], inits=[33, 32, 31, 30]),  # order does not matter
+        row("norm_ee_pos", 3, 2, [30, 31, 32, 33]),  # no episode_inits: the deployment init states 30..33
+        row("norm_ee_pos_dart", 3, 2, [30, 31, 32]),
+        row("norm_ee_pos_dart", 4, 2, [30]),  # no baseline run: not paired
+    ]
+    pairs = levers.paired_rows(rows, "norm_ee_pos", "norm_ee_pos_dart")
+    assert [(p["task"], p["seed"]) for p in pairs] == [("1", "2"), ("3", "2"), ("all", "all")]
+    first, second, pooled = pairs
+    assert (first["b"], first["c"], first["diff"]) == (3, 1, 0.5)  # 31-33 gained, 30 lost
+    assert (second["b"], second["c"], second["diff"]) == (0, 1, -0.25)
+    assert (pooled["n"], pooled["b"], pooled["c"], pooled["variant_successes"], pooled["base_successes"]) == (8, 3, 2, 6, 5)
+    text = levers.paired_table(rows, "norm_ee_pos", "norm_ee_pos_dart")
+    assert "| 1 | 2 | 1/4 | 3/4 | +50 |" in text
