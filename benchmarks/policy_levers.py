@@ -12,7 +12,12 @@ every run, so a rerun skips what is done; the table (success with a 95% Wilson i
 training loss, train and rollout seconds) is printed and written to ``<work>/levers.md``.
 
 A variant is a named set of ``RunConfig`` overrides plus the demo set it trains on (``VARIANTS``
-below); the demo sets are the ``--demos [name=]DIR`` directories (unnamed = ``clean``).
+below); the demo sets are the ``--demos [name=]DIR`` directories (unnamed = ``clean``).  The sets
+named ``clean`` and ``dart`` are checked against the DART noise their task files were generated
+with (``DEMO_SET_NOISE``): DART noise 0.1 is the generation default since 2026-12-16, so clean
+demos come from ``lifelong generate --dart-noise 0`` and the default set-up is ``norm_ee_pos_dart``.
+``--paired BASELINE:VARIANT`` adds a table of the variant against its baseline, paired per init
+state on every (task, seed) both ran.
 """
 
 from __future__ import annotations
@@ -24,7 +29,7 @@ import sys
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any
+from typing import Any, Callable
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -65,13 +70,14 @@ VARIANTS: dict[str, Variant] = {
     "aug2": Variant("2 augmented image embeddings per frame (random shift + colour jitter)", {"policy": RAW}, n_aug=2),
     "norm": Variant("inputs standardised per dimension (embeddings and proprio; stats of the training frames)",
                     {"policy": STANDARDIZED}),
-    "norm_ee_pos": Variant("standardised inputs + end-effector position (no axis-angle: it wraps at +-pi)",
+    "norm_ee_pos": Variant("standardised inputs + end-effector position (no axis-angle: it wraps at +-pi), clean demos",
                            {"policy": NORM_EE_POS}),
     "norm_ee_pos_deterministic": Variant("the default set-up with a deterministic (MSE) head instead of the GMM",
                                          {"policy": {**NORM_EE_POS, "head": "deterministic"}}),
     "norm_ee_pos_history5": Variant("the default set-up with history 5 instead of 10",
                                     {"policy": {**NORM_EE_POS, "history": 5}}),
-    "norm_ee_pos_dart": Variant("the default set-up trained on DART demos", {"policy": NORM_EE_POS}, demos="dart"),
+    "norm_ee_pos_dart": Variant("the default set-up since 2026-12-16: norm_ee_pos on DART demos", {"policy": NORM_EE_POS},
+                                demos="dart"),
     "norm_history2": Variant("standardised inputs, history 2 (less room to copy the previous actions)",
                              {"policy": {**STANDARDIZED, "history": 2}}),
     "norm_dart": Variant("standardised inputs + DART demos", {"policy": STANDARDIZED},
@@ -80,6 +86,34 @@ VARIANTS: dict[str, Variant] = {
                             {"policy": {**RAW, "proprio_keys": ["joint_states", "gripper_states", "ee_pos", "ee_ori"]}},
                             demos="dart"),
 }
+
+
+#: What the named demo sets must have been generated with (the DART noise std a task file records
+#: in its generation settings), so that a set's name cannot lie: since DART noise became the
+#: generation default (2026-12-16), clean demos need ``lifelong generate --dart-noise 0``.
+DEMO_SET_NOISE: dict[str, Callable[[float], bool]] = {"clean": lambda std: std == 0, "dart": lambda std: std > 0}
+
+
+def demo_file(demo_dir: Path, suite: str, task: int) -> Path:
+    from pipeline.suites import get_task
+
+    return demo_dir / suite / f"{get_task(suite, task).name}_demo.hdf5"
+
+
+def demo_noise(path: Path, demo_set: str) -> float:
+    """The DART noise std ``path`` was generated with, checked against what ``demo_set`` means."""
+    from pipeline.demos_hdf5 import read_demo_file_meta
+
+    if not path.exists():
+        raise SystemExit(f"no demos at {path}: run `lifelong generate` first")
+    std = float(read_demo_file_meta(path).generation.get("dart_noise_std") or 0.0)
+    wants = DEMO_SET_NOISE.get(demo_set)
+    if wants is not None and not wants(std):
+        raise SystemExit(
+            f"demo set {demo_set!r} ({path}) was generated with DART noise std {std}; clean demos need "
+            "`lifelong generate --dart-noise 0`, DART demos a positive noise (pass them as dart=DIR)"
+        )
+    return std
 
 
 def parse_demo_sets(items: list[str]) -> dict[str, Path]:
@@ -93,16 +127,13 @@ def parse_demo_sets(items: list[str]) -> dict[str, Path]:
 def store_for(work: Path, demo_dir: Path, demo_set: str, task: int, cfg, progress: bool = True) -> Any:
     """The store of one (demo set, task, ``cfg.store.n_aug``), ingested on first use."""
     from pipeline.ingest import ingest_from_config
-    from pipeline.suites import get_task
     from store.memory import MemoryStore
 
-    info = get_task(cfg.suite, task)
     uri = work / "stores" / f"{demo_set}-aug{cfg.store.n_aug}" / f"task{task}"
     store = MemoryStore.open(uri, n_aug=cfg.store.n_aug)
     if not store.demo_ids():
-        path = demo_dir / cfg.suite / f"{info.name}_demo.hdf5"
-        if not path.exists():
-            raise SystemExit(f"no demos for {cfg.suite}/{info.name} at {path}: run `lifelong generate` first")
+        path = demo_file(demo_dir, cfg.suite, task)
+        demo_noise(path, demo_set)
         ingest_from_config([path], cfg, stage=0, store=store, progress=progress)
     return store
 
@@ -130,6 +161,7 @@ def run_one(args, variant_name: str, task: int, seed: int, demo_sets: dict[str, 
     cfg.run_dir = str(args.work / "runs" / variant_name / f"task{task}" / f"seed{seed}-epochs{args.epochs}")
     if variant.demos not in demo_sets:
         raise SystemExit(f"variant {variant_name!r} needs --demos {variant.demos}=DIR")
+    noise = demo_noise(demo_file(demo_sets[variant.demos], cfg.suite, task), variant.demos)
     store = store_for(args.work, demo_sets[variant.demos], variant.demos, task, cfg, progress=not args.no_progress)
 
     t0 = time.perf_counter()
@@ -149,7 +181,7 @@ def run_one(args, variant_name: str, task: int, seed: int, demo_sets: dict[str, 
         variant=variant_name, task=task, task_name=info.name, seed=seed, epochs=args.epochs,
         n_demos=len(store.demo_ids()), episodes=len(episodes), successes=successes,
         success_inits=[e.init_state_index for e in episodes if e.success],
-        episode_inits=[e.init_state_index for e in episodes],
+        episode_inits=[e.init_state_index for e in episodes], demo_dart_noise_std=noise,
         mean_length=float(np.mean([e.length for e in episodes])),
         first_loss=losses[0], final_loss=losses[-1], train_s=train_s, rollout_s=rollout_s,
         checkpoint=str(result.checkpoints[-1]),

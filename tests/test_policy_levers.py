@@ -74,3 +74,28 @@ def test_paired_rows_pair_by_init_state_and_pool(levers):
     assert (pooled["n"], pooled["b"], pooled["c"], pooled["variant_successes"], pooled["base_successes"]) == (8, 3, 2, 6, 5)
     text = levers.paired_table(rows, "norm_ee_pos", "norm_ee_pos_dart")
     assert "| 1 | 2 | 1/4 | 3/4 | +50 |" in text
+
+
+@pytest.mark.parametrize(("demo_set", "noise", "ok"), [("clean", 0.0, True), ("clean", 0.1, False), ("dart", 0.1, True),
+                                                     ("dart", 0.0, False), ("mine", 0.3, True)])
+def test_a_demo_set_name_must_match_the_noise_its_files_were_made_with(levers, tmp_path, demo_set, noise, ok):
+    import numpy as np
+
+    from pipeline.demos_hdf5 import default_meta, write_demo_file
+    from tests.test_demos import make_demo
+
+    demo = make_demo(np.random.default_rng(0), 4, task_name="pick_up_the_cream_cheese_and_place_it_in_the_basket",
+                     suite="libero_object")
+    path = levers.demo_file(tmp_path, "libero_object", 1)
+    path.parent.mkdir(parents=True)
+    write_demo_file(path, [demo], default_meta([demo], generation={"dart_noise_std": noise}))
+    if ok:
+        assert levers.demo_noise(path, demo_set) == noise
+    else:
+        with pytest.raises(SystemExit, match="dart-noise 0|dart=DIR"):
+            levers.demo_noise(path, demo_set)
+
+
+def test_a_missing_demo_file_is_a_clear_error(levers, tmp_path):
+    with pytest.raises(SystemExit, match="run `lifelong generate` first"):
+        levers.demo_noise(tmp_path / "nope.hdf5", "clean")
