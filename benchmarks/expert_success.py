@@ -144,8 +144,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--inits", default="0-9", help="init-state indices, e.g. '0-49'")
     ap.add_argument("--workers", type=int, default=2)
     ap.add_argument("--seed", type=int, default=0)
-    ap.add_argument("--dart-noise", type=float, default=0.0,
-                    help="std of DART noise on the executed actions (as `lifelong generate --dart-noise`)")
+    ap.add_argument("--dart-noise", type=float, default=DemoConfig().dart_noise_std,
+                    help="std of DART noise on the executed actions (as `lifelong generate --dart-noise`; "
+                    "default: DemoConfig's, what generation uses; 0: the clean expert)")
     ap.add_argument("--out", default=None, help="write the markdown table here")
     ap.add_argument("--json", default=None, help="write per-episode records here")
     ap.add_argument(

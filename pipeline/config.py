@@ -65,8 +65,10 @@ class DemoConfig:
     #: Expert steps recorded after the goal predicate first holds (release, retreat, hold).
     post_success_steps: int = 15
     #: DART-style noise: std of Gaussian noise added to the executed action (the recorded label is
-    #: the expert's clean action, so the data shows corrections).  0 disables.
-    dart_noise_std: float = 0.0
+    #: the expert's clean action, so the data shows corrections).  0 disables.  0.1 by default: on
+    #: clean demos the single-task policy missed grasps by ~1 cm on some training seeds and had no
+    #: data to recover from; DART demos fixed every such case measured (docs/policy.md).
+    dart_noise_std: float = 0.1
     #: Randomisation of the expert's timing and waypoints per demo (fraction of nominal values).
     timing_jitter: float = 0.15
     waypoint_jitter_m: float = 0.005

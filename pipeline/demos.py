@@ -260,8 +260,9 @@ class DemoRecorder:
             self._render_env = self._env(cameras=True)
         return self._render_env
 
-    def rollout(self, init_state_index: int, seed: int) -> Rollout:
-        """Pass 1: the expert in the camera-less env (no images)."""
+    def rollout(self, init_state_index: int, seed: int, dart_noise_std: float | None = None) -> Rollout:
+        """Pass 1: the expert in the camera-less env (no images), under ``dart_noise_std``
+        (default: the config's)."""
         get_init_state(self.task, init_state_index)  # fail fast on a bad index, before any env
         from pipeline.experts import make_expert
 
@@ -272,11 +273,12 @@ class DemoRecorder:
             init_state_index,
             lambda env: make_expert(env, expert_rng, self.cfg.demos, max_steps=self.step_cap),
             self.step_cap,
-            self.cfg.demos.dart_noise_std,
+            self.cfg.demos.dart_noise_std if dart_noise_std is None else dart_noise_std,
             np.random.default_rng(noise_ss),
         )
 
-    def to_demo(self, rollout: Rollout, init_state_index: int, seed: int | None) -> Demo:
+    def to_demo(self, rollout: Rollout, init_state_index: int, seed: int | None,
+                dart_noise_std: float | None = None) -> Demo:
         """Pass 2: render both cameras (and the low-dim obs) from the recorded states."""
         # A reset first: robosuite hides the gripper's visualisation sites only in reset(), so an
         # env that never was reset renders a green/red marker line no live rollout ever shows.
@@ -295,17 +297,22 @@ class DemoRecorder:
             task_name=self.task.name,
             init_state_index=init_state_index,
             expert_seed=seed,
-            dart_noise_std=self.cfg.demos.dart_noise_std,
+            dart_noise_std=self.cfg.demos.dart_noise_std if dart_noise_std is None else dart_noise_std,
             model_body_pos=rollout.model_body_pos,
             model_body_quat=rollout.model_body_quat,
         )
 
     def record(self, init_state_index: int, seed: int) -> tuple[Demo | None, Rollout]:
-        """One demo from an init state, or None (with the rollout saying why) if the expert failed."""
-        rollout = self.rollout(init_state_index, seed)
+        """One demo from an init state, or None (with the rollout saying why) if the expert failed.
+
+        Under DART noise an expert that failed gets the same init state and seed once more without
+        noise (``rollout_with_clean_fallback``); such a demo records ``dart_noise_std = 0``."""
+        rollout, noise = rollout_with_clean_fallback(
+            lambda std: self.rollout(init_state_index, seed, std), self.cfg.demos.dart_noise_std
+        )
         if not rollout.kept:
             return None, rollout
-        return self.to_demo(rollout, init_state_index, seed), rollout
+        return self.to_demo(rollout, init_state_index, seed, noise), rollout
 
     def close(self) -> None:
         for env in (self._sim_env, self._render_env):
@@ -318,6 +325,22 @@ class DemoRecorder:
 
     def __exit__(self, *exc: object) -> None:
         self.close()
+
+
+def rollout_with_clean_fallback(run: Callable[[float], Rollout], dart_noise_std: float) -> tuple[Rollout, float]:
+    """The expert's rollout under ``dart_noise_std`` and the noise it was recorded with; if the
+    noisy rollout failed, the clean one (noise 0) when that succeeds.
+
+    Why: DART noise (std 0.1 of the action range, ~5 mm a step) is harmless to the pick-and-place
+    experts (30/30 demos per libero_object task) but pushes the drawer experts, whose approach
+    tolerances are 6-8 mm, off the handle on every init state measured (libero_goal 0: 100% clean,
+    0% noisy; docs/experts.md).  Without the fallback DART would leave such tasks with no demos;
+    with it they keep clean ones and every demo says which it is."""
+    rollout = run(dart_noise_std)
+    if rollout.kept or dart_noise_std <= 0:
+        return rollout, dart_noise_std
+    clean = run(0.0)
+    return (clean, 0.0) if clean.kept else (rollout, dart_noise_std)
 
 
 def record_demo(suite: str, task: int | str, init_state_index: int, cfg: RunConfig, seed: int) -> Demo | None:
@@ -913,7 +936,9 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--n-demos", type=int, default=None, help="demos per task (default: the config's)")
     parser.add_argument("--out-dir", type=str, default=None, help="output directory (default: the config's)")
     parser.add_argument("--workers", type=int, default=None, help="worker processes; 0 = one per core")
-    parser.add_argument("--dart-noise", type=float, default=None, help="std of DART noise on executed actions")
+    parser.add_argument("--dart-noise", type=float, default=None,
+                        help="std of DART noise on executed actions (default: DemoConfig.dart_noise_std, 0.1; "
+                        "0 records the clean expert)")
     parser.add_argument("--seed", type=int, default=None, help="generation seed (default: the config's)")
     parser.add_argument("--no-progress", action="store_true", help="no progress bar")
     add_config_arguments(parser)

@@ -7,7 +7,9 @@ episodes, seeds) and where a run writes; every hyperparameter stays at the paper
 generator would otherwise mix a 2-demo smoke file into a 30-demo paper run).
 
 ``paper``
-    ``RunConfig()`` unchanged: every task of the suite, 30 scripted demos per task, 50 epochs per
+    ``RunConfig()`` unchanged: every task of the suite, 30 scripted demos per task (recorded with
+    DART noise 0.1 on the executed actions and the expert's clean action as the label, as every
+    protocol records them: ``DemoConfig.dart_noise_std``), 50 epochs per
     stage with a success evaluation every 10 epochs (20 episodes), 8 demos per stage kept in M,
     10 review rollouts, k = 8, 20 adaptation epochs, 20 test episodes, seeds 1, 21, 42.  Runs as-is
     on a GPU machine (``MUJOCO_GL=egl`` renders on the GPU there).

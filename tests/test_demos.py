@@ -28,6 +28,7 @@ from pipeline.demos import (
     demo_file_path,
     demo_seed,
     dart_perturb,
+    rollout_with_clean_fallback,
     generate_demos,
     read_demo_file,
     read_demo_file_meta,
@@ -107,6 +108,32 @@ def test_demo_validation_names_the_field():
     # float32 low-dim data is accepted and stored as float64
     demo = Demo(**(fields | {"joint_states": good.joint_states.astype(np.float32)}))
     assert demo.joint_states.dtype == np.float64
+
+
+def test_a_failed_noisy_expert_falls_back_to_the_clean_one():
+    def rollout(ok: bool) -> Rollout:
+        return Rollout(states=np.zeros((2, 3)), actions=np.zeros((2, 7)), executed_actions=np.zeros((2, 7)),
+                       success=ok, success_step=1 if ok else None, finished=True)
+
+    def runner(ok_at: set[float]):
+        asked: list[float] = []
+
+        def run(std: float) -> Rollout:
+            asked.append(std)
+            return rollout(std in ok_at)
+
+        return run, asked
+
+    run, asked = runner({0.1, 0.0})
+    assert rollout_with_clean_fallback(run, 0.1)[1] == 0.1 and asked == [0.1]  # noisy success: kept as is
+    run, asked = runner({0.0})
+    got, noise = rollout_with_clean_fallback(run, 0.1)
+    assert got.kept and noise == 0.0 and asked == [0.1, 0.0]  # noisy failure: the clean expert records it
+    run, asked = runner(set())
+    got, noise = rollout_with_clean_fallback(run, 0.1)
+    assert not got.kept and noise == 0.1 and asked == [0.1, 0.0]  # both fail: the noisy failure is reported
+    run, asked = runner(set())
+    assert rollout_with_clean_fallback(run, 0.0)[1] == 0.0 and asked == [0.0]  # clean runs are not repeated
 
 
 def test_dart_perturb_clips_and_keeps_clean_when_off():
@@ -520,7 +547,7 @@ def test_generation_killed_midway_resumes_without_redoing_demos(tmp_path):
 def test_generation_refuses_to_mix_settings(tmp_path):
     cfg = generation_cfg(tmp_path, n_demos=1)
     generate_demos(SUITE, [0], cfg, progress=False, recorder_factory=SyntheticRecorder)
-    cfg.demos.dart_noise_std = 0.1
+    cfg.demos.dart_noise_std += 0.1
     cfg.demos.n_demos_per_task = 2
     with pytest.raises(DemoFileError, match="dart_noise_std"):
         generate_demos(SUITE, [0], cfg, progress=False, recorder_factory=SyntheticRecorder)
@@ -546,12 +573,12 @@ def test_generate_command_options_reach_the_config(tmp_path):
     parser = argparse.ArgumentParser()
     add_cli(parser.add_subparsers())
     args = parser.parse_args(["generate", "--suite", "libero_goal", "--tasks", "0,2,open_the_middle_drawer_of_the_cabinet",
-                              "--n-demos", "3", "--out-dir", str(tmp_path), "--workers", "2", "--dart-noise", "0.1",
+                              "--n-demos", "3", "--out-dir", str(tmp_path), "--workers", "2", "--dart-noise", "0.25",
                               "--seed", "5", "--no-progress"])
     assert args.func is run_generate_cli
     cfg = generate_config_from_args(args)
     assert (cfg.suite, cfg.demos.n_demos_per_task, cfg.demos.out_dir, cfg.demos.n_workers) == ("libero_goal", 3, str(tmp_path), 2)
-    assert (cfg.demos.dart_noise_std, cfg.seed) == (0.1, 5)
+    assert (cfg.demos.dart_noise_std, cfg.seed) == (0.25, 5)
     assert parse_task_list(args.tasks) == [0, 2, "open_the_middle_drawer_of_the_cabinet"]
 
 
@@ -627,6 +654,22 @@ def test_record_one_real_expert_demo(tmp_path):
     assert demo.agentview_rgb.shape[1:] == (128, 128, 3)
     again = generate_demos(SUITE, [0], cfg, progress=False).tasks[0]
     assert (again.written, again.skipped) == (0, 1)
+
+
+@pytest.mark.sim
+@pytest.mark.slow
+def test_a_drawer_demo_under_dart_noise_is_recorded_clean():
+    """The drawer expert fails under the default DART noise (docs/experts.md); the recorder keeps
+    the clean expert's demo of the same init state and seed, labelled as clean."""
+    cfg = RunConfig()
+    assert cfg.demos.dart_noise_std > 0
+    with DemoRecorder("libero_goal", "open_the_middle_drawer_of_the_cabinet", cfg) as recorder:
+        noisy = recorder.rollout(0, seed=3)
+        assert not noisy.kept  # the premise: if the expert learns to survive the noise, this test has to change
+        rollout, noise = rollout_with_clean_fallback(lambda std: recorder.rollout(0, seed=3, dart_noise_std=std),
+                                                     cfg.demos.dart_noise_std)
+        assert rollout.kept and noise == 0.0
+        np.testing.assert_array_equal(rollout.actions, rollout.executed_actions)  # nothing perturbed
 
 
 def test_generation_refuses_files_with_deployment_init_states(tmp_path):

@@ -57,7 +57,7 @@ def test_records_resume_and_tabulate_only(script, tmp_path, capsys):
 def test_records_of_another_dart_noise_are_kept_apart(script, tmp_path, capsys):
     records = tmp_path / "records.jsonl"
     common = ["--suite", "libero_object", "--tasks", "1", "--inits", "0-1", "--workers", "1", "--records", str(records)]
-    assert script.main(common) == 0
+    assert script.main(common + ["--dart-noise", "0"]) == 0
     script.ran.clear()
     assert script.main(common + ["--dart-noise", "0.1"]) == 0  # the clean records do not count as done
     assert script.ran == [("libero_object", 1, [0, 1])]
