@@ -132,9 +132,8 @@ def store_for(work: Path, demo_dir: Path, demo_set: str, task: int, cfg, progres
     uri = work / "stores" / f"{demo_set}-aug{cfg.store.n_aug}" / f"task{task}"
     store = MemoryStore.open(uri, n_aug=cfg.store.n_aug)
     if not store.demo_ids():
-        path = demo_file(demo_dir, cfg.suite, task)
-        demo_noise(path, demo_set)
-        ingest_from_config([path], cfg, stage=0, store=store, progress=progress)
+        # run_one has checked the file (demo_noise) before asking for its store
+        ingest_from_config([demo_file(demo_dir, cfg.suite, task)], cfg, stage=0, store=store, progress=progress)
     return store
 
 
