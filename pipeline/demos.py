@@ -641,6 +641,9 @@ class TaskReport:
     failed_init_states: list[int] = field(default_factory=list)
     failure_reasons: dict[str, int] = field(default_factory=dict)
     n_demos: int = 0  #: demos in the task file after the run
+    #: of those, demos recorded clean because the expert failed under DART noise
+    #: (``rollout_with_clean_fallback``); 0 when generation is clean anyway
+    clean_fallbacks: int = 0
     mean_length: float = float("nan")  #: mean steps per demo in the task file
     seconds: float = 0.0  #: wall time of the task in this run
     #: mean worker seconds per demo written in this run (expert pass + render pass + write)
@@ -665,11 +668,12 @@ class GenerationReport:
         return all(t.complete for t in self.tasks)
 
     def summary(self) -> str:
-        lines = [f"{'task':<72} {'demos':>5} {'new':>4} {'skip':>4} {'fail':>4} {'len':>6} {'s/demo':>6} {'sec':>7}"]
+        lines = [f"{'task':<72} {'demos':>5} {'new':>4} {'skip':>4} {'fail':>4} {'clean':>5} {'len':>6} {'s/demo':>6} "
+                 f"{'sec':>7}"]
         for t in self.tasks:
             lines.append(
                 f"{t.suite + '/' + t.task_name:<72.72} {t.n_demos:>5} {t.written:>4} {t.skipped:>4} "
-                f"{t.failed:>4} {t.mean_length:>6.1f} {t.seconds_per_demo:>6.1f} {t.seconds:>7.1f}"
+                f"{t.failed:>4} {t.clean_fallbacks:>5} {t.mean_length:>6.1f} {t.seconds_per_demo:>6.1f} {t.seconds:>7.1f}"
             )
         lines.append(f"{self.written} new demos in {self.seconds:.1f} s; complete: {self.complete}")
         return "\n".join(lines)
@@ -843,6 +847,8 @@ def generate_demos(
             if state.path.exists():
                 entries = read_demo_index(state.path)
                 report.n_demos = len(entries)
+                if cfg.demos.dart_noise_std > 0:
+                    report.clean_fallbacks = sum(1 for e in entries if e.dart_noise_std == 0)
                 report.mean_length = float(np.mean([e.num_samples for e in entries]))
             report.seconds = time.perf_counter() - task_started[i]
             if demo_seconds[i]:

@@ -395,6 +395,8 @@ class DemoIndexEntry:
     num_samples: int
     init_state_index: int | None
     expert_seed: int | None
+    #: the DART noise this demo was recorded with (None: not recorded, e.g. an official LIBERO file)
+    dart_noise_std: float | None = None
 
 
 @contextlib.contextmanager
@@ -491,6 +493,7 @@ class DemoFileReader:
                     num_samples=num_samples,
                     init_state_index=_optional_index(group.attrs.get("init_state_index")),
                     expert_seed=_optional_index(group.attrs.get("expert_seed")),
+                    dart_noise_std=_optional_float(group.attrs.get("dart_noise_std")),
                 )
             )
         return entries
@@ -538,7 +541,6 @@ class DemoFileReader:
             obs[name] = value
         attrs = group.attrs
         extra: dict[str, Any] = {"source_file": str(self.path)}
-        dart = attrs.get("dart_noise_std")
         try:
             return Demo(
                 **obs,
@@ -554,7 +556,7 @@ class DemoFileReader:
                 task_name=_str_attr(attrs.get("task_name", "")) or self.meta.task_name,
                 init_state_index=_optional_index(attrs.get("init_state_index")),
                 expert_seed=_optional_index(attrs.get("expert_seed")),
-                dart_noise_std=None if dart is None or not np.isfinite(dart) else float(dart),
+                dart_noise_std=_optional_float(attrs.get("dart_noise_std")),
                 key=key,
                 extra=extra,
             )
@@ -633,6 +635,11 @@ def _json_attr(path: Path, attrs, name: str) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise DemoFileError(f"{path}: data.attrs[{name!r}] must be a JSON object")
     return value
+
+
+def _optional_float(value: Any) -> float | None:
+    """A float attribute that may be missing or stored as NaN (our writer's "none")."""
+    return None if value is None or not np.isfinite(value) else float(value)
 
 
 def _optional_index(value: Any) -> int | None:

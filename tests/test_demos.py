@@ -448,6 +448,28 @@ class SyntheticRecorder:
         pass
 
 
+class FallbackRecorder(SyntheticRecorder):
+    """As SyntheticRecorder, but the demos of odd init states come out clean, as the recorder's
+    clean fallback labels them."""
+
+    def record(self, init: int, seed: int):
+        demo, rollout = super().record(init, seed)
+        if demo is not None:
+            demo.dart_noise_std = 0.0 if init % 2 else 0.1
+        return demo, rollout
+
+
+def test_the_report_counts_demos_recorded_clean_under_dart(tmp_path):
+    cfg = generation_cfg(tmp_path, n_demos=4)
+    cfg.demos.dart_noise_std = 0.1
+    report = generate_demos(SUITE, [0], cfg, progress=False, recorder_factory=FallbackRecorder).tasks[0]
+    # train init states 10..19, 12 and 16 fail: the demos are 10, 11, 13, 14; 11 and 13 are clean
+    assert report.n_demos == 4 and report.clean_fallbacks == 2
+    assert [e.dart_noise_std for e in read_demo_index(report.path)] == [0.1, 0.0, 0.0, 0.1]
+    summary = generate_demos(SUITE, [0], cfg, progress=False, recorder_factory=FallbackRecorder).summary()
+    assert "clean" in summary.splitlines()[0]
+
+
 def requested(out_dir: Path) -> list[tuple[int, int]]:
     pairs = []
     for log in out_dir.glob("requests_*.txt"):
