@@ -124,16 +124,16 @@ def parse_demo_sets(items: list[str]) -> dict[str, Path]:
     return sets
 
 
-def store_for(work: Path, demo_dir: Path, demo_set: str, task: int, cfg, progress: bool = True) -> Any:
-    """The store of one (demo set, task, ``cfg.store.n_aug``), ingested on first use."""
+def store_for(work: Path, demo_path: Path, demo_set: str, task: int, cfg, progress: bool = True) -> Any:
+    """The store of one (demo set, task, ``cfg.store.n_aug``), ingested from ``demo_path`` (the
+    task file ``run_one`` checked with ``demo_noise``) on first use."""
     from pipeline.ingest import ingest_from_config
     from store.memory import MemoryStore
 
     uri = work / "stores" / f"{demo_set}-aug{cfg.store.n_aug}" / f"task{task}"
     store = MemoryStore.open(uri, n_aug=cfg.store.n_aug)
     if not store.demo_ids():
-        # run_one has checked the file (demo_noise) before asking for its store
-        ingest_from_config([demo_file(demo_dir, cfg.suite, task)], cfg, stage=0, store=store, progress=progress)
+        ingest_from_config([demo_path], cfg, stage=0, store=store, progress=progress)
     return store
 
 
@@ -160,8 +160,9 @@ def run_one(args, variant_name: str, task: int, seed: int, demo_sets: dict[str, 
     cfg.run_dir = str(args.work / "runs" / variant_name / f"task{task}" / f"seed{seed}-epochs{args.epochs}")
     if variant.demos not in demo_sets:
         raise SystemExit(f"variant {variant_name!r} needs --demos {variant.demos}=DIR")
-    noise = demo_noise(demo_file(demo_sets[variant.demos], cfg.suite, task), variant.demos)
-    store = store_for(args.work, demo_sets[variant.demos], variant.demos, task, cfg, progress=not args.no_progress)
+    demo_path = demo_file(demo_sets[variant.demos], cfg.suite, task)
+    noise = demo_noise(demo_path, variant.demos)
+    store = store_for(args.work, demo_path, variant.demos, task, cfg, progress=not args.no_progress)
 
     t0 = time.perf_counter()
     result = run_lifelong(cfg, store, progress=not args.no_progress)
@@ -222,11 +223,11 @@ def paired_rows(rows: list[dict[str, Any]], baseline: str, variant: str) -> list
     state (``pipeline.report.paired_difference``), plus a pooled row over all those pairs."""
     by_key = {(r["variant"], r["task"], r["seed"], r["epochs"]): r for r in rows}
     out, pooled_v, pooled_b = [], [], []
-    for (name, task, seed, epochs), row in sorted(by_key.items(), key=lambda kv: kv[0][1:]):
+    for _, task, seed, epochs in sorted(k for k in by_key if k[0] == variant):
         base_row = by_key.get((baseline, task, seed, epochs))
-        if name != variant or base_row is None:
+        if base_row is None:
             continue
-        mine, theirs = episode_outcomes(row), episode_outcomes(base_row)
+        mine, theirs = episode_outcomes(by_key[(variant, task, seed, epochs)]), episode_outcomes(base_row)
         shared = sorted(set(mine) & set(theirs))
         v, b = [mine[i] for i in shared], [theirs[i] for i in shared]
         pooled_v += v

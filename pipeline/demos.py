@@ -260,6 +260,10 @@ class DemoRecorder:
             self._render_env = self._env(cameras=True)
         return self._render_env
 
+    def _noise(self, dart_noise_std: float | None) -> float:
+        """An explicit DART noise std, else the config's."""
+        return self.cfg.demos.dart_noise_std if dart_noise_std is None else dart_noise_std
+
     def rollout(self, init_state_index: int, seed: int, dart_noise_std: float | None = None) -> Rollout:
         """Pass 1: the expert in the camera-less env (no images), under ``dart_noise_std``
         (default: the config's)."""
@@ -273,7 +277,7 @@ class DemoRecorder:
             init_state_index,
             lambda env: make_expert(env, expert_rng, self.cfg.demos, max_steps=self.step_cap),
             self.step_cap,
-            self.cfg.demos.dart_noise_std if dart_noise_std is None else dart_noise_std,
+            self._noise(dart_noise_std),
             np.random.default_rng(noise_ss),
         )
 
@@ -297,7 +301,7 @@ class DemoRecorder:
             task_name=self.task.name,
             init_state_index=init_state_index,
             expert_seed=seed,
-            dart_noise_std=self.cfg.demos.dart_noise_std if dart_noise_std is None else dart_noise_std,
+            dart_noise_std=self._noise(dart_noise_std),
             model_body_pos=rollout.model_body_pos,
             model_body_quat=rollout.model_body_quat,
         )
