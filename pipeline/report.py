@@ -525,22 +525,32 @@ def final_task_success(path: str | os.PathLike) -> dict[int, float]:
     return {t: float(v) for t, v in zip(tasks, matrix[-1]) if not np.isnan(v)}
 
 
-def expert_task_success(records_path: str | os.PathLike, suite: str,
-                        init_states: Sequence[int] | None = None) -> dict[int, float]:  # fmt: skip
+def expert_task_success(records_path: str | os.PathLike, suite: str, init_states: Sequence[int] | None = None,
+                        dart_noise_std: float = 0.0) -> dict[int, float]:  # fmt: skip
     """Per-task success of the scripted experts from ``benchmarks/expert_success.py --records``
-    (JSON lines), optionally only over ``init_states`` (e.g. the deployment ones)."""
+    (JSON lines), optionally only over ``init_states`` (e.g. the deployment ones).
+
+    Only episodes run with ``dart_noise_std`` count (default 0: the expert as it is, the reference a
+    policy is compared with; records written before the field existed are clean).  One records file
+    may hold both settings, and averaging them would describe neither."""
     import json
 
+    if not Path(records_path).is_file():
+        raise ValidationError(f"expert records {records_path} not found; make them with "
+                              f"benchmarks/expert_success.py --suite {suite} --inits 30-49 --dart-noise 0 "
+                              f"--records {records_path}")  # fmt: skip
     wanted = set(init_states) if init_states is not None else None
     per: dict[int, list[bool]] = {}
     for line in Path(records_path).read_text().splitlines():
         if not line.strip():
             continue
         r = json.loads(line)
-        if r["suite"] == suite and (wanted is None or r["init_state"] in wanted):
+        noise = float(r.get("dart_noise_std", 0.0))
+        if r["suite"] == suite and (wanted is None or r["init_state"] in wanted) and noise == dart_noise_std:
             per.setdefault(int(r["task"]), []).append(bool(r["success"]))
     if not per:
-        raise ValidationError(f"{records_path} has no {suite} episodes on the requested init states")
+        raise ValidationError(f"{records_path} has no {suite} episodes with DART noise {dart_noise_std} "
+                              "on the requested init states")  # fmt: skip
     return {t: float(np.mean(v)) for t, v in sorted(per.items())}
 
 

@@ -183,9 +183,15 @@ def test_lifelong_report_has_the_matrix_metrics_and_reference_rows(tmp_path):
     records = tmp_path / "expert.jsonl"
     lines = [{"suite": "libero_object", "task": t, "task_name": "x", "init_state": i, "success": not (t == 1 and i == 31),
               "length": 100} for t in (0, 1) for i in (5, 30, 31)]  # fmt: skip
-    records.write_text("\n".join(json.dumps(r) for r in lines) + "\n")
+    noisy = [{**r, "success": False, "dart_noise_std": 0.1} for r in lines]  # the same episodes under DART noise
+    records.write_text("\n".join(json.dumps(r) for r in lines + noisy) + "\n")
     expert = expert_task_success(records, "libero_object", init_states=[30, 31])
-    assert expert == {0: 1.0, 1: 0.5}  # init 5 is not a deployment state: left out
+    assert expert == {0: 1.0, 1: 0.5}  # init 5 is not a deployment state, noisy episodes are another setting
+    assert expert_task_success(records, "libero_object", init_states=[30, 31], dart_noise_std=0.1) == {0: 0.0, 1: 0.0}
+    with pytest.raises(ValidationError, match="DART noise 0.05"):
+        expert_task_success(records, "libero_object", dart_noise_std=0.05)
+    with pytest.raises(ValidationError, match="expert_success.py --suite libero_object"):
+        expert_task_success(tmp_path / "missing.jsonl", "libero_object")
     refs = {"multitask": final_task_success(multitask), "scripted expert": expert}
     path = write_lifelong_report(run, refs, n_episodes=4)
     text = path.read_text()
