@@ -535,13 +535,16 @@ def expert_task_success(records_path: str | os.PathLike, suite: str, init_states
     may hold both settings, and averaging them would describe neither."""
     import json
 
-    if not Path(records_path).is_file():
-        raise ValidationError(f"expert records {records_path} not found; make them with "
-                              f"benchmarks/expert_success.py --suite {suite} --inits 30-49 --dart-noise 0 "
-                              f"--records {records_path}")  # fmt: skip
+    records = Path(records_path)
     wanted = set(init_states) if init_states is not None else None
+    if not records.is_file():
+        # the command that makes exactly the records asked for (expert_success.py takes a comma list)
+        inits = ",".join(str(i) for i in sorted(wanted)) if wanted else "0-49"
+        raise ValidationError(f"expert records {records} not found; make them with "
+                              f"benchmarks/expert_success.py --suite {suite} --inits {inits} "
+                              f"--dart-noise {dart_noise_std:g} --records {records}")  # fmt: skip
     per: dict[int, list[bool]] = {}
-    for line in Path(records_path).read_text().splitlines():
+    for line in records.read_text().splitlines():
         if not line.strip():
             continue
         r = json.loads(line)

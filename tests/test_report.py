@@ -190,8 +190,8 @@ def test_lifelong_report_has_the_matrix_metrics_and_reference_rows(tmp_path):
     assert expert_task_success(records, "libero_object", init_states=[30, 31], dart_noise_std=0.1) == {0: 0.0, 1: 0.0}
     with pytest.raises(ValidationError, match="DART noise 0.05"):
         expert_task_success(records, "libero_object", dart_noise_std=0.05)
-    with pytest.raises(ValidationError, match="expert_success.py --suite libero_object"):
-        expert_task_success(tmp_path / "missing.jsonl", "libero_object")
+    with pytest.raises(ValidationError, match="expert_success.py --suite libero_object --inits 30,31 --dart-noise 0 "):
+        expert_task_success(tmp_path / "missing.jsonl", "libero_object", init_states=[31, 30])
     refs = {"multitask": final_task_success(multitask), "scripted expert": expert}
     path = write_lifelong_report(run, refs, n_episodes=4)
     text = path.read_text()
