@@ -201,6 +201,13 @@ DEFAULT_RETRIEVAL_WEIGHTS: dict[str, tuple[float, float]] = {
 }
 
 
+#: Modes of ``ReviewConfig`` (checked when a config is built).
+WEIGHTING_MODES = ("rwla", "rula")
+BAND_REFERENCES = ("max", "range")
+WEIGHT_NORMS = ("mean", "l1")
+ADAPT_STARTS = ("fresh", "warmup", "low_lr", "prewarmed", "carried")
+
+
 @dataclass
 class ReviewConfig:
     weighting: str = "rwla"  # "rwla" (selective) or "rula" (uniform)
@@ -217,9 +224,28 @@ class ReviewConfig:
     #: What the band fractions are of: "max" = the smoothed EDC's maximum (the paper), "range" =
     #: min + frac * (max - min), for encoders whose EDC never approaches 0 (docs/review.md).
     band_reference: str = "max"
+    #: What the EDM compares (``pipeline.weighting.EDC_FEATURES``): "agentview" = raw pooled
+    #: agentview embeddings (the paper names no camera; this is the reading it was run with here).
+    edc_features: str = "agentview"
     seg_bonus: float = 0.3
     clip_max: float = 2.0
+    #: How a demo's clipped weights are normalised: "mean" = mean 1 per demo (every demo keeps the
+    #: weight of its frame count, as with uniform weights), "l1" = sum 1 per demo (the paper's
+    #: wording; with the batch-normalised loss every demo then counts equally whatever its length).
+    weight_norm: str = "mean"
     adapt_epochs: int = 20
+    #: How the local adaptation's optimiser starts (``ADAPT_STARTS``): "fresh" = a new AdamW at
+    #: ``TrainConfig.lr`` (the paper), "warmup" = the same with a linear warmup over
+    #: ``adapt_warmup_steps``, "low_lr" = a new AdamW at ``adapt_low_lr``, "prewarmed" = Adam's
+    #: moments first filled over ``adapt_prewarm_steps`` batches of the retrieved demos at lr 0,
+    #: "carried" = the lifelong run's last optimiser state (its ``resume.pt``), at ``TrainConfig.lr``.
+    adapt_start: str = "fresh"
+    adapt_warmup_steps: int = 50
+    adapt_low_lr: float = 1e-5
+    adapt_prewarm_steps: int = 50
+    #: Inference of review rollouts and tests: None = the policy's (``PolicyConfig.inference``),
+    #: "sample" draws actions (episodes then differ per episode index, not only per init state).
+    rollout_inference: str | None = None
     n_test_episodes: int = 20
     #: Also test the unadapted base policy on the same init states.
     test_base: bool = True
@@ -237,6 +263,19 @@ class ReviewConfig:
     lora_rank: int = 8
     lora_alpha: float = 16.0
     lora_epochs: int = 20
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("weighting", WEIGHTING_MODES), ("band_reference", BAND_REFERENCES),
+                              ("weight_norm", WEIGHT_NORMS), ("adapt_start", ADAPT_STARTS)):  # fmt: skip
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"review.{name} must be one of {', '.join(allowed)}; got {getattr(self, name)!r}")
+        if self.rollout_inference not in (None, "mode", "sample"):
+            raise ValueError(f"review.rollout_inference must be null, 'mode' or 'sample'; got {self.rollout_inference!r}")
+        for name in ("adapt_warmup_steps", "adapt_prewarm_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"review.{name} must be >= 1; got {getattr(self, name)}")
+        if not self.adapt_low_lr > 0:
+            raise ValueError(f"review.adapt_low_lr must be > 0; got {self.adapt_low_lr}")
 
     def alphas(self, suite: str) -> tuple[float, float]:
         if suite not in self.retrieval_weights:

@@ -504,6 +504,16 @@ class DemoFileReader:
         except (KeyError, OSError) as exc:
             raise DemoFileError(f"{self.path}: cannot open demo {key!r} ({exc})") from None
 
+    def states(self, key: str) -> np.ndarray:
+        """``(T, S)`` flattened MuJoCo states of one demo, without reading its images."""
+        with _as_demo_file_error(f"{self.path}: {key}"):
+            if key not in self.keys:
+                raise DemoFileError(f"{self.path}: no demo {key!r}; the file has {len(self.keys)} demos")
+            group = self._group(key)
+            if "states" not in group:
+                raise DemoFileError(f"{self.path}: {key}: missing key 'states'")
+            return np.asarray(group["states"][()], dtype=np.float64)
+
     def read(self, key: str) -> Demo:
         """One demo by key (``demo_3``)."""
         with _as_demo_file_error(f"{self.path}: {key}"):

@@ -112,6 +112,25 @@ def cpu(suite: str, root: str | Path = ".") -> RunConfig:
     return cfg
 
 
+@PROTOCOLS.register("cpu_powered")
+def cpu_powered(suite: str, root: str | Path = ".") -> RunConfig:
+    """The powered review experiment sized for 2 cores (issue 17; plan and power in docs/review.md)."""
+    cfg = _base("cpu_powered", suite, root)
+    cfg.tasks = [0, 1, 2, 3, 4]
+    cfg.seeds = [1, 21, 42]
+    cfg.seed = cfg.seeds[0]
+    cfg.demos.n_demos_per_task = 20
+    cfg.demos.n_workers = 2
+    cfg.train.n_epochs = 15
+    cfg.train.eval_every = 0
+    cfg.train.eval_episodes = 10
+    cfg.review.n_review_rollouts = 5
+    cfg.review.max_failed_rollouts = 5
+    cfg.review.n_test_episodes = 20
+    cfg.review.test_base = True
+    return cfg
+
+
 def _tiny(cfg: RunConfig) -> RunConfig:
     """Counts shared by smoke and quickstart: a small policy, no evaluation during training."""
     cfg.seeds = [1]

@@ -47,10 +47,11 @@ from typing import Any, Sequence
 
 import numpy as np
 
-from pipeline.config import ReviewConfig, RunConfig
+from pipeline.config import ADAPT_STARTS, ReviewConfig, RunConfig
 from pipeline.errors import StoreError, ValidationError
 from pipeline.retrieval import gt_task_label, retrieval_accuracy
 from pipeline.rollout import (
+    EpisodeCache,
     EpisodeResult,
     PolicySource,
     RolloutPool,
@@ -62,7 +63,7 @@ from pipeline.rollout import (
     success_rate,
     worker_meta,
 )
-from pipeline.weighting import WeightingResult, demo_weighting, embedding_distance_matrix
+from pipeline.weighting import WeightingResult, demo_weighting, edc_features, edc_summary, embedding_distance_matrix
 
 #: One INFO line per phase of a scenario (rollouts, retrieval, weighting, adaptation, tests), so a
 #: review that runs for an hour without progress bars (in a flow worker) still shows where it is.
@@ -112,10 +113,18 @@ class ReviewData:
     retrieval_path: str = "store"  #: "store" (LanceDB search of the store's M) or "run-memory"
     image_encoder_id: str | None = None  #: the store's, checked against every rollout
     wall_s: float = 0.0
+    #: retrieved demo id -> camera name -> (Td, D) embeddings (what the EDC features are built from)
+    demo_cams: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
+    #: per-camera (mean, std) the standardised EDC features use (``feature_stats``)
+    stats: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
 
     @property
     def failed_embs(self) -> list[np.ndarray]:
         return [e.agentview_emb for e in self.review_episodes if not e.success]
+
+    @property
+    def failed_cams(self) -> list[dict[str, np.ndarray]]:
+        return [e.camera_embeddings() for e in self.review_episodes if not e.success]
 
 
 @dataclass
@@ -146,11 +155,21 @@ class ReviewResult:
     base_asr: float | None
     start_digest: str  #: digest of the weights adaptation started from (= theta's, every scenario)
     band_reference: str = "max"
+    edc_features: str = "agentview"
+    weight_norm: str = "mean"
+    adapt_start: str = "fresh"
     retrieval_path: str = "store"
     #: The method of an earlier variant of this scenario whose adaptation this one reused: its
     #: weights, epochs and seed were identical, so its adapted policy and tests would be too.
     tests_shared_with: str | None = None
     adapt_losses: list[float] = field(default_factory=list)
+    #: Eval-mode NLL on the retrieved demos (``pipeline.train.dataset_nll``): theta's, then the
+    #: adapted copy's after the first and after the last epoch.
+    theta_nll: float | None = None
+    adapt_nll_first_epoch: float | None = None
+    adapt_nll_last_epoch: float | None = None
+    #: demo id -> one [floor / max, max, argmax] per failed rollout used (``weighting.edc_summary``)
+    edc_stats: dict[str, list[list[float]]] = field(default_factory=dict)
     wall_s: dict[str, float] = field(default_factory=dict)
     #: For plots (not in the JSON summary): demo id -> weights, and one demo/rollout EDM example.
     weights: dict[str, np.ndarray] = field(default_factory=dict, repr=False)
@@ -242,10 +261,48 @@ def per_demo_embeddings(frames, demo_ids: Sequence[str]) -> dict[str, np.ndarray
     return out
 
 
+def per_demo_cameras(frames, demo_ids: Sequence[str]) -> dict[str, dict[str, np.ndarray]]:
+    """Both cameras' embeddings of each demo, in frame order, from FrameArrays."""
+    slices = frames.demo_slices()
+    missing = [d for d in demo_ids if d not in slices]
+    if missing:
+        raise StoreError(f"retrieved demo(s) {missing[:3]} have no frames in the store")
+    order = {d: np.argsort(np.asarray(frames.frame_index[slices[d]])) for d in demo_ids}
+    return {
+        d: {
+            "agentview": np.asarray(frames.agentview[slices[d]][order[d]], dtype=np.float32),
+            "eye_in_hand": np.asarray(frames.eye_in_hand[slices[d]][order[d]], dtype=np.float32),
+        }
+        for d in demo_ids
+    }
+
+
+def feature_stats(policy, frames) -> dict[str, tuple[np.ndarray, np.ndarray]]:
+    """Per-camera (mean, std) for standardised EDC features: the policy's own input
+    standardisation when it has one (what the policy sees), else the retrieved frames' own."""
+    out: dict[str, tuple[np.ndarray, np.ndarray]] = {}
+    for cam in ("agentview", "eye_in_hand"):
+        mean, std = getattr(policy, f"{cam}_mean", None), getattr(policy, f"{cam}_std", None)
+        if mean is not None and std is not None and bool((std != 1).any() or (mean != 0).any()):
+            out[cam] = (mean.detach().cpu().numpy().astype(np.float64), std.detach().cpu().numpy().astype(np.float64))
+        else:
+            values = np.asarray(getattr(frames, cam), dtype=np.float64)
+            out[cam] = (values.mean(0), np.maximum(values.std(0), 1e-3))
+    return out
+
+
 def compute_weights(data: ReviewData, review_cfg: ReviewConfig) -> dict[str, WeightingResult]:
-    """Weights of every retrieved demo under ``review_cfg`` from the review's failed rollouts."""
-    failed = data.failed_embs
-    return {d: demo_weighting(emb, failed, review_cfg) for d, emb in data.demo_embs.items()}
+    """Weights of every retrieved demo under ``review_cfg`` from the review's failed rollouts,
+    on the EDC features ``review_cfg.edc_features`` names."""
+    name = review_cfg.edc_features
+    if data.demo_cams:
+        failed = [edc_features(name, cams, data.stats) for cams in data.failed_cams]
+        demos = {d: edc_features(name, cams, data.stats) for d, cams in data.demo_cams.items()}
+    elif name == "agentview":  # review data built without the other camera (tests, old callers)
+        failed, demos = data.failed_embs, data.demo_embs
+    else:
+        raise ValidationError(f"EDC features {name!r} need both cameras of the retrieved demos (ReviewData.demo_cams)")
+    return {d: demo_weighting(emb, failed, review_cfg) for d, emb in demos.items()}
 
 
 def band_note(weighting: dict[str, WeightingResult]) -> str:
@@ -258,28 +315,77 @@ def band_note(weighting: dict[str, WeightingResult]) -> str:
     return f"{sum(w.n_no_band for w in weighting.values())}/{pairs} demo/rollout pairs without a band"
 
 
-def adapt_policy(
-    base_policy, frames, weights: dict[str, np.ndarray], cfg: RunConfig, epochs: int, seed: int, progress: bool = False
-):
+@dataclass
+class Adaptation:
+    """What ``adapt`` returns: the adapted copy and how its loss went."""
+
+    policy: Any
+    losses: list[float]  #: mean train-mode loss per epoch (weighted, with dropout)
+    theta_nll: float  #: eval-mode NLL of theta on the retrieved demos
+    nll_first_epoch: float  #: eval-mode NLL of the copy after epoch 1
+    nll_last_epoch: float  #: ... after the last epoch
+
+
+def adaptation_train_config(cfg: RunConfig):
+    """The ``TrainConfig`` of a local adaptation under ``cfg.review.adapt_start``."""
+    r, train = cfg.review, cfg.train
+    if r.adapt_start == "warmup":
+        return dataclasses.replace(train, warmup_steps=r.adapt_warmup_steps)
+    if r.adapt_start == "low_lr":
+        return dataclasses.replace(train, lr=r.adapt_low_lr, lr_min=min(train.lr_min, r.adapt_low_lr))
+    return train
+
+
+def adapt(
+    base_policy, frames, weights: dict[str, np.ndarray], cfg: RunConfig, epochs: int, seed: int,
+    progress: bool = False, carried_optimizer_state: dict[str, Any] | None = None,
+) -> Adaptation:  # fmt: skip
     """Fine-tune a deep copy of ``base_policy`` on ``frames`` with per-frame ``weights``.
 
-    Uses the lifelong phase's ``train_epochs`` (same optimiser settings).  Returns
-    ``(adapted copy, losses)``; ``base_policy`` is left untouched.
+    Uses the lifelong phase's ``train_epochs``; the optimiser starts as ``cfg.review.adapt_start``
+    says (``adaptation_train_config``; "prewarmed" fills Adam's moments first, "carried" needs
+    ``carried_optimizer_state``, the lifelong run's).  ``base_policy`` is left untouched.
     """
     import torch
 
     from pipeline.data import WindowDataset
-    from pipeline.train import train_epochs
+    from pipeline.train import dataset_nll, prewarm_moments, train_epochs
 
+    start = cfg.review.adapt_start
+    train_cfg = adaptation_train_config(cfg)
     adapted = copy.deepcopy(base_policy)
     adapted.train()
     torch.manual_seed(seed)
+    rng = np.random.default_rng(seed)
     dataset = WindowDataset.for_policy(frames, base_policy.cfg, weights)
-    result = train_epochs(
-        adapted, dataset, cfg.train, epochs, np.random.default_rng(seed), progress=progress, desc="adapt"
-    )
+    theta_nll = dataset_nll(adapted, dataset)
+    state = None
+    if start == "prewarmed":
+        state = prewarm_moments(adapted, dataset, train_cfg, cfg.review.adapt_prewarm_steps, rng)
+    elif start == "carried":
+        if carried_optimizer_state is None:
+            raise ValidationError("review.adapt_start='carried' needs the lifelong run's optimiser state (its resume.pt)")
+        state = carried_optimizer_state
+    first: list[float] = []
+
+    def after_epoch(epoch: int, _loss: float) -> None:
+        if epoch == 1:
+            first.append(dataset_nll(adapted, dataset))
+
+    result = train_epochs(adapted, dataset, train_cfg, epochs, rng, progress=progress, desc="adapt",
+                          optimizer_state=state, on_epoch_end=after_epoch)  # fmt: skip
     adapted.eval()
-    return adapted, [float(x) for x in result.epoch_losses]
+    last = dataset_nll(adapted, dataset)
+    return Adaptation(adapted, [float(x) for x in result.epoch_losses], theta_nll,
+                      first[0] if first else float("nan"), last)  # fmt: skip
+
+
+def adapt_policy(
+    base_policy, frames, weights: dict[str, np.ndarray], cfg: RunConfig, epochs: int, seed: int, progress: bool = False
+):
+    """``(adapted copy, per-epoch losses)`` of ``adapt`` (the lifelong phase's loop and settings)."""
+    out = adapt(base_policy, frames, weights, cfg, epochs, seed, progress)
+    return out.policy, out.losses
 
 
 def scenario_seed(cfg: RunConfig, scenario: Scenario) -> int:
@@ -298,17 +404,25 @@ def method_names(meta: dict[str, Any], cfg: RunConfig) -> tuple[str, str]:
     method = f"{base}-{cfg.review.weighting.upper()}"
     if cfg.review.weighting == "rwla" and cfg.review.band_reference != "max":
         method += f"-{cfg.review.band_reference}"
+    if cfg.review.weighting == "rwla" and cfg.review.edc_features != PAPER_EDC_FEATURES:
+        method += f"-{cfg.review.edc_features}"
     return base, method
 
 
-def adaptation_key(weights: dict[str, np.ndarray], epochs: int, seed: int) -> str:
+#: The EDC features of the paper's reading (raw pooled agentview embeddings): method names mark
+#: the others (``ER-RWLA-eye_in_hand``), so a table never needs today's defaults to label a row.
+PAPER_EDC_FEATURES = "agentview"
+
+
+def adaptation_key(weights: dict[str, np.ndarray], epochs: int, seed: int, start: str = "fresh") -> str:
     """What decides an adaptation on one scenario's retrieved demos: the per-frame weights, the
-    epochs and the seed (everything else is shared by the variants of ``review_variants``).
+    epochs, the seed and how the optimiser starts (everything else is shared by the variants of
+    ``review_variants``).
 
     Two variants with the same key train the same copy of theta bit for bit (CPU training is
     deterministic for a seed), so the second one reuses the first one's adapted tests.
     """
-    h = hashlib.sha256(f"{epochs}/{seed}".encode())
+    h = hashlib.sha256(f"{epochs}/{seed}/{start}".encode())
     for demo_id in sorted(weights):
         h.update(demo_id.encode())
         h.update(np.ascontiguousarray(weights[demo_id], dtype=np.float32).tobytes())
@@ -318,6 +432,16 @@ def adaptation_key(weights: dict[str, np.ndarray], epochs: int, seed: int) -> st
 # ------------------------------------------------------------------------------------------------
 # The review
 # ------------------------------------------------------------------------------------------------
+
+
+def episode_config(cfg: RunConfig) -> RunConfig:
+    """The config review rollouts and tests run under: ``review.rollout_inference`` (when set)
+    replaces the policy's inference mode."""
+    if cfg.review.rollout_inference is None or cfg.review.rollout_inference == cfg.policy.inference:
+        return cfg
+    out = copy.deepcopy(cfg)
+    out.policy.inference = cfg.review.rollout_inference
+    return out
 
 
 def collect_review(
@@ -330,7 +454,7 @@ def collect_review(
     lang_emb = describe_language(scenario.description)
     enc_id = getattr(store, "image_encoder_id", None)
     episodes = run_episodes(
-        base, scenario.suite, scenario.task, list(scenario.review_init_states), scenario.description, cfg,
+        base, scenario.suite, scenario.task, list(scenario.review_init_states), scenario.description, episode_config(cfg),
         progress=progress, image_encoder_id=enc_id, pool=pool, language_emb=lang_emb,
     )  # fmt: skip
     if not episodes:
@@ -352,7 +476,7 @@ def collect_review(
     if cfg.review.test_base:
         t0 = time.perf_counter()
         base_tests = run_episodes(
-            base, scenario.suite, scenario.task, list(scenario.test_init_states), scenario.description, cfg,
+            base, scenario.suite, scenario.task, list(scenario.test_init_states), scenario.description, episode_config(cfg),
             progress=progress, image_encoder_id=enc_id, pool=pool, language_emb=lang_emb,
         )  # fmt: skip
         logger.info("%s: base policy tests %d/%d (%.0f s)", scenario.task_name, sum(e.success for e in base_tests),
@@ -364,6 +488,7 @@ def collect_review(
         lang_emb=lang_emb,
         retrieved=retrieved,
         demo_embs=per_demo_embeddings(frames, ids),
+        demo_cams=per_demo_cameras(frames, ids),
         frames=frames,
         retrieval_accuracy=accuracy,
         gt_tasks=gt,
@@ -383,6 +508,7 @@ def adapt_and_test(
     scratch_dir: str,
     progress: bool = True,
     done: dict[str, "ReviewResult"] | None = None,
+    carried_optimizer_state: dict[str, Any] | None = None,
 ) -> ReviewResult:
     """Steps 3-5 for one variant (``cfg.review``) on collected review data.
 
@@ -402,26 +528,30 @@ def adapt_and_test(
     base_method, method = method_names(meta, cfg)
     logger.info("%s %s: weights from %d failed rollout(s) over %d demos, %s",
                 scenario.task_name, method, len(data.failed_embs), len(weighting), band_note(weighting))
-    key = adaptation_key(weights, cfg.review.adapt_epochs, seed)
+    key = adaptation_key(weights, cfg.review.adapt_epochs, seed, cfg.review.adapt_start)
     earlier = done.get(key) if done is not None else None
     if earlier is not None:
         losses, adapted_successes, shared_with = list(earlier.adapt_losses), list(earlier.adapted_successes), earlier.method
         adapted_asr = earlier.adapted_asr
+        nlls = (earlier.theta_nll, earlier.adapt_nll_first_epoch, earlier.adapt_nll_last_epoch)
         t2 = t3 = time.perf_counter()
         logger.info("%s %s: same weights, epochs and seed as %s: its adaptation and tests %d/%d are reused",
                     scenario.task_name, method, shared_with, sum(adapted_successes), len(adapted_successes))
     else:
         shared_with = None
-        adapted, losses = adapt_policy(base_policy, data.frames, weights, cfg, cfg.review.adapt_epochs, seed, progress)
+        adaptation = adapt(base_policy, data.frames, weights, cfg, cfg.review.adapt_epochs, seed, progress,
+                           carried_optimizer_state=carried_optimizer_state)  # fmt: skip
+        adapted, losses = adaptation.policy, adaptation.losses
+        nlls = (adaptation.theta_nll, adaptation.nll_first_epoch, adaptation.nll_last_epoch)
         if param_digest(base_policy) != start_digest:  # a guard: theta must survive every adaptation
             raise RuntimeError(f"{scenario.task_name}: local adaptation modified the base policy theta")
         t2 = time.perf_counter()
-        logger.info("%s %s: adapted %d epochs, loss %.3f -> %.3f (%.0f s)", scenario.task_name, method,
-                    cfg.review.adapt_epochs, losses[0] if losses else float("nan"),
-                    losses[-1] if losses else float("nan"), t2 - t1)
+        logger.info("%s %s: adapted %d epochs (%s start), loss %.3f -> %.3f; eval NLL theta %.2f, epoch 1 %.2f, "
+                    "last %.2f (%.0f s)", scenario.task_name, method, cfg.review.adapt_epochs, cfg.review.adapt_start,
+                    losses[0] if losses else float("nan"), losses[-1] if losses else float("nan"), *nlls, t2 - t1)
         source = save_policy_module(adapted, worker_meta(meta), scratch_dir)
         tests = run_episodes(
-            source, scenario.suite, scenario.task, list(scenario.test_init_states), scenario.description, cfg,
+            source, scenario.suite, scenario.task, list(scenario.test_init_states), scenario.description, episode_config(cfg),
             progress=progress, pool=pool, language_emb=data.lang_emb,
             image_encoder_id=data.image_encoder_id,
         )  # fmt: skip
@@ -461,9 +591,16 @@ def adapt_and_test(
         base_asr=success_rate(data.base_tests) if data.base_tests is not None else None,
         start_digest=start_digest,
         band_reference=cfg.review.band_reference,
+        edc_features=cfg.review.edc_features,
+        weight_norm=cfg.review.weight_norm,
+        adapt_start=cfg.review.adapt_start,
         retrieval_path=data.retrieval_path,
         tests_shared_with=shared_with,
         adapt_losses=losses,
+        theta_nll=nlls[0],
+        adapt_nll_first_epoch=nlls[1],
+        adapt_nll_last_epoch=nlls[2],
+        edc_stats={d: [list(edc_summary(e)) for e in w.edcs] for d, w in weighting.items()},
         wall_s={
             "review_and_base_tests": data.wall_s,
             "weighting": t1 - t0,
@@ -490,6 +627,7 @@ def review_variants(
     pool: RolloutPool | None = None,
     progress: bool = True,
     memory_ids: Sequence[str] | None = None,
+    carried_optimizer_state: dict[str, Any] | None = None,
 ) -> list[ReviewResult]:
     """Review one scenario under several variant configs that share rollouts, retrieval and base tests.
 
@@ -498,7 +636,7 @@ def review_variants(
     """
     variants = list(variants) if variants else [cfg]
     for v in variants:
-        for name in ("n_review_rollouts", "k", "retrieval_weights", "n_test_episodes", "test_base"):
+        for name in ("n_review_rollouts", "k", "retrieval_weights", "n_test_episodes", "test_base", "rollout_inference"):
             if getattr(v.review, name) != getattr(cfg.review, name):
                 raise ValidationError(f"variant changes review.{name}, which the variants share; run it separately")
     source = base_checkpoint if isinstance(base_checkpoint, PolicySource) else PolicySource.from_path(base_checkpoint)
@@ -508,8 +646,10 @@ def review_variants(
     try:
         with tempfile.TemporaryDirectory(prefix="rwla-review-") as scratch:
             data = collect_review(source, store, scenario, cfg, pool, progress, memory_ids=memory_ids)
+            data.stats = feature_stats(base_policy, data.frames)
             done: dict[str, ReviewResult] = {}
-            return [adapt_and_test(base_policy, meta, data, v, pool, scratch, progress, done) for v in variants]
+            return [adapt_and_test(base_policy, meta, data, v, pool, scratch, progress, done, carried_optimizer_state)
+                    for v in variants]  # fmt: skip
     finally:
         if own_pool:
             pool.close()
@@ -540,7 +680,7 @@ def _with_review(cfg: RunConfig, **fields: Any) -> RunConfig:
 
 
 #: The sweeps ``variant_configs`` knows.
-SWEEPS = ("none", "rula", "band", "epochs", "sensitivity")
+SWEEPS = ("none", "rula", "band", "powered", "start", "epochs", "sensitivity")
 
 
 def variant_configs(cfg: RunConfig, sweep: str) -> list[RunConfig]:
@@ -548,7 +688,9 @@ def variant_configs(cfg: RunConfig, sweep: str) -> list[RunConfig]:
 
     ``none``: ``cfg`` itself.  ``rula``: RWLA and RULA.  ``band``: RWLA, RULA and RWLA with the
     ``range`` band (``ER-RWLA-range``; for encoders whose curves never fall into the paper's band,
-    docs/review.md).  ``epochs``: RWLA and RULA x
+    docs/review.md).  ``powered``: the issue-17 arms: RWLA as configured, RULA, and RWLA with
+    the paper's reading (raw agentview EDC, ``max`` band), deduplicated.  ``start``: RWLA under
+    every ``ADAPT_STARTS`` mode.  ``epochs``: RWLA and RULA x
     ``sweep_adapt_epochs`` (Table 2).  ``sensitivity``: ``low_frac``, ``high_frac`` and ``pad`` each
     varied over its sweep list with the others at their defaults (the appendix figure).
     """
@@ -560,6 +702,16 @@ def variant_configs(cfg: RunConfig, sweep: str) -> list[RunConfig]:
     if sweep == "band":
         return [_with_review(cfg, weighting="rwla", band_reference="max"), _with_review(cfg, weighting="rula"),
                 _with_review(cfg, weighting="rwla", band_reference="range")]  # fmt: skip
+    if sweep == "powered":
+        arms = [_with_review(cfg, weighting="rwla"), _with_review(cfg, weighting="rula"),
+                _with_review(cfg, weighting="rwla", edc_features=PAPER_EDC_FEATURES, band_reference="max")]  # fmt: skip
+        unique: list[RunConfig] = []
+        for arm in arms:
+            if all(arm.review != u.review for u in unique):
+                unique.append(arm)
+        return unique
+    if sweep == "start":
+        return [_with_review(cfg, weighting="rwla", adapt_start=start) for start in ADAPT_STARTS]
     if sweep == "epochs":
         return [_with_review(cfg, weighting=w, adapt_epochs=e) for w in ("rula", "rwla") for e in r.sweep_adapt_epochs]
     if sweep == "sensitivity":
@@ -580,7 +732,21 @@ def variant_dir(run_dir: str | os.PathLike, result: ReviewResult, sweep: str) ->
     tag = f"e{result.adapt_epochs}_lo{result.low_frac:.4f}_hi{result.high_frac:.4f}_pad{result.pad}"
     if result.band_reference != "max":
         tag += f"_{result.band_reference}"
+    if result.weighting == "rwla" and result.edc_features != PAPER_EDC_FEATURES:
+        tag += f"_{result.edc_features}"
+    if result.adapt_start != "fresh":
+        tag += f"_{result.adapt_start}"
+    if result.weight_norm != "mean":
+        tag += f"_{result.weight_norm}"
     return Path(run_dir) / "review" / sweep / result.method / tag / f"seed{result.seed}"
+
+
+def run_optimizer_state(checkpoint: str | os.PathLike) -> dict[str, Any] | None:
+    """The optimiser state the lifelong run that wrote ``checkpoint`` ended with (its ``resume.pt``)."""
+    from pipeline.checkpoint import load_checkpoint
+
+    resume = Path(checkpoint).parent / "resume.pt"
+    return load_checkpoint(resume).get("optimizer_state") if resume.is_file() else None
 
 
 def run_memory_ids(checkpoint: str | os.PathLike) -> list[str] | None:
@@ -638,22 +804,30 @@ def review_run(
     tasks: Sequence[int] | None = None,
     sweep: str = "none",
     progress: bool = True,
+    episode_cache: bool = True,
 ) -> list[ReviewResult]:
     """Review every task of ``cfg.tasks`` (or ``tasks``) as a deployment scenario; write the results.
 
     Retrieval searches the reviewed run's own M when it recorded one (``retrieve_from_memory``).
+    With ``episode_cache`` every finished episode is kept under ``<run_dir>/review/episodes``
+    (``EpisodeCache``): a killed review resumes where it stopped, and base-policy tests on the
+    review rollouts' init states reuse those rollouts (mode inference is deterministic).
     """
     from pipeline.suites import list_tasks
 
     task_ids = list(tasks if tasks is not None else (cfg.tasks if cfg.tasks is not None else range(len(list_tasks(cfg.suite)))))
     variants = variant_configs(cfg, sweep)
     memory_ids = run_memory_ids(base_checkpoint) if not isinstance(base_checkpoint, PolicySource) else None
+    carried = None
+    if any(v.review.adapt_start == "carried" for v in variants) and not isinstance(base_checkpoint, PolicySource):
+        carried = run_optimizer_state(base_checkpoint)
+    cache = EpisodeCache(Path(cfg.run_dir) / "review" / "episodes") if episode_cache else None
     results: list[ReviewResult] = []
-    with RolloutPool(cfg.review.n_workers) as pool:
+    with RolloutPool(cfg.review.n_workers, cache=cache) as pool:
         for task in task_ids:
             scenario = make_scenario(cfg.suite, task, cfg)
             for res in review_variants(base_checkpoint, store, scenario, cfg, variants, pool=pool, progress=progress,
-                                       memory_ids=memory_ids):  # fmt: skip
+                                       memory_ids=memory_ids, carried_optimizer_state=carried):  # fmt: skip
                 res.write(variant_dir(cfg.run_dir, res, sweep))
                 results.append(res)
     return results
@@ -675,6 +849,8 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--tasks", type=int, nargs="*", default=None, help="task indices (default: the config's tasks)")
     parser.add_argument("--sweep", default="none", choices=list(SWEEPS))
     parser.add_argument("--no-progress", action="store_true")
+    parser.add_argument("--no-episode-cache", action="store_true",
+                        help="run every episode even if <run_dir>/review/episodes has it (default: reuse finished episodes)")
     parser.set_defaults(func=_cli_review)
     return parser
 
@@ -688,7 +864,8 @@ def _cli_review(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     torch.set_num_threads(cfg.train.num_threads)
     store = MemoryStore.open(args.store or cfg.store.uri, create=False)
-    results = review_run(args.checkpoint, store, cfg, tasks=args.tasks, sweep=args.sweep, progress=not args.no_progress)
+    results = review_run(args.checkpoint, store, cfg, tasks=args.tasks, sweep=args.sweep, progress=not args.no_progress,
+                         episode_cache=not args.no_episode_cache)  # fmt: skip
     for r in results:
         base = "n/a" if r.base_asr is None else f"{r.base_asr:.2f}"
         print(

@@ -21,13 +21,14 @@ from __future__ import annotations
 
 import contextlib
 import hashlib
+import json
 import multiprocessing as mp
 import os
 import tempfile
 import time
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Callable, Iterable, Sequence
+from typing import Any, Callable, Iterable, Iterator, Sequence
 
 import numpy as np
 
@@ -46,6 +47,18 @@ class EpisodeResult:
     agentview_emb: np.ndarray  #: (length, Dv) float32: embedding of every observation acted on
     episode_index: int = 0  #: position in the request (seeds sampling inference)
     wall_s: float = 0.0
+    #: (length, De) float32: the eye-in-hand embedding of every observation acted on.
+    eye_in_hand_emb: np.ndarray | None = None
+    #: (length, S) float64: the flattened MuJoCo state each observation was rendered from
+    #: (privileged; diagnostics such as ``pipeline.divergence`` only, never the policy).
+    sim_states: np.ndarray | None = None
+
+    def camera_embeddings(self) -> dict[str, np.ndarray]:
+        """The per-step embeddings by camera name (``agentview``, ``eye_in_hand`` when recorded)."""
+        out = {"agentview": self.agentview_emb}
+        if self.eye_in_hand_emb is not None:
+            out["eye_in_hand"] = self.eye_in_hand_emb
+        return out
 
 
 @dataclass(frozen=True)
@@ -275,11 +288,15 @@ def run_episode_in_process(
     cap = cfg.env.step_cap(job.suite)
     obs = env.reset(job.init_state_index)
     embeddings: list[np.ndarray] = []
+    wrist_embeddings: list[np.ndarray] = []
+    sim_states: list[np.ndarray] = []
     success = False
     steps = 0
     while steps < cap:
         agentview, eye_in_hand = encode_observation(encoder, obs)
         embeddings.append(agentview)
+        wrist_embeddings.append(eye_in_hand)
+        sim_states.append(env.get_sim_state())
         action = runner.act(
             agentview_emb=agentview,
             eye_in_hand_emb=eye_in_hand,
@@ -304,11 +321,109 @@ def run_episode_in_process(
         agentview_emb=np.stack(embeddings).astype(np.float32),
         episode_index=job.episode_index,
         wall_s=time.perf_counter() - start,
+        eye_in_hand_emb=np.stack(wrist_embeddings).astype(np.float32),
+        sim_states=np.stack(sim_states),
     )
 
 
 def _worker_run(job: EpisodeJob) -> EpisodeResult:
     return run_episode_in_process(job)
+
+
+
+# ------------------------------------------------------------------------------------------------
+# The episode cache: a finished episode is never run twice
+# ------------------------------------------------------------------------------------------------
+
+
+#: Config sections and fields that decide an episode's outcome besides the policy and the init
+#: state (the rollout loop reads nothing else of the config).
+_EPISODE_CFG_FIELDS: tuple[tuple[str, ...], ...] = (
+    ("env",),
+    ("encoder", "image_encoder"),
+    ("encoder", "image_checkpoint"),
+    ("policy", "history"),
+    ("policy", "inference"),
+)
+
+
+def _file_digest(path: str) -> str:
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()
+
+
+class EpisodeCache:
+    """Finished episodes on disk, one ``.npz`` per episode, keyed by everything that decides it.
+
+    The key covers the policy's bytes (a checkpoint's or a pickled module's file content), the
+    suite, task, init state, the description's embedding and the config fields the rollout loop
+    reads (``_EPISODE_CFG_FIELDS``).  Under ``inference="mode"`` an episode is deterministic, so the
+    episode index and seed are left out: a base-policy test on an init state that a review rollout
+    already ran is that rollout (the review's base tests on init states 30-34 reuse its review
+    rollouts).  Under ``"sample"`` the key adds the seed and episode index that fix its RNG.
+
+    A killed review resumes from the episodes that finished: ``RolloutPool(cache=...)`` writes each
+    as it completes (atomically) and runs only the missing ones.
+    """
+
+    def __init__(self, directory: str | os.PathLike) -> None:
+        self.directory = Path(directory)
+        self._digests: dict[str, str] = {}
+
+    def _policy_digest(self, source: PolicySource) -> str:
+        if source.key not in self._digests:
+            self._digests[source.key] = _file_digest(source.path)
+        return self._digests[source.key]
+
+    def key(self, job: EpisodeJob) -> str:
+        cfg = job.cfg
+        parts: list[Any] = [self._policy_digest(job.policy), job.suite, job.task, job.init_state_index,
+                            job.image_encoder_id]
+        for path in _EPISODE_CFG_FIELDS:
+            node: Any = cfg
+            for name in path:
+                node = node[name]
+            parts.append([".".join(path), node])
+        if cfg["policy"]["inference"] != "mode":
+            parts += [cfg["seed"], job.episode_index]
+        h = hashlib.sha256(json.dumps(parts, sort_keys=True, default=str).encode())
+        h.update(np.ascontiguousarray(job.language_emb, dtype=np.float32).tobytes())
+        return h.hexdigest()[:32]
+
+    def path(self, job: EpisodeJob) -> Path:
+        return self.directory / f"{self.key(job)}.npz"
+
+    def get(self, job: EpisodeJob) -> EpisodeResult | None:
+        path = self.path(job)
+        if not path.is_file():
+            return None
+        try:
+            with np.load(path, allow_pickle=False) as data:
+                meta = json.loads(str(data["meta"]))
+                arrays = {name: data[name] for name in ("agentview_emb", "eye_in_hand_emb", "sim_states") if name in data}
+        except (OSError, ValueError, KeyError) as exc:  # a torn or foreign file: run the episode again
+            raise CheckpointError(f"episode cache file {str(path)!r} is unreadable ({exc}); delete it") from exc
+        return EpisodeResult(
+            suite=meta["suite"], task_name=meta["task_name"], init_state_index=meta["init_state_index"],
+            success=meta["success"], length=meta["length"], episode_index=job.episode_index, wall_s=meta["wall_s"],
+            **arrays,
+        )  # fmt: skip
+
+    def put(self, job: EpisodeJob, result: EpisodeResult) -> None:
+        self.directory.mkdir(parents=True, exist_ok=True)
+        meta = {k: getattr(result, k) for k in ("suite", "task_name", "init_state_index", "success", "length", "wall_s")}
+        arrays = {"agentview_emb": result.agentview_emb}
+        if result.eye_in_hand_emb is not None:
+            arrays["eye_in_hand_emb"] = result.eye_in_hand_emb
+        if result.sim_states is not None:
+            arrays["sim_states"] = result.sim_states
+        path = self.path(job)
+        tmp = path.with_name(f".{path.stem}.tmp.npz")
+        np.savez_compressed(tmp, meta=np.array(json.dumps(meta)), **arrays)
+        os.replace(tmp, path)
 
 
 # ------------------------------------------------------------------------------------------------
@@ -327,37 +442,46 @@ class RolloutPool:
     call ``close()``.
     """
 
-    def __init__(self, n_workers: int = 0, num_threads: int | None = None) -> None:
+    def __init__(self, n_workers: int = 0, num_threads: int | None = None, cache: EpisodeCache | None = None) -> None:
         self.n_workers = n_workers if n_workers > 0 else (os.cpu_count() or 1)
         self.num_threads = num_threads if num_threads is not None else (2 if self.n_workers == 1 else 1)
+        self.cache = cache
         self._pool = None
 
     def run(self, jobs: Sequence[EpisodeJob], progress: bool = True, desc: str = "rollouts") -> list[EpisodeResult]:
+        """The episodes of ``jobs`` in request order; with a cache, only the missing ones run."""
         from tqdm import tqdm
 
         jobs = list(jobs)
-        results: list[EpisodeResult] = []
-        with tqdm(total=len(jobs), desc=desc, disable=not progress, leave=False) as bar:
-            if self.n_workers == 1 or len(jobs) <= 1:
-                import torch
+        results: list[EpisodeResult | None] = [None] * len(jobs)
+        if self.cache is not None:
+            results = [self.cache.get(job) for job in jobs]
+        todo = [n for n, r in enumerate(results) if r is None]
+        with tqdm(total=len(jobs), initial=len(jobs) - len(todo), desc=desc, disable=not progress, leave=False) as bar:
+            for n, res in zip(todo, self._run_missing([jobs[n] for n in todo])):
+                if self.cache is not None:
+                    self.cache.put(jobs[n], res)
+                results[n] = res
+                bar.update(1)
+        return [r for r in results if r is not None]
 
-                previous = torch.get_num_threads()
-                torch.set_num_threads(self.num_threads)
-                try:
-                    for job in jobs:
-                        results.append(run_episode_in_process(job))
-                        bar.update(1)
-                finally:
-                    torch.set_num_threads(previous)
-            else:
-                if self._pool is None:
-                    ctx = mp.get_context("spawn")
-                    self._pool = ctx.Pool(self.n_workers, initializer=_worker_init, initargs=(self.num_threads,))
-                # imap keeps the request order (results line up with jobs).
-                for res in self._pool.imap(_worker_run, jobs, chunksize=1):
-                    results.append(res)
-                    bar.update(1)
-        return results
+    def _run_missing(self, jobs: list[EpisodeJob]) -> Iterator[EpisodeResult]:
+        if self.n_workers == 1 or len(jobs) <= 1:
+            import torch
+
+            previous = torch.get_num_threads()
+            torch.set_num_threads(self.num_threads)
+            try:
+                for job in jobs:
+                    yield run_episode_in_process(job)
+            finally:
+                torch.set_num_threads(previous)
+        else:
+            if self._pool is None:
+                ctx = mp.get_context("spawn")
+                self._pool = ctx.Pool(self.n_workers, initializer=_worker_init, initargs=(self.num_threads,))
+            # imap keeps the request order (results line up with jobs).
+            yield from self._pool.imap(_worker_run, jobs, chunksize=1)
 
     def close(self) -> None:
         if self._pool is not None:

@@ -28,7 +28,7 @@ from typing import Callable, Sequence
 
 import numpy as np
 
-from pipeline.config import ReviewConfig
+from pipeline.config import BAND_REFERENCES, ReviewConfig
 from pipeline.errors import ValidationError
 from pipeline.registry import Registry
 
@@ -97,7 +97,6 @@ def smooth(curve: np.ndarray, window: int) -> np.ndarray:
     return (csum[hi] - csum[lo]) / (hi - lo)
 
 
-BAND_REFERENCES = ("max", "range")
 
 
 def separation_segment(
@@ -136,8 +135,9 @@ def separation_segment(
     return max(0, first - pad), min(len(edc), last + 1 + pad)
 
 
-def normalise_weights(weights: np.ndarray) -> np.ndarray:
-    """Scale a demo's weights so that their mean is exactly 1: ``w * T / sum(w)``.
+def normalise_weights(weights: np.ndarray, norm: str = "mean") -> np.ndarray:
+    """Scale a demo's weights so that their mean is exactly 1: ``w * T / sum(w)`` (``norm="mean"``),
+    or so that they sum to 1: ``w / sum(w)`` (``norm="l1"``, the paper's wording).
 
     Every demo therefore carries a total weight equal to its number of frames, exactly as with
     uniform weights, whatever its length: selective weighting redistributes emphasis *within* a demo
@@ -150,6 +150,10 @@ def normalise_weights(weights: np.ndarray) -> np.ndarray:
     total = weights.sum()
     if total <= 0:
         raise ValidationError(f"weights must have a positive sum; got {total}")
+    if norm == "l1":
+        return weights / total
+    if norm != "mean":
+        raise ValidationError(f"unknown weight normalisation {norm!r}; known: mean, l1")
     return weights * (len(weights) / total)
 
 
@@ -157,7 +161,7 @@ def normalise_weights(weights: np.ndarray) -> np.ndarray:
 class WeightingResult:
     """Weights of one demo and what produced them (for reports and plots)."""
 
-    weights: np.ndarray  #: (Td,) float64, mean 1
+    weights: np.ndarray  #: (Td,) float64, mean 1 (or sum 1 with ``weight_norm="l1"``)
     segments: list[Segment | None] = field(default_factory=list)  #: one per failed rollout used
     edcs: list[np.ndarray] = field(default_factory=list)  #: smoothed EDC per failed rollout used
     n_failed_used: int = 0
@@ -187,7 +191,7 @@ def selective_weighting(
             result.n_no_band += 1
             continue
         raw[segment[0] : segment[1]] += cfg.seg_bonus
-    result.weights = normalise_weights(np.minimum(raw, cfg.clip_max))
+    result.weights = normalise_weights(np.minimum(raw, cfg.clip_max), cfg.weight_norm)
     return result
 
 
@@ -197,7 +201,68 @@ def uniform_weighting(
 ) -> WeightingResult:
     """RULA: every frame of a retrieved demo weighs 1 (the rollouts are ignored)."""
     demo = _as_embeddings(demo_emb, "demo embeddings")
-    return WeightingResult(weights=np.ones(len(demo), dtype=np.float64))
+    return WeightingResult(weights=normalise_weights(np.ones(len(demo), dtype=np.float64), cfg.weight_norm))
+
+
+# ------------------------------------------------------------------------------------------------
+# What the EDM compares: per-frame feature sequences built from the camera embeddings
+# ------------------------------------------------------------------------------------------------
+
+#: Per-camera (mean, std) of the embeddings, e.g. the policy's input standardisation.
+FeatureStats = dict[str, tuple[np.ndarray, np.ndarray]]
+
+EDC_FEATURES: Registry[Callable[[dict[str, np.ndarray], "FeatureStats | None"], np.ndarray]] = Registry("EDC feature")
+
+
+def _camera(cams: dict[str, np.ndarray], name: str) -> np.ndarray:
+    if name not in cams or cams[name] is None:
+        raise ValidationError(f"the EDC features need the {name!r} embeddings; have {sorted(k for k, v in cams.items() if v is not None)}")
+    return _as_embeddings(cams[name], f"{name} embeddings")
+
+
+def _standardised(cams: dict[str, np.ndarray], name: str, stats: FeatureStats | None) -> np.ndarray:
+    if not stats or name not in stats:
+        raise ValidationError(f"standardised EDC features need (mean, std) of the {name!r} embeddings")
+    mean, std = (np.asarray(a, dtype=np.float64) for a in stats[name])
+    return (_camera(cams, name) - mean) / std
+
+
+def _register_camera_features() -> None:
+    """``<camera>`` (raw pooled embeddings; ``agentview`` is the paper's reading), ``<camera>_std``
+    (standardised per dimension like the policy's inputs) and ``<camera>_rel`` (each sequence minus
+    its own first frame: what changed since the episode began, not the scene's layout), for the
+    agentview and eye-in-hand cameras and both concatenated (``both``: each camera standardised,
+    so neither dominates by scale)."""
+    for cam in ("agentview", "eye_in_hand"):
+        EDC_FEATURES.register(cam)(lambda cams, stats, cam=cam: _camera(cams, cam))
+        EDC_FEATURES.register(f"{cam}_std")(lambda cams, stats, cam=cam: _standardised(cams, cam, stats))
+        EDC_FEATURES.register(f"{cam}_rel")(lambda cams, stats, cam=cam: _camera(cams, cam) - _camera(cams, cam)[:1])
+
+    def both(cams: dict[str, np.ndarray], stats: FeatureStats | None) -> np.ndarray:
+        return np.concatenate([_standardised(cams, c, stats) for c in ("agentview", "eye_in_hand")], axis=1)
+
+    EDC_FEATURES.register("both")(both)
+    EDC_FEATURES.register("both_rel")(lambda cams, stats: both(cams, stats) - both(cams, stats)[:1])
+
+
+_register_camera_features()
+
+
+def edc_features(name: str, cams: dict[str, np.ndarray], stats: FeatureStats | None = None) -> np.ndarray:
+    """The ``(T, D)`` sequence that EDM rows (demo) or columns (rollout) are built from.
+
+    ``cams`` maps camera name -> ``(T, D_cam)`` embeddings of one demo or rollout; ``stats`` the
+    per-camera (mean, std) the ``*_std`` and ``both*`` features standardise with.
+    """
+    return EDC_FEATURES.get(name)(cams, stats)
+
+
+def edc_summary(edc_smoothed: np.ndarray) -> tuple[float, float, int]:
+    """(floor / max, max, argmax) of a smoothed EDC: how close the rollout ever came to the demo
+    relative to how far it got (the paper's band assumes the floor is near 0)."""
+    edc = np.asarray(edc_smoothed, dtype=np.float64)
+    peak = float(edc.max())
+    return (float(edc.min()) / peak if peak > 0 else 0.0), peak, int(edc.argmax())
 
 
 def demo_weighting(

@@ -421,3 +421,114 @@ def test_band_note_counts_compared_pairs_and_says_uniform_when_none_were():
     # RWLA with no failed rollout compares nothing either: its weights are uniform
     no_failures = {d: demo_weighting(e, [], ReviewConfig(weighting="rwla")) for d, e in demos.items()}
     assert band_note(no_failures) == "uniform weights (no demo/rollout pair compared)"
+
+
+# ------------------------------------------------------------------------------------------------
+# How the local adaptation starts (issue 17): the paper's fresh AdamW and the alternatives
+# ------------------------------------------------------------------------------------------------
+
+
+def test_prewarmed_moments_leave_the_weights_and_carried_moments_keep_the_configs_rate():
+    from pipeline.data import WindowDataset
+    from pipeline.train import dataset_nll, load_optimizer_moments, make_optimizer, prewarm_moments
+
+    cfg = tiny_cfg()
+    cfg.train.batch_size = 8
+    policy = tiny_policy(cfg, dim=DIM)
+    ds = WindowDataset(synthetic_frames(), cfg.policy.history)
+    digest = param_digest(policy)
+    state = prewarm_moments(policy, ds, cfg.train, 5, np.random.default_rng(0))
+    assert param_digest(policy) == digest
+    steps = {float(s["step"]) for s in state["state"].values()}
+    assert steps == {5.0}
+    assert all(float(s["exp_avg_sq"].abs().sum()) > 0 for s in state["state"].values())
+    # Loading moments keeps them but takes the learning rate and betas from the config.
+    opt = make_optimizer(policy, cfg.train)
+    state["param_groups"][0]["lr"] = 3e-7
+    load_optimizer_moments(opt, state, cfg.train)
+    assert opt.param_groups[0]["lr"] == cfg.train.lr and float(next(iter(opt.state.values()))["step"]) == 5.0
+    with pytest.raises(ValueError, match="does not fit"):
+        load_optimizer_moments(make_optimizer(tiny_policy(tiny_cfg(), dim=DIM + 1), cfg.train), state, cfg.train)
+    # The reference NLL: the unweighted mean over every window and step, in eval mode.
+    batch = ds.batch(np.arange(len(ds)))
+    with torch.no_grad():
+        lp = policy.eval()(batch).log_prob(batch["actions"])
+        hand = float(-(lp * (~batch["pad_mask"])).sum() / (~batch["pad_mask"]).sum())
+    policy.train()
+    assert dataset_nll(policy, ds, batch_size=7) == pytest.approx(hand, rel=1e-5) and policy.training
+
+
+@pytest.mark.parametrize("start", ["fresh", "warmup", "low_lr", "prewarmed", "carried"])
+def test_every_adaptation_start_adapts_a_copy_and_reports_theta_and_epoch_nlls(start):
+    import dataclasses
+
+    from pipeline.review import adapt, adaptation_train_config
+    from pipeline.train import make_optimizer
+
+    cfg = tiny_cfg()
+    cfg.train.batch_size = 8
+    cfg.review = dataclasses.replace(cfg.review, adapt_start=start, adapt_warmup_steps=3, adapt_prewarm_steps=2)
+    theta = tiny_policy(cfg, dim=DIM)
+    digest = param_digest(theta)
+    weights = {"demo0": np.ones(14, np.float32), "demo1": np.ones(9, np.float32)}
+    carried = make_optimizer(theta, cfg.train).state_dict() if start == "carried" else None
+    out = adapt(theta, synthetic_frames(), weights, cfg, 2, seed=1, carried_optimizer_state=carried)
+    assert param_digest(theta) == digest and param_digest(out.policy) != digest
+    assert len(out.losses) == 2 and all(np.isfinite([out.theta_nll, out.nll_first_epoch, out.nll_last_epoch]))
+    train = adaptation_train_config(cfg)
+    assert (train.warmup_steps, train.lr) == {"warmup": (3, cfg.train.lr), "low_lr": (0, 1e-5)}.get(start, (0, cfg.train.lr))
+    if start == "carried":
+        with pytest.raises(Exception, match="resume.pt"):
+            adapt(theta, synthetic_frames(), weights, cfg, 1, seed=1)
+
+
+def test_review_modes_are_checked_when_the_config_is_built():
+    import dataclasses
+
+    from pipeline.config import ReviewConfig
+
+    for field, bad in (("adapt_start", "hot"), ("edc_features", None), ("weight_norm", "l2"), ("band_reference", "min"),
+                       ("rollout_inference", "greedy"), ("adapt_prewarm_steps", 0), ("adapt_low_lr", 0.0)):  # fmt: skip
+        if bad is None:
+            continue
+        with pytest.raises(ValueError, match=f"review.{field}"):
+            dataclasses.replace(ReviewConfig(), **{field: bad})
+
+
+def test_powered_and_start_sweeps_and_their_names_and_directories(tmp_path):
+    import dataclasses
+
+    from pipeline.review import PAPER_EDC_FEATURES, method_names, variant_dir
+
+    cfg = RunConfig()
+    cfg.review = dataclasses.replace(cfg.review, edc_features="eye_in_hand")
+    arms = variant_configs(cfg, "powered")
+    assert [(a.review.weighting, a.review.edc_features) for a in arms] == [
+        ("rwla", "eye_in_hand"), ("rula", "eye_in_hand"), ("rwla", PAPER_EDC_FEATURES)]  # fmt: skip
+    assert [method_names({"algorithm": "er"}, a)[1] for a in arms] == ["ER-RWLA-eye_in_hand", "ER-RULA", "ER-RWLA"]
+    # With the paper's reading configured, the paper arm is the first one: not run twice.
+    assert len(variant_configs(RunConfig(), "powered")) == 2
+    assert [v.review.adapt_start for v in variant_configs(cfg, "start")] == ["fresh", "warmup", "low_lr", "prewarmed", "carried"]
+    fields = dict(method="ER-RWLA-eye_in_hand", base_method="ER", seed=1, suite="libero_object", task=0, task_name="t",
+                  description="d", weighting="rwla", adapt_epochs=20, low_frac=0.125, high_frac=1 / 3, pad=15,
+                  review_init_states=[], review_successes=[], retrieved_ids=[], retrieved_distances=[],
+                  retrieval_accuracy=1.0, n_failed_used=0, n_no_band=0, test_init_states=[], adapted_successes=[],
+                  base_successes=None, adapted_asr=0.0, base_asr=None, start_digest="x")  # fmt: skip
+    res = ReviewResult(**fields, edc_features="eye_in_hand", adapt_start="warmup", weight_norm="l1")
+    assert variant_dir(tmp_path, res, "powered").parts[-2] == "e20_lo0.1250_hi0.3333_pad15_eye_in_hand_warmup_l1"
+    paper = ReviewResult(**{**fields, "method": "ER-RWLA"})
+    assert variant_dir(tmp_path, paper, "powered").parts[-2] == "e20_lo0.1250_hi0.3333_pad15"
+
+
+def test_l1_weights_sum_to_one_per_demo():
+    import dataclasses
+
+    from pipeline.config import ReviewConfig
+    from pipeline.weighting import selective_weights
+
+    cfg = dataclasses.replace(ReviewConfig(), weight_norm="l1", band_reference="range")
+    demo = curve_far_from_the_demo(60)
+    w = selective_weights(demo, [np.zeros((1, DIM), np.float32)], cfg)
+    assert w.sum() == pytest.approx(1.0) and w.max() > w.min()
+    uniform = selective_weights(demo, [], dataclasses.replace(cfg, weighting="rula"))
+    np.testing.assert_allclose(uniform, 1 / 60)

@@ -164,3 +164,48 @@ def test_worker_meta_keeps_encoder_ids_and_algorithm_only():
     meta = {"image_encoder_id": "e", "language_encoder_id": "l", "algorithm": "ewc", "fisher": np.ones(3)}
     assert worker_meta(meta) == {"image_encoder_id": "e", "language_encoder_id": "l", "algorithm": "ewc"}
     assert worker_meta({"algorithm": "er"}) == {"algorithm": "er"}
+
+
+def test_episode_cache_runs_each_episode_once_and_reuses_deterministic_ones(monkeypatch, tmp_path):
+    from pipeline import rollout
+    from pipeline.rollout import EpisodeCache, EpisodeResult, PolicySource, RolloutPool, episode_jobs
+
+    ckpt = tmp_path / "policy.pt"
+    ckpt.write_bytes(b"weights-1")
+    source = PolicySource.from_path(ckpt)
+    cfg = tiny_cfg()
+    lang = np.ones(384, np.float32)
+    ran: list[tuple[int, int]] = []
+
+    def fake_episode(job, state=None, on_step=None):
+        ran.append((job.init_state_index, job.episode_index))
+        n = 3 + job.init_state_index % 2
+        return EpisodeResult(job.suite, "task", job.init_state_index, job.init_state_index % 2 == 0, n,
+                             np.full((n, 5), job.init_state_index, np.float32), job.episode_index, 0.1,
+                             eye_in_hand_emb=np.zeros((n, 4), np.float32), sim_states=np.arange(n * 2.0).reshape(n, 2))
+
+    monkeypatch.setattr(rollout, "run_episode_in_process", fake_episode)
+    cache = EpisodeCache(tmp_path / "cache")
+    with RolloutPool(1, cache=cache) as pool:
+        first = pool.run(episode_jobs(source, "libero_object", 0, [30, 31, 32], lang, cfg), progress=False)
+        assert ran == [(30, 0), (31, 1), (32, 2)]
+        # Mode inference: the same init state at another position in a request is the same episode.
+        again = pool.run(episode_jobs(source, "libero_object", 0, [32, 33, 30], lang, cfg), progress=False)
+    assert ran[3:] == [(33, 1)]
+    assert [e.init_state_index for e in again] == [32, 33, 30]
+    cached = again[2]
+    assert cached.success == first[0].success and cached.length == first[0].length
+    np.testing.assert_array_equal(cached.agentview_emb, first[0].agentview_emb)
+    np.testing.assert_array_equal(cached.sim_states, first[0].sim_states)
+    assert cached.camera_embeddings().keys() == {"agentview", "eye_in_hand"}
+    # Sampling inference keys on the episode index and seed too; other weights are other episodes.
+    sample = tiny_cfg()
+    sample.policy.inference = "sample"
+    jobs = episode_jobs(source, "libero_object", 0, [30, 30], lang, sample)
+    assert cache.key(jobs[0]) != cache.key(jobs[1])
+    base_key = cache.key(episode_jobs(source, "libero_object", 0, [30], lang, cfg)[0])
+    ckpt.write_bytes(b"weights-2")
+    assert EpisodeCache(tmp_path / "cache").key(episode_jobs(PolicySource.from_path(ckpt), "libero_object", 0, [30],
+                                                             lang, cfg)[0]) != base_key  # fmt: skip
+    other_env = tiny_cfg(step_cap=7)
+    assert cache.key(episode_jobs(source, "libero_object", 0, [30], lang, other_env)[0]) != base_key

@@ -150,8 +150,8 @@ def test_rula_switch_is_uniform_and_unknown_weighting_fails():
     demo = _demo(50)
     w = selective_weights(demo, [_failed_rollout(demo, 10, 60)], cfg)
     np.testing.assert_array_equal(w, np.ones(50))
-    with pytest.raises(UnknownNameError, match="weighting"):
-        selective_weights(demo, [], dataclasses.replace(cfg, weighting="nope"))
+    with pytest.raises(ValueError, match="review.weighting must be one of rwla, rula"):
+        dataclasses.replace(cfg, weighting="nope")  # refused when the config is built
 
 
 def test_weights_do_not_depend_on_rollout_length():

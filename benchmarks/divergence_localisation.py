@@ -1,0 +1,165 @@
+"""How well each candidate EDC finds where a rollout left a demo, against privileged sim state.
+
+For every reviewed scenario (a base checkpoint x a task of the protocol): the review rollouts and
+the retrieval exactly as ``lifelong review`` runs them (``pipeline.review.collect_review``, with the
+review's episode cache under ``<run_dir>/review/episodes``, so the review later reuses these
+rollouts).  For every pair of a review rollout and a retrieved demo *of the same task* (the
+metrics-only ``gt_task`` label; a foreign demo has no meaningful divergence frame):
+
+- the true divergence frame from the gripper/goal-object relations of both (``pipeline.divergence``:
+  the first demo frame after which the rollout never again comes within ``--threshold`` metres);
+- for every candidate = EDC features (``pipeline.weighting.EDC_FEATURES``) x band reference
+  ("max" = the paper's, "range"): the smoothed EDC, its band, and whether the padded segment
+  covers the true frame, and by how much the band's start misses it.
+
+Failed rollouts are the pairs RWLA weights; successful rollouts (no divergence) show how often a
+candidate finds a band where there is nothing to find.
+
+    .venv/bin/python benchmarks/divergence_localisation.py --protocol cpu_powered --suite libero_object \\
+        --checkpoints runs/cpu_powered/libero_object/er/seed{1,21,42}/checkpoints/stage_04.pt \\
+        --out results/cpu_powered/libero_object/divergence.json
+
+Prints one table row per candidate and writes every pair's numbers to ``--out`` (JSON).
+"""
+
+from __future__ import annotations
+
+import argparse
+import dataclasses
+import json
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from pipeline.divergence import (  # noqa: E402
+    DEFAULT_DIVERGENCE_THRESHOLD_M,
+    keypoints_along,
+    localise,
+    relation_distance_curve,
+    relations,
+    true_divergence_frame,
+)
+from pipeline.config import BAND_REFERENCES  # noqa: E402
+from pipeline.demos_hdf5 import open_demo_file  # noqa: E402
+from pipeline.protocols import add_config_arguments, config_from_args  # noqa: E402
+from pipeline.retrieval import gt_task_label  # noqa: E402
+from pipeline.rollout import EpisodeCache, PolicySource, RolloutPool  # noqa: E402
+from pipeline.weighting import EDC_FEATURES, edc_features, embedding_distance_curve, embedding_distance_matrix, smooth  # noqa: E402
+
+
+def candidate_names() -> list[tuple[str, str]]:
+    return [(f, b) for f in EDC_FEATURES.names() for b in BAND_REFERENCES]
+
+
+def summarise(pairs: list[dict], candidates: list[tuple[str, str]]) -> list[dict]:
+    """Per candidate: band-hit and coverage rates on failed pairs with a true divergence frame,
+    the band's start error (median absolute, frames), and the band rate on successful pairs."""
+    rows = []
+    failed = [p for p in pairs if not p["rollout_success"] and p["divergence"] is not None]
+    succeeded = [p for p in pairs if p["rollout_success"]]
+    for feat, ref in candidates:
+        key = f"{feat}/{ref}"
+        locs = [p["candidates"][key] for p in failed]
+        errors = [abs(x["start_error"]) for x in locs if x["start_error"] is not None]
+        rows.append({
+            "features": feat, "band_reference": ref, "n_failed_pairs": len(locs),
+            "band_hits": sum(x["band"] for x in locs), "covered": sum(x["covered"] for x in locs),
+            "median_abs_start_error": float(np.median(errors)) if errors else None,
+            "n_success_pairs": len(succeeded),
+            "success_pairs_with_band": sum(p["candidates"][key]["band"] for p in succeeded),
+        })  # fmt: skip
+    return rows
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
+    add_config_arguments(parser)
+    parser.add_argument("--checkpoints", nargs="+", required=True, help="base checkpoints (one per seed)")
+    parser.add_argument("--tasks", type=int, nargs="*", default=None, help="task indices (default: the config's)")
+    parser.add_argument("--store", default=None, help="memory store URI (default: the config's)")
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--threshold", type=float, default=DEFAULT_DIVERGENCE_THRESHOLD_M,
+                        help="metres (default: %(default)s)")
+    parser.add_argument("--out", required=True, help="JSON file of every pair and the summary")
+    args = parser.parse_args(argv)
+
+    from pipeline.checkpoint import load_policy
+    from pipeline.envs import LiberoEnv
+    from pipeline.review import collect_review, feature_stats, make_scenario, run_memory_ids
+    from store.memory import MemoryStore
+
+    cfg = config_from_args(args)
+    cfg.review = dataclasses.replace(cfg.review, test_base=False)  # the rollouts and retrieval only
+    store = MemoryStore.open(args.store or cfg.store.uri, create=False)
+    sources = store.demos_frame(columns=["demo_id", "source_file", "source_demo"]).set_index("demo_id")
+    tasks = args.tasks if args.tasks is not None else list(cfg.tasks or [])
+    candidates = candidate_names()
+    pairs: list[dict] = []
+    cache = EpisodeCache(Path(cfg.run_dir) / "review" / "episodes")
+    start = time.perf_counter()
+    with RolloutPool(args.workers, cache=cache) as pool:
+        for ckpt in args.checkpoints:
+            policy, _meta = load_policy(ckpt)
+            memory_ids = run_memory_ids(ckpt)
+            for task in tasks:
+                scenario = make_scenario(cfg.suite, task, cfg)
+                data = collect_review(PolicySource.from_path(ckpt), store, scenario, cfg, pool, progress=False,
+                                      memory_ids=memory_ids)  # fmt: skip
+                stats = feature_stats(policy, data.frames)
+                label = gt_task_label(scenario.suite, scenario.task_name)
+                own = [d for d in data.demo_cams if data.gt_tasks[d] == label]
+                with LiberoEnv(cfg.suite, task, cameras=False, settle_steps=cfg.env.settle_steps) as env:
+                    demo_rel = {}
+                    for d in own:
+                        with open_demo_file(sources.loc[d, "source_file"]) as reader:
+                            demo_rel[d] = relations(keypoints_along(env, reader.states(sources.loc[d, "source_demo"])))
+                    roll_rel = [relations(keypoints_along(env, e.sim_states)) for e in data.review_episodes]
+                for n, episode in enumerate(data.review_episodes):
+                    roll_feats = {f: edc_features(f, episode.camera_embeddings(), stats) for f, _ in candidates}
+                    for d in own:
+                        truth_curve = relation_distance_curve(demo_rel[d], roll_rel[n])
+                        divergence = true_divergence_frame(truth_curve, args.threshold)
+                        pair = {"checkpoint": ckpt, "task": scenario.task, "init_state": episode.init_state_index,
+                                "demo_id": d, "rollout_success": bool(episode.success), "rollout_length": episode.length,
+                                "demo_length": len(demo_rel[d]), "divergence": divergence, "candidates": {}}  # fmt: skip
+                        for feat, ref in candidates:
+                            demo_feat = edc_features(feat, data.demo_cams[d], stats)
+                            edc = smooth(embedding_distance_curve(embedding_distance_matrix(demo_feat, roll_feats[feat])),
+                                         cfg.review.smooth_window)  # fmt: skip
+                            loc = localise(edc, divergence if divergence is not None else -1, cfg.review.low_frac,
+                                           cfg.review.high_frac, cfg.review.pad, ref)  # fmt: skip
+                            pair["candidates"][f"{feat}/{ref}"] = {
+                                **dataclasses.asdict(loc), "edc_floor_frac": float(edc.min() / edc.max()) if edc.max() > 0 else 0.0,
+                            }
+                        pairs.append(pair)
+                n_failed = sum(not e.success for e in data.review_episodes)
+                print(f"[{time.perf_counter() - start:6.0f} s] {Path(ckpt).parts[-3]} task {task}: "
+                      f"{n_failed}/{len(data.review_episodes)} rollouts failed, {len(own)} same-task demos retrieved",
+                      flush=True)  # fmt: skip
+    summary = summarise(pairs, candidates)
+    out = Path(args.out)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    payload = {"threshold_m": args.threshold, "review": dataclasses.asdict(cfg.review), "checkpoints": args.checkpoints,
+               "tasks": tasks, "summary": summary, "pairs": pairs}  # fmt: skip
+    tmp = out.with_name(f".{out.name}.tmp")
+    tmp.write_text(json.dumps(payload, indent=1))
+    os.replace(tmp, out)
+    n_failed = summary[0]["n_failed_pairs"] if summary else 0
+    print(f"\n{len(pairs)} pairs; {n_failed} failed-rollout pairs with a true divergence frame; "
+          f"{summary[0]['n_success_pairs'] if summary else 0} successful-rollout pairs")  # fmt: skip
+    print("| EDC features | band | band found (failed) | covers the divergence | median abs start error (frames) | band on successful pairs |")
+    print("|---|---|---|---|---|---|")
+    for r in summary:
+        err = "-" if r["median_abs_start_error"] is None else f"{r['median_abs_start_error']:.0f}"
+        print(f"| {r['features']} | {r['band_reference']} | {r['band_hits']}/{r['n_failed_pairs']} | "
+              f"{r['covered']}/{r['n_failed_pairs']} | {err} | {r['success_pairs_with_band']}/{r['n_success_pairs']} |")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -1,0 +1,83 @@
+#!/usr/bin/env bash
+# The powered review experiment (issue 17, plan in docs/review.md): ER vs ER-RWLA vs ER-RULA vs
+# ER-RWLA with the paper's band rule on libero_object, protocol cpu_powered, seeds 1 21 42.
+#
+#   bash scripts/powered_experiment.sh              # every phase, each resumable: rerun to continue
+#   bash scripts/powered_experiment.sh train        # one phase: demos ingest train localise review report
+#
+# Every phase skips what is already done (demo shards, content-hashed ingest, resume.pt, the
+# review's episode cache), so a killed run, or a new session on a bare machine after
+# `bash scripts/setup.sh`, continues with the same command.  Logs go to logs/powered/.
+# Environment: SEEDS (default "1 21 42"), WORKERS (rollout processes, default 2).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+export MUJOCO_GL=${MUJOCO_GL:-egl} PYOPENGL_PLATFORM=${PYOPENGL_PLATFORM:-${MUJOCO_GL:-egl}}
+export HF_HUB_OFFLINE=1 TRANSFORMERS_OFFLINE=1 TOKENIZERS_PARALLELISM=false
+SEEDS=${SEEDS:-"1 21 42"}
+WORKERS=${WORKERS:-2}
+P=(--protocol cpu_powered --suite libero_object)
+LL=.venv/bin/lifelong
+RUNS=runs/cpu_powered/libero_object
+LOGS=logs/powered
+mkdir -p "$LOGS"
+PHASES=${*:-demos ingest train localise review report}
+log() { echo "[$(date -u +%H:%M:%S)] $*"; }
+
+task_files() {  # the demo file of each protocol task, in stage order
+    .venv/bin/python - <<'PY'
+from pipeline.demos import demo_file_path
+from pipeline.protocols import get_protocol
+from pipeline.suites import get_task
+cfg = get_protocol("cpu_powered", "libero_object")
+for t in cfg.tasks:
+    print(demo_file_path(cfg.demos.out_dir, cfg.suite, get_task(cfg.suite, t).name))
+PY
+}
+
+for phase in $PHASES; do
+    case $phase in
+    demos)
+        log "demos: 20 DART demos x 5 tasks ($WORKERS workers)"
+        $LL generate "${P[@]}" --workers "$WORKERS" --no-progress 2>&1 | grep -v WARNING > "$LOGS/demos.log" ;;
+    ingest)
+        log "ingest: one arrival stage per task file"
+        mapfile -t files < <(task_files)
+        $LL ingest "${P[@]}" "${files[@]}" 2>&1 | grep -v WARNING > "$LOGS/ingest.log" ;;
+    train)
+        # One torch thread per seed, all seeds at once: two 1-thread trainers do ~1.5x the samples
+        # per second of one 2-thread trainer on 2 cores (docs/policy.md, train_throughput).
+        # The first seed is also evaluated after every stage (10 episodes per seen task): the
+        # lifelong success matrix with FWT/NBT/AUC.
+        log "train: ER, seeds $SEEDS in parallel (seed ${SEEDS%% *} with the per-stage evaluation)"
+        pids=()
+        for s in $SEEDS; do
+            eval=(); [ "$s" = "${SEEDS%% *}" ] && eval=(--evaluate --workers "$WORKERS" --set train.eval_every=15)
+            $LL train "${P[@]}" --algorithm er --seed "$s" --run-dir "$RUNS/er/seed$s" --no-progress \
+                --set train.num_threads=1 "${eval[@]}" > "$LOGS/train_seed$s.log" 2>&1 &
+            pids+=($!)
+        done
+        for pid in "${pids[@]}"; do wait "$pid"; done ;;
+    localise)
+        log "localise: review rollouts of every scenario (cached for the review) + the divergence table"
+        ckpts=(); for s in $SEEDS; do ckpts+=("$RUNS/er/seed$s/checkpoints/stage_04.pt"); done
+        .venv/bin/python benchmarks/divergence_localisation.py "${P[@]}" --workers "$WORKERS" \
+            --checkpoints "${ckpts[@]}" --out results/cpu_powered/libero_object/divergence.json \
+            2>&1 | grep -v WARNING | tee "$LOGS/localise.log" ;;
+    review)
+        for s in $SEEDS; do
+            log "review: seed $s, sweep powered"
+            $LL review "${P[@]}" --checkpoint "$RUNS/er/seed$s/checkpoints/stage_04.pt" --sweep powered --no-progress \
+                --set seed="$s" --set review.n_workers="$WORKERS" --set train.num_threads=2 \
+                2>&1 | grep -v WARNING > "$LOGS/review_seed$s.log"
+        done ;;
+    report)
+        log "report: $RUNS/report, results/cpu_powered/libero_object"
+        $LL report "${P[@]}" > "$LOGS/report.log" 2>&1
+        mkdir -p results/cpu_powered/libero_object
+        (cd "$RUNS" && find review -name '*.json' -not -path 'review/episodes/*' -print0 | \
+            xargs -0 -r cp --parents -t "$OLDPWD/results/cpu_powered/libero_object")
+        cp -r "$RUNS/report" results/cpu_powered/libero_object/ ;;
+    *) echo "unknown phase $phase (demos ingest train localise review report)" >&2; exit 2 ;;
+    esac
+done
+log "done: $PHASES"
