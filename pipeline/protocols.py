@@ -50,6 +50,15 @@ generator would otherwise mix a 2-demo smoke file into a 30-demo paper run).
     episode count up, which is what narrows the interval.  Step caps stay at the paper's values:
     shorter caps would turn late successes into failures and bias both arms.
 
+``cpu_powered``  (the powered review experiment of issue 17, several hours on 2 cores)
+    libero_object tasks 0-4 (five stages), 20 DART demos per task (init states 0-19), ER with 8
+    demos per stage in M, 15 epochs per stage, seeds 1, 21, 42; reviews with 5 review rollouts and
+    20 test episodes per arm on the deployment init states 30-49 (paired).  5 tasks x 3 seeds x 20
+    = 300 paired test episodes per arm, which bounds the 95 % half-width of the pooled paired
+    difference at <= 7 points for up to ~38 % discordant pairs (the power calculation and the
+    measured costs are in docs/review.md).  ``bash scripts/powered_experiment.sh`` runs every phase,
+    each resumable.
+
 ``smoke``  (seconds to a few minutes, for CI and the flow tests)
     One task, 2 demos, 1 epoch of a 1-layer policy, 1 review rollout, 1 test episode, 1 seed, and
     64x64 cameras (rendering cost scales with pixels; the encoders resize).  Step caps stay at the
