@@ -76,6 +76,31 @@ def retrieval_distance(
     return float(alpha_v) * d_v + float(alpha_l) * d_l, d_v, d_l
 
 
+def median_pairwise_distance(vectors: np.ndarray) -> float:
+    """The median L2 distance over all pairs of distinct rows of ``vectors`` (N >= 2)."""
+    v = np.asarray(vectors, dtype=np.float64)
+    if v.ndim != 2 or len(v) < 2:
+        raise ValidationError(f"need at least 2 vectors for a pairwise distance; got shape {v.shape}")
+    sq = (v**2).sum(1)
+    d2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * v @ v.T, 0.0)
+    i, j = np.triu_indices(len(v), k=1)
+    return float(np.median(np.sqrt(d2[i, j])))
+
+
+def scale_aware_weights(scene_keys: np.ndarray, lang_embs: np.ndarray, alpha_v: float, alpha_l: float) -> tuple[float, float]:
+    """``(alpha_v / m_v, alpha_l / m_l)`` with m the median pairwise distance of each term over M.
+
+    D_R with these weights is the scale-aware distance ``alpha_v * d_v / m_v + alpha_l * d_l / m_l``:
+    each term counts in units of its own typical spread in M, so a 1280-d visual distance of ~10 no
+    longer drowns a language gap of ~0.5.  Being D_R with other weights, the store's search and
+    ``brute_force_top_k`` serve it unchanged.
+    """
+    m_v, m_l = median_pairwise_distance(scene_keys), median_pairwise_distance(lang_embs)
+    if m_v <= 0 or m_l <= 0:
+        raise ValidationError(f"median pairwise distances must be > 0 to scale by them; got {m_v}, {m_l}")
+    return float(alpha_v) / m_v, float(alpha_l) / m_l
+
+
 def rank_by_distance(distances: np.ndarray, demo_ids: Sequence[str], k: int | None = None) -> np.ndarray:
     """Indices sorting by (distance, demo_id), the deterministic order both paths use; with ``k``
     only the first k (same result as the full sort cut at k, without sorting everything)."""

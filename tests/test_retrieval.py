@@ -291,3 +291,25 @@ def test_partial_rank_equals_full_sort():
     full = rank_by_distance(d, ids)
     for k in (1, 7, 40, 199, 200, 500):
         np.testing.assert_array_equal(rank_by_distance(d, ids, k), full[:k])
+
+
+def test_scale_aware_weights_put_both_terms_in_units_of_their_spread():
+    from pipeline.retrieval import brute_force_top_k, median_pairwise_distance, scale_aware_weights
+
+    v = np.array([[0.0, 0.0], [3.0, 4.0], [6.0, 8.0]])
+    assert median_pairwise_distance(v) == pytest.approx(5.0)  # pairs 5, 10, 5
+    rng = np.random.default_rng(0)
+    # Scenes 100x more spread than language: paper D_R ranks by scene alone; scaled lets language count.
+    scenes = rng.standard_normal((40, 8)) * 100.0
+    langs = np.repeat(np.eye(4), 10, axis=0) * 0.3 + rng.standard_normal((40, 4)) * 0.01
+    ids = [f"d{i}" for i in range(40)]
+    wv, wl = scale_aware_weights(scenes, langs, 1.0, 0.5)
+    assert wv == pytest.approx(1.0 / median_pairwise_distance(scenes))
+    assert wl == pytest.approx(0.5 / median_pairwise_distance(langs))
+    query_lang = langs[0]
+    paper = brute_force_top_k(ids, scenes, langs, scenes[25] + 1.0, query_lang, 5, 1.0, 0.5)
+    scaled = brute_force_top_k(ids, scenes, langs, scenes[25] + 1.0, query_lang, 5, wv, wl)
+    assert paper[0].demo_id == "d25"  # the scene decides
+    assert sum(int(r.demo_id[1:]) < 10 for r in scaled) > sum(int(r.demo_id[1:]) < 10 for r in paper)
+    with pytest.raises(Exception, match="at least 2"):
+        median_pairwise_distance(v[:1])
