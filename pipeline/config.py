@@ -97,7 +97,8 @@ class StoreConfig:
     #: LanceDB URI: a local directory or an object-store URI (s3://..., gs://...).
     uri: str = "data/memory"
     dtype: str = "float32"  # or "float16"
-    #: Extra augmented embedding variants per frame (translation, colour jitter); 0 = none.
+    #: Extra augmented embedding variants per frame (translation, colour jitter); 0 = none.  The
+    #: paper trains with augmentation: the ``paper`` protocol stores 4 variants (``pipeline.augment``).
     n_aug: int = 0
     #: Demos added to the memory M per arrival stage (the paper: 8 per task).
     n_memory_per_stage: int = 8
@@ -184,7 +185,9 @@ class TrainConfig:
     ewc_lambda: float = 5e4
     ewc_gamma: float = 0.9
     packnet_prune_ratio: float = 0.75
-    packnet_post_prune_epochs: int = 5
+    #: Post-prune fine-tuning epochs of PackNet; None = the stage's ``n_epochs`` (LIBERO's PackNet
+    #: fine-tunes as long as it trained: 50 under the paper's protocol).
+    packnet_post_prune_epochs: int | None = None
     num_threads: int = 2
 
 

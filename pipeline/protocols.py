@@ -7,7 +7,7 @@ episodes, seeds) and where a run writes; every hyperparameter stays at the paper
 generator would otherwise mix a 2-demo smoke file into a 30-demo paper run).
 
 ``paper``
-    ``RunConfig()`` unchanged: every task of the suite, 30 scripted demos per task (recorded with
+    ``RunConfig()`` with ``PAPER_N_AUG`` augmented embedding variants per frame: every task of the suite, 30 scripted demos per task (recorded with
     DART noise 0.1 on the executed actions and the expert's clean action as the label, as every
     protocol records them: ``DemoConfig.dart_noise_std``), 50 epochs per
     stage with a success evaluation every 10 epochs (20 episodes), 8 demos per stage kept in M,
@@ -99,9 +99,17 @@ def _base(name: str, suite: str, root: str | Path) -> RunConfig:
     return cfg
 
 
+#: Augmented embedding variants per frame under the paper protocol: the paper trains with LIBERO's
+#: translation + colour-jitter augmentation, which precomputed embeddings can only hold as variants
+#: (``pipeline.augment``; one is drawn per sample).  Costs (1 + n) encoder passes at ingest.
+PAPER_N_AUG = 4
+
+
 @PROTOCOLS.register("paper")
 def paper(suite: str, root: str | Path = ".") -> RunConfig:
-    return _base("paper", suite, root)
+    cfg = _base("paper", suite, root)
+    cfg.store.n_aug = PAPER_N_AUG
+    return cfg
 
 
 @PROTOCOLS.register("cpu")

@@ -12,6 +12,7 @@ from pipeline.protocols import (
     add_config_arguments,
     apply_overrides,
     config_from_args,
+    PAPER_N_AUG,
     get_protocol,
     parse_overrides,
     protocol_names,
@@ -27,6 +28,14 @@ def test_paper_protocol_is_the_papers_defaults():
         a.pop("out_dir", None), b.pop("out_dir", None)
         assert a == b, section
     assert cfg.tasks is None and cfg.seeds == [1, 21, 42]
+    assert cfg.store.n_aug == PAPER_N_AUG > 0  # the paper trains with augmentation
+
+
+def test_cpu_powered_is_sized_for_the_power_calculation():
+    cfg = get_protocol("cpu_powered", "libero_object")
+    paired = len(cfg.tasks) * len(cfg.seeds) * cfg.review.n_test_episodes
+    assert paired >= 235 and cfg.review.test_base  # half-width <= 7 points up to 30 % discordant pairs
+    assert cfg.seeds == [1, 21, 42] and cfg.store.n_memory_per_stage == 8 and cfg.demos.dart_noise_std > 0
 
 
 def test_protocols_write_to_separate_places():
@@ -56,7 +65,7 @@ def test_reduced_protocols_are_smaller_and_keep_train_and_test_apart():
 
 
 def test_unknown_protocol_and_suite_raise_named_errors():
-    with pytest.raises(UnknownNameError, match="'gpu'.*cpu, paper, quickstart, smoke"):
+    with pytest.raises(UnknownNameError, match="'gpu'.*cpu, cpu_powered, paper, quickstart, smoke"):
         get_protocol("gpu", "libero_object")
     with pytest.raises(UnknownSuiteError, match="libero_10"):
         get_protocol("smoke", "libero_10")

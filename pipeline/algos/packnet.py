@@ -3,7 +3,7 @@
 Every Linear weight has an owner: the stage it belongs to, or -1 (free).  A stage trains only the
 free weights; afterwards ``packnet_prune_ratio`` (75%) of them, smallest magnitude first, are zeroed
 and left free for later stages, the rest become the stage's, and the stage's weights are fine-tuned
-for ``packnet_post_prune_epochs``.  Biases and norm parameters are trained in the first stage only.
+for ``packnet_post_prune_epochs`` (default: as many as the stage trained, LIBERO's).  Biases and norm parameters are trained in the first stage only.
 Weights owned by earlier stages are restored after every optimizer step, so they stay bit-identical.
 
 Evaluating stage j's tasks uses only the weights of stages <= j (later ones are zeroed): evaluation
@@ -93,9 +93,10 @@ class PackNet(Algorithm):
                 self.owner[name] = owner
         self.pruned_through = stage
         self._freeze_all_but({n: o == stage for n, o in self.owner.items()})
-        if self.cfg.packnet_post_prune_epochs > 0:
+        post_epochs = self.cfg.n_epochs if self.cfg.packnet_post_prune_epochs is None else self.cfg.packnet_post_prune_epochs
+        if post_epochs > 0:
             train_epochs(
-                self.policy, dataset, self.cfg, self.cfg.packnet_post_prune_epochs, rng,
+                self.policy, dataset, self.cfg, post_epochs, rng,
                 rule=self, progress=progress, desc=f"stage {stage} post-prune",
             )
         return True
