@@ -9,6 +9,7 @@ and renamed, so a killed writer never leaves a truncated checkpoint under the fi
 
 from __future__ import annotations
 
+import hashlib
 import json
 import os
 from pathlib import Path
@@ -141,3 +142,13 @@ def load_policy(
             policy = algo.policy_for_stage(stage)
     policy.eval()
     return policy, meta
+
+
+def param_digest(policy: torch.nn.Module) -> str:
+    """SHA-256 over every parameter and buffer (name, dtype, shape, bytes): equal iff bit-identical."""
+    h = hashlib.sha256()
+    for name, tensor in sorted(policy.state_dict().items()):
+        t = tensor.detach().cpu().contiguous()
+        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}".encode())
+        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())  # raw bytes of any dtype
+    return h.hexdigest()

@@ -392,6 +392,8 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     add_store_argument(parser)
     parser.add_argument("--evaluate", action="store_true", help="evaluate success with real rollouts during training")
     parser.add_argument("--workers", type=int, default=0, help="rollout worker processes (0 = one per core)")
+    parser.add_argument("--episode-cache", default=None, metavar="DIR",
+                        help="keep evaluation episodes in DIR (a review's <run_dir>/review/episodes reuses them)")
     parser.add_argument("--no-resume", action="store_true", help="start fresh even if run_dir has a checkpoint")
     parser.add_argument("--no-progress", action="store_true")
     parser.set_defaults(func=run_train_cli)
@@ -420,9 +422,10 @@ def run_train_cli(args: argparse.Namespace) -> int:
     store = MemoryStore.open(cfg.store.uri, dtype=cfg.store.dtype, create=False)
     evaluator = None
     if args.evaluate:
-        from pipeline.rollout import make_evaluator
+        from pipeline.rollout import EpisodeCache, make_evaluator
 
-        evaluator = make_evaluator(cfg, n_workers=args.workers, image_encoder_id=store.image_encoder_id)
+        cache = EpisodeCache(args.episode_cache) if args.episode_cache else None
+        evaluator = make_evaluator(cfg, n_workers=args.workers, image_encoder_id=store.image_encoder_id, cache=cache)
     try:
         result = run_lifelong(cfg, store, evaluator=evaluator, progress=not args.no_progress, resume=not args.no_resume)
     finally:

@@ -47,6 +47,7 @@ from typing import Any, Sequence
 
 import numpy as np
 
+from pipeline.checkpoint import param_digest
 from pipeline.config import ADAPT_STARTS, ReviewConfig, RunConfig
 from pipeline.errors import StoreError, ValidationError
 from pipeline.retrieval import gt_task_label, retrieval_accuracy
@@ -229,18 +230,6 @@ def _is_review_json(path: Path) -> bool:
 # ------------------------------------------------------------------------------------------------
 # Pieces
 # ------------------------------------------------------------------------------------------------
-
-
-def param_digest(policy) -> str:
-    """SHA-256 over every parameter and buffer (name, dtype, shape, bytes): equal iff bit-identical."""
-    import torch
-
-    h = hashlib.sha256()
-    for name, tensor in sorted(policy.state_dict().items()):
-        t = tensor.detach().cpu().contiguous()
-        h.update(f"{name}|{t.dtype}|{tuple(t.shape)}".encode())
-        h.update(t.reshape(-1).view(torch.uint8).numpy().tobytes())  # raw bytes of any dtype
-    return h.hexdigest()
 
 
 def gt_tasks_of(store, demo_ids: Sequence[str]) -> dict[str, str]:

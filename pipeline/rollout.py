@@ -347,19 +347,11 @@ _EPISODE_CFG_FIELDS: tuple[tuple[str, ...], ...] = (
 )
 
 
-def _file_digest(path: str) -> str:
-    h = hashlib.sha256()
-    with open(path, "rb") as f:
-        for chunk in iter(lambda: f.read(1 << 20), b""):
-            h.update(chunk)
-    return h.hexdigest()
-
-
 class EpisodeCache:
     """Finished episodes on disk, one ``.npz`` per episode, keyed by everything that decides it.
 
-    The key covers the policy's bytes (a checkpoint's or a pickled module's file content), the
-    suite, task, init state, the description's embedding and the config fields the rollout loop
+    The key covers the policy's weights (``param_digest``: a lifelong evaluation of an in-memory
+    policy and a review of the checkpoint it was saved to share episodes), the suite, task, init state, the description's embedding and the config fields the rollout loop
     reads (``_EPISODE_CFG_FIELDS``).  Under ``inference="mode"`` an episode is deterministic, so the
     episode index and seed are left out: a base-policy test on an init state that a review rollout
     already ran is that rollout (the review's base tests on init states 30-34 reuse its review
@@ -375,7 +367,9 @@ class EpisodeCache:
 
     def _policy_digest(self, source: PolicySource) -> str:
         if source.key not in self._digests:
-            self._digests[source.key] = _file_digest(source.path)
+            from pipeline.checkpoint import param_digest  # imports torch, which this module loads lazily
+
+            self._digests[source.key] = param_digest(load_policy_source(source)[0])
         return self._digests[source.key]
 
     def key(self, job: EpisodeJob) -> str:
@@ -584,6 +578,7 @@ def make_evaluator(
     n_episodes: int | None = None,
     image_encoder_id: str | None = None,
     progress: bool = False,
+    cache: EpisodeCache | None = None,
 ) -> Callable[..., dict[int, float]]:
     """An evaluator for ``pipeline.lifelong.run_lifelong``: success rate per seen task.
 
@@ -592,9 +587,10 @@ def make_evaluator(
     ``image_encoder_id``).  Each task runs ``n_episodes`` (default ``TrainConfig.eval_episodes``)
     episodes from the deployment init states, cycled when fewer.  The evaluator keeps one worker pool
     for the whole run; call ``evaluator.close()`` at the end (it also closes at interpreter exit).
-    Being a measurement, it is told the task labels.
+    Being a measurement, it is told the task labels.  With a ``cache`` its episodes are kept
+    (``EpisodeCache``): a review of the final checkpoint then reuses them as base-policy tests.
     """
-    pool = RolloutPool(n_workers)
+    pool = RolloutPool(n_workers, cache=cache)
     episodes = n_episodes if n_episodes is not None else cfg.train.eval_episodes
     scratch = tempfile.TemporaryDirectory(prefix="rwla-eval-")
     lang_cache: dict[str, np.ndarray] = {}

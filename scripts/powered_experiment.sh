@@ -47,11 +47,13 @@ for phase in $PHASES; do
         # One torch thread per seed, all seeds at once: two 1-thread trainers do ~1.5x the samples
         # per second of one 2-thread trainer on 2 cores (docs/policy.md, train_throughput).
         # The first seed is also evaluated after every stage (10 episodes per seen task): the
-        # lifelong success matrix with FWT/NBT/AUC.
+        # lifelong success matrix with FWT/NBT/AUC.  Its episodes go to the review's episode cache,
+        # so the review's base tests of the final checkpoint reuse the last evaluation.
         log "train: ER, seeds $SEEDS in parallel (seed ${SEEDS%% *} with the per-stage evaluation)"
         pids=()
         for s in $SEEDS; do
-            eval=(); [ "$s" = "${SEEDS%% *}" ] && eval=(--evaluate --workers "$WORKERS" --set train.eval_every=15)
+            eval=(); [ "$s" = "${SEEDS%% *}" ] && eval=(--evaluate --workers "$WORKERS" --set train.eval_every=15
+                                                         --episode-cache "$RUNS/review/episodes")
             $LL train "${P[@]}" --algorithm er --seed "$s" --run-dir "$RUNS/er/seed$s" --no-progress \
                 --set train.num_threads=1 "${eval[@]}" > "$LOGS/train_seed$s.log" 2>&1 &
             pids+=($!)

@@ -170,10 +170,11 @@ def test_episode_cache_runs_each_episode_once_and_reuses_deterministic_ones(monk
     from pipeline import rollout
     from pipeline.rollout import EpisodeCache, EpisodeResult, PolicySource, RolloutPool, episode_jobs
 
-    ckpt = tmp_path / "policy.pt"
-    ckpt.write_bytes(b"weights-1")
-    source = PolicySource.from_path(ckpt)
+    from pipeline.checkpoint import save_checkpoint
+
     cfg = tiny_cfg()
+    ckpt = save_checkpoint(tmp_path / "policy.pt", tiny_policy(cfg, dim=5, seed=0))
+    source = PolicySource.from_path(ckpt)
     lang = np.ones(384, np.float32)
     ran: list[tuple[int, int]] = []
 
@@ -204,8 +205,11 @@ def test_episode_cache_runs_each_episode_once_and_reuses_deterministic_ones(monk
     jobs = episode_jobs(source, "libero_object", 0, [30, 30], lang, sample)
     assert cache.key(jobs[0]) != cache.key(jobs[1])
     base_key = cache.key(episode_jobs(source, "libero_object", 0, [30], lang, cfg)[0])
-    ckpt.write_bytes(b"weights-2")
-    assert EpisodeCache(tmp_path / "cache").key(episode_jobs(PolicySource.from_path(ckpt), "libero_object", 0, [30],
-                                                             lang, cfg)[0]) != base_key  # fmt: skip
+    # The key is the weights: the same weights in another file (an evaluator's pickled module)
+    # are the same episodes, other weights are not.
+    same = save_policy_module(tiny_policy(cfg, dim=5, seed=0), {}, tmp_path)
+    assert cache.key(episode_jobs(same, "libero_object", 0, [30], lang, cfg)[0]) == base_key
+    other = save_checkpoint(tmp_path / "other.pt", tiny_policy(cfg, dim=5, seed=1))
+    assert cache.key(episode_jobs(PolicySource.from_path(other), "libero_object", 0, [30], lang, cfg)[0]) != base_key
     other_env = tiny_cfg(step_cap=7)
     assert cache.key(episode_jobs(source, "libero_object", 0, [30], lang, other_env)[0]) != base_key
