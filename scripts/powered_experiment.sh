@@ -3,7 +3,7 @@
 # ER-RWLA with the paper's band rule on libero_object, protocol cpu_powered, seeds 1 21 42.
 #
 #   bash scripts/powered_experiment.sh              # every phase, each resumable: rerun to continue
-#   bash scripts/powered_experiment.sh train        # one phase: demos ingest train localise review report
+#   bash scripts/powered_experiment.sh train        # one phase: demos ingest train localise adapt review report
 #
 # Every phase skips what is already done (demo shards, content-hashed ingest, resume.pt, the
 # review's episode cache), so a killed run, or a new session on a bare machine after
@@ -20,7 +20,7 @@ LL=.venv/bin/lifelong
 RUNS=runs/cpu_powered/libero_object
 LOGS=logs/powered
 mkdir -p "$LOGS"
-PHASES=${*:-demos ingest train localise review report}
+PHASES=${*:-demos ingest train localise adapt review report}
 log() { echo "[$(date -u +%H:%M:%S)] $*"; }
 
 task_files() {  # the demo file of each protocol task, in stage order
@@ -65,6 +65,12 @@ for phase in $PHASES; do
         .venv/bin/python benchmarks/divergence_localisation.py "${P[@]}" --workers "$WORKERS" \
             --checkpoints "${ckpts[@]}" --out results/cpu_powered/libero_object/divergence.json \
             2>&1 | sed '/WARNING/d' | tee "$LOGS/localise.log" ;;
+    adapt)
+        log "adapt: every adaptation start on the reviews' retrieved demos (2 epochs, no rendering)"
+        ckpts=(); for s in $SEEDS; do ckpts+=("$RUNS/er/seed$s/checkpoints/stage_04.pt"); done
+        .venv/bin/python benchmarks/adaptation_start.py "${P[@]}" --workers "$WORKERS" --epochs 2 \
+            --checkpoints "${ckpts[@]}" --out results/cpu_powered/libero_object/adaptation_start.json \
+            2>&1 | sed '/WARNING/d' | tee "$LOGS/adapt.log" ;;
     review)
         for s in $SEEDS; do
             log "review: seed $s, sweep powered"
@@ -79,7 +85,7 @@ for phase in $PHASES; do
         (cd "$RUNS" && find review -name '*.json' -not -path 'review/episodes/*' -print0 | \
             xargs -0 -r cp --parents -t "$OLDPWD/results/cpu_powered/libero_object")
         cp -r "$RUNS/report" results/cpu_powered/libero_object/ ;;
-    *) echo "unknown phase $phase (demos ingest train localise review report)" >&2; exit 2 ;;
+    *) echo "unknown phase $phase (demos ingest train localise adapt review report)" >&2; exit 2 ;;
     esac
 done
 log "done: $PHASES"
