@@ -395,12 +395,16 @@ def method_names(meta: dict[str, Any], cfg: RunConfig) -> tuple[str, str]:
         method += f"-{cfg.review.band_reference}"
     if cfg.review.weighting == "rwla" and cfg.review.edc_features != PAPER_EDC_FEATURES:
         method += f"-{cfg.review.edc_features}"
+    if cfg.review.adapt_start != PAPER_ADAPT_START:
+        method += f"-{cfg.review.adapt_start}"
     return base, method
 
 
 #: The EDC features of the paper's reading (raw pooled agentview embeddings): method names mark
 #: the others (``ER-RWLA-eye_in_hand``), so a table never needs today's defaults to label a row.
 PAPER_EDC_FEATURES = "agentview"
+#: The paper's adaptation start (a fresh AdamW); others are marked too (``ER-RULA-prewarmed``).
+PAPER_ADAPT_START = "fresh"
 
 
 def adaptation_key(weights: dict[str, np.ndarray], epochs: int, seed: int, start: str = "fresh") -> str:
@@ -723,7 +727,7 @@ def variant_dir(run_dir: str | os.PathLike, result: ReviewResult, sweep: str) ->
         tag += f"_{result.band_reference}"
     if result.weighting == "rwla" and result.edc_features != PAPER_EDC_FEATURES:
         tag += f"_{result.edc_features}"
-    if result.adapt_start != "fresh":
+    if result.adapt_start != PAPER_ADAPT_START:
         tag += f"_{result.adapt_start}"
     if result.weight_norm != "mean":
         tag += f"_{result.weight_norm}"

@@ -508,7 +508,9 @@ def test_powered_and_start_sweeps_and_their_names_and_directories(tmp_path):
     assert [method_names({"algorithm": "er"}, a)[1] for a in arms] == ["ER-RWLA-eye_in_hand", "ER-RULA", "ER-RWLA"]
     # With the paper's reading configured, the paper arm is the first one: not run twice.
     assert len(variant_configs(RunConfig(), "powered")) == 2
-    assert [v.review.adapt_start for v in variant_configs(cfg, "start")] == ["fresh", "warmup", "low_lr", "prewarmed", "carried"]
+    starts = variant_configs(cfg, "start")
+    assert [v.review.adapt_start for v in starts] == ["fresh", "warmup", "low_lr", "prewarmed", "carried"]
+    assert method_names({"algorithm": "er"}, starts[3])[1] == "ER-RWLA-eye_in_hand-prewarmed"
     fields = dict(method="ER-RWLA-eye_in_hand", base_method="ER", seed=1, suite="libero_object", task=0, task_name="t",
                   description="d", weighting="rwla", adapt_epochs=20, low_frac=0.125, high_frac=1 / 3, pad=15,
                   review_init_states=[], review_successes=[], retrieved_ids=[], retrieved_distances=[],
