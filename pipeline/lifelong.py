@@ -150,6 +150,19 @@ def restore_rng_states(rng: np.random.Generator, states: dict[str, Any]) -> None
     random.setstate((python[0], tuple(python[1]), python[2]))
 
 
+#: The first step losses of every stage: does each stage's fresh AdamW throw the policy off the
+#: way a review's adaptation does (docs/review.md)?  ``{"<stage>": [loss of step 1, 2, ...]}``.
+STAGE_START_LOSSES = "stage_start_losses.json"
+STAGE_START_STEPS = 100
+
+
+def record_stage_start_losses(path: Path, stage: int, step_losses: list[float], n: int = STAGE_START_STEPS) -> None:
+    """Add one stage's first ``n`` step losses to ``path`` (kept across resumes)."""
+    data = json.loads(path.read_text()) if path.is_file() else {}
+    data[str(stage)] = [float(x) for x in step_losses[:n]]
+    _write_json(path, data)
+
+
 def _write_json(path: Path, data: Any) -> None:
     tmp = path.with_name(f".{path.name}.tmp-{os.getpid()}")
     tmp.write_text(json.dumps(data, indent=2, sort_keys=True, default=str))
@@ -334,6 +347,7 @@ def run_lifelong(
             optimizer_state=train_result.optimizer_state, rng=rng_states(rng),
         )
         _write_json(run_dir / "loss_curve.json", loss_curve)
+        record_stage_start_losses(run_dir / STAGE_START_LOSSES, position, train_result.step_losses)
         _write_json(
             run_dir / "success_matrix.json",
             {"stage_tasks": tasks, "rows": _matrix_to_list(success_rows), "eval_log": eval_log},

@@ -141,6 +141,9 @@ def test_every_algorithm_runs_two_stages_with_evaluation(store, tmp_path, algori
     # M: two random demos per stage, in the store and in the result
     assert len(result.memory_ids) == 4 and set(result.memory_ids) == set(store.demo_ids(in_memory=True))
     assert json.loads((tmp_path / "run" / "success_matrix.json").read_text())["stage_tasks"] == [3, 7]
+    starts = json.loads((tmp_path / "run" / "stage_start_losses.json").read_text())
+    assert sorted(starts) == (["0"] if algorithm == "multitask" else ["0", "1"])  # multitask trains once, jointly
+    assert all(len(v) > 0 and all(np.isfinite(v)) for v in starts.values())
     assert (tmp_path / "run" / "provenance.json").exists()
     policy, meta = load_policy(result.final_checkpoint, stage=0)
     assert meta["algorithm"] == algorithm and meta["image_encoder_id"] == "synthetic-image"
