@@ -35,18 +35,15 @@ from pipeline.protocols import add_config_arguments, config_from_args  # noqa: E
 def main(argv: list[str] | None = None) -> int:
     import torch
 
-    from pipeline.checkpoint import load_policy
     from pipeline.review import (
         adapt,
-        collect_review,
+        collected_reviews,
         compute_weights,
-        feature_stats,
-        make_scenario,
-        run_memory_ids,
+        review_episode_cache,
         run_optimizer_state,
         scenario_seed,
     )
-    from pipeline.rollout import EpisodeCache, PolicySource, RolloutPool
+    from pipeline.rollout import RolloutPool
     from store.memory import MemoryStore
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
@@ -68,29 +65,26 @@ def main(argv: list[str] | None = None) -> int:
     rows = []
     print("| checkpoint | task | theta NLL | " + " | ".join(f"{s}: epoch 1 / last / worst step" for s in args.starts) + " |")
     print("|---|---|---|" + "---|" * len(args.starts), flush=True)
-    with RolloutPool(args.workers, cache=EpisodeCache(Path(cfg.run_dir) / "review" / "episodes")) as pool:
-        for ckpt in args.checkpoints:
-            theta, _ = load_policy(ckpt)
-            carried = run_optimizer_state(ckpt)
-            for task in tasks:
-                scenario = make_scenario(cfg.suite, task, cfg)
-                data = collect_review(PolicySource.from_path(ckpt), store, scenario, cfg, pool, progress=False,
-                                      memory_ids=run_memory_ids(ckpt))  # fmt: skip
-                data.stats = feature_stats(theta, data.frames)
-                weights = {d: w.weights.astype(np.float32) for d, w in compute_weights(data, cfg.review).items()}
-                row = {"checkpoint": ckpt, "task": task, "starts": {}}
-                cells = []
-                for start in args.starts:
-                    run_cfg = dataclasses.replace(cfg, review=dataclasses.replace(cfg.review, adapt_start=start))
-                    t0 = time.perf_counter()
-                    out = adapt(theta, data.frames, weights, run_cfg, args.epochs, scenario_seed(cfg, scenario),
-                                carried_optimizer_state=carried)  # fmt: skip
-                    row["theta_nll"] = out.theta_nll
-                    row["starts"][start] = {"nll_first_epoch": out.nll_first_epoch, "nll_last_epoch": out.nll_last_epoch,
-                                            "epoch_losses": out.losses, "seconds": time.perf_counter() - t0}  # fmt: skip
-                    cells.append(f"{out.nll_first_epoch:.1f} / {out.nll_last_epoch:.1f} / {max(out.losses):.1f}")
-                rows.append(row)
-                print(f"| {Path(ckpt).parts[-3]} | {task} | {row['theta_nll']:.1f} | " + " | ".join(cells) + " |", flush=True)
+    carried: dict[str, dict | None] = {}
+    with RolloutPool(args.workers, cache=review_episode_cache(cfg)) as pool:
+        for ckpt, theta, scenario, data in collected_reviews(args.checkpoints, store, cfg, tasks, pool):
+            if ckpt not in carried:
+                carried[ckpt] = run_optimizer_state(ckpt)
+            weights = {d: w.weights.astype(np.float32) for d, w in compute_weights(data, cfg.review).items()}
+            row = {"checkpoint": ckpt, "task": scenario.task, "starts": {}}
+            cells = []
+            for start in args.starts:
+                run_cfg = dataclasses.replace(cfg, review=dataclasses.replace(cfg.review, adapt_start=start))
+                t0 = time.perf_counter()
+                out = adapt(theta, data.frames, weights, run_cfg, args.epochs, scenario_seed(cfg, scenario),
+                            carried_optimizer_state=carried[ckpt])  # fmt: skip
+                row["theta_nll"] = out.theta_nll
+                row["starts"][start] = {"nll_first_epoch": out.nll_first_epoch, "nll_last_epoch": out.nll_last_epoch,
+                                        "epoch_losses": out.losses, "seconds": time.perf_counter() - t0}  # fmt: skip
+                cells.append(f"{out.nll_first_epoch:.1f} / {out.nll_last_epoch:.1f} / {max(out.losses):.1f}")
+            rows.append(row)
+            print(f"| {Path(ckpt).parts[-3]} | {scenario.task} | {row['theta_nll']:.1f} | " + " | ".join(cells) + " |",
+                  flush=True)  # fmt: skip
     summary = {}
     for start in args.starts:
         diffs = [r["starts"][start]["nll_first_epoch"] - r["theta_nll"] for r in rows]

@@ -48,8 +48,15 @@ from pipeline.config import BAND_REFERENCES  # noqa: E402
 from pipeline.demos_hdf5 import open_demo_file  # noqa: E402
 from pipeline.protocols import add_config_arguments, config_from_args  # noqa: E402
 from pipeline.retrieval import gt_task_label  # noqa: E402
-from pipeline.rollout import EpisodeCache, PolicySource, RolloutPool  # noqa: E402
-from pipeline.weighting import EDC_FEATURES, edc_features, embedding_distance_curve, embedding_distance_matrix, smooth  # noqa: E402
+from pipeline.rollout import RolloutPool  # noqa: E402
+from pipeline.weighting import (  # noqa: E402
+    EDC_FEATURES,
+    edc_features,
+    edc_summary,
+    embedding_distance_curve,
+    embedding_distance_matrix,
+    smooth,
+)
 
 
 def candidate_names() -> list[tuple[str, str]]:
@@ -76,6 +83,41 @@ def summarise(pairs: list[dict], candidates: list[tuple[str, str]]) -> list[dict
     return rows
 
 
+def score_scenario(ckpt: str, scenario, data, cfg, sources, candidates: list[tuple[str, str]], threshold: float) -> list[dict]:
+    """Every (review rollout, same-task retrieved demo) pair of one scenario, scored against its
+    privileged divergence frame under every candidate."""
+    from pipeline.envs import LiberoEnv
+
+    label = gt_task_label(scenario.suite, scenario.task_name)
+    own = [d for d in data.demo_cams if data.gt_tasks[d] == label]
+    with LiberoEnv(cfg.suite, scenario.task, cameras=False, settle_steps=cfg.env.settle_steps) as env:
+        env.reset(scenario.review_init_states[0])
+        demo_rel = {}
+        for d in own:
+            with open_demo_file(sources.loc[d, "source_file"]) as reader:
+                demo_rel[d] = relations(keypoints_along(env, reader.states(sources.loc[d, "source_demo"])))
+        roll_rel = [relations(keypoints_along(env, e.sim_states)) for e in data.review_episodes]
+    pairs = []
+    for n, episode in enumerate(data.review_episodes):
+        roll_feats = {f: edc_features(f, episode.camera_embeddings(), data.stats) for f, _ in candidates}
+        for d in own:
+            divergence = true_divergence_frame(relation_distance_curve(demo_rel[d], roll_rel[n]), threshold)
+            pair = {"checkpoint": ckpt, "task": scenario.task, "init_state": episode.init_state_index,
+                    "demo_id": d, "rollout_success": bool(episode.success), "rollout_length": episode.length,
+                    "demo_length": len(demo_rel[d]), "divergence": divergence, "candidates": {}}  # fmt: skip
+            for feat, ref in candidates:
+                demo_feat = edc_features(feat, data.demo_cams[d], data.stats)
+                edc = smooth(embedding_distance_curve(embedding_distance_matrix(demo_feat, roll_feats[feat])),
+                             cfg.review.smooth_window)  # fmt: skip
+                loc = localise(edc, divergence if divergence is not None else -1, cfg.review.low_frac,
+                               cfg.review.high_frac, cfg.review.pad, ref)  # fmt: skip
+                floor, peak, argmax = edc_summary(edc)
+                pair["candidates"][f"{feat}/{ref}"] = {**dataclasses.asdict(loc), "edc_floor_frac": floor,
+                                                       "edc_max": peak, "edc_argmax": argmax}  # fmt: skip
+            pairs.append(pair)
+    return pairs
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
     add_config_arguments(parser)
@@ -88,9 +130,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="JSON file of every pair and the summary")
     args = parser.parse_args(argv)
 
-    from pipeline.checkpoint import load_policy
-    from pipeline.envs import LiberoEnv
-    from pipeline.review import collect_review, feature_stats, make_scenario, run_memory_ids
+    from pipeline.review import collected_reviews, review_episode_cache
     from store.memory import MemoryStore
 
     cfg = config_from_args(args)
@@ -100,47 +140,13 @@ def main(argv: list[str] | None = None) -> int:
     tasks = args.tasks if args.tasks is not None else list(cfg.tasks or [])
     candidates = candidate_names()
     pairs: list[dict] = []
-    cache = EpisodeCache(Path(cfg.run_dir) / "review" / "episodes")
     start = time.perf_counter()
-    with RolloutPool(args.workers, cache=cache) as pool:
-        for ckpt in args.checkpoints:
-            policy, _meta = load_policy(ckpt)
-            memory_ids = run_memory_ids(ckpt)
-            for task in tasks:
-                scenario = make_scenario(cfg.suite, task, cfg)
-                data = collect_review(PolicySource.from_path(ckpt), store, scenario, cfg, pool, progress=False,
-                                      memory_ids=memory_ids)  # fmt: skip
-                stats = feature_stats(policy, data.frames)
-                label = gt_task_label(scenario.suite, scenario.task_name)
-                own = [d for d in data.demo_cams if data.gt_tasks[d] == label]
-                with LiberoEnv(cfg.suite, task, cameras=False, settle_steps=cfg.env.settle_steps) as env:
-                    demo_rel = {}
-                    for d in own:
-                        with open_demo_file(sources.loc[d, "source_file"]) as reader:
-                            demo_rel[d] = relations(keypoints_along(env, reader.states(sources.loc[d, "source_demo"])))
-                    roll_rel = [relations(keypoints_along(env, e.sim_states)) for e in data.review_episodes]
-                for n, episode in enumerate(data.review_episodes):
-                    roll_feats = {f: edc_features(f, episode.camera_embeddings(), stats) for f, _ in candidates}
-                    for d in own:
-                        truth_curve = relation_distance_curve(demo_rel[d], roll_rel[n])
-                        divergence = true_divergence_frame(truth_curve, args.threshold)
-                        pair = {"checkpoint": ckpt, "task": scenario.task, "init_state": episode.init_state_index,
-                                "demo_id": d, "rollout_success": bool(episode.success), "rollout_length": episode.length,
-                                "demo_length": len(demo_rel[d]), "divergence": divergence, "candidates": {}}  # fmt: skip
-                        for feat, ref in candidates:
-                            demo_feat = edc_features(feat, data.demo_cams[d], stats)
-                            edc = smooth(embedding_distance_curve(embedding_distance_matrix(demo_feat, roll_feats[feat])),
-                                         cfg.review.smooth_window)  # fmt: skip
-                            loc = localise(edc, divergence if divergence is not None else -1, cfg.review.low_frac,
-                                           cfg.review.high_frac, cfg.review.pad, ref)  # fmt: skip
-                            pair["candidates"][f"{feat}/{ref}"] = {
-                                **dataclasses.asdict(loc), "edc_floor_frac": float(edc.min() / edc.max()) if edc.max() > 0 else 0.0,
-                            }
-                        pairs.append(pair)
-                n_failed = sum(not e.success for e in data.review_episodes)
-                print(f"[{time.perf_counter() - start:6.0f} s] {Path(ckpt).parts[-3]} task {task}: "
-                      f"{n_failed}/{len(data.review_episodes)} rollouts failed, {len(own)} same-task demos retrieved",
-                      flush=True)  # fmt: skip
+    with RolloutPool(args.workers, cache=review_episode_cache(cfg)) as pool:
+        for ckpt, _theta, scenario, data in collected_reviews(args.checkpoints, store, cfg, tasks, pool):
+            pairs += score_scenario(ckpt, scenario, data, cfg, sources, candidates, args.threshold)
+            n_failed = sum(not e.success for e in data.review_episodes)
+            print(f"[{time.perf_counter() - start:6.0f} s] {Path(ckpt).parts[-3]} task {scenario.task}: "
+                  f"{n_failed}/{len(data.review_episodes)} rollouts failed", flush=True)  # fmt: skip
     summary = summarise(pairs, candidates)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)

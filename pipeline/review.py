@@ -43,7 +43,7 @@ import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Sequence
+from typing import Any, Iterator, Sequence
 
 import numpy as np
 
@@ -789,6 +789,30 @@ def retrieve_from_memory(store, memory_ids: Sequence[str] | None, scene_emb: np.
     return found, "run-memory"
 
 
+def review_episode_cache(cfg: RunConfig) -> EpisodeCache:
+    """The episode cache every review of ``cfg.run_dir`` shares: ``<run_dir>/review/episodes``."""
+    return EpisodeCache(Path(cfg.run_dir) / "review" / "episodes")
+
+
+def collected_reviews(
+    checkpoints: Sequence[str], store, cfg: RunConfig, tasks: Sequence[int], pool: RolloutPool
+) -> Iterator[tuple[str, Any, Scenario, ReviewData]]:
+    """``(checkpoint, theta, scenario, review data with feature stats)`` for every checkpoint x task:
+    the shared first steps of ``lifelong review`` (``collect_review``), for diagnostics that study
+    them (benchmarks/divergence_localisation.py, benchmarks/adaptation_start.py)."""
+    from pipeline.checkpoint import load_policy
+
+    for ckpt in checkpoints:
+        theta, _ = load_policy(ckpt)
+        memory_ids = run_memory_ids(ckpt)
+        for task in tasks:
+            scenario = make_scenario(cfg.suite, task, cfg)
+            data = collect_review(PolicySource.from_path(ckpt), store, scenario, cfg, pool, progress=False,
+                                  memory_ids=memory_ids)  # fmt: skip
+            data.stats = feature_stats(theta, data.frames)
+            yield ckpt, theta, scenario, data
+
+
 def review_run(
     base_checkpoint: str,
     store,
@@ -814,7 +838,7 @@ def review_run(
     carried = None
     if any(v.review.adapt_start == "carried" for v in variants) and not isinstance(base_checkpoint, PolicySource):
         carried = run_optimizer_state(base_checkpoint)
-    cache = EpisodeCache(Path(cfg.run_dir) / "review" / "episodes") if episode_cache else None
+    cache = review_episode_cache(cfg) if episode_cache else None
     results: list[ReviewResult] = []
     with RolloutPool(cfg.review.n_workers, cache=cache) as pool:
         for task in task_ids:

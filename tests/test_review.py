@@ -534,3 +534,26 @@ def test_l1_weights_sum_to_one_per_demo():
     assert w.sum() == pytest.approx(1.0) and w.max() > w.min()
     uniform = selective_weights(demo, [], dataclasses.replace(cfg, weighting="rula"))
     np.testing.assert_allclose(uniform, 1 / 60)
+
+
+def test_collected_reviews_walk_every_checkpoint_and_task_with_feature_stats(monkeypatch, tmp_path):
+    from pipeline import review
+    from pipeline.checkpoint import save_checkpoint
+    from pipeline.rollout import RolloutPool
+
+    cfg = tiny_cfg()
+    cfg.run_dir = str(tmp_path / "run")
+    assert review.review_episode_cache(cfg).directory == tmp_path / "run" / "review" / "episodes"
+    ckpts = [str(save_checkpoint(tmp_path / f"s{i}.pt", tiny_policy(cfg, dim=DIM, seed=i))) for i in (1, 2)]
+    seen = []
+
+    def fake_collect(source, store, scenario, cfg_, pool, progress=True, memory_ids=None):
+        seen.append((source.path, scenario.task))
+        return ReviewData(scenario=scenario, review_episodes=[], scene_emb=np.zeros(DIM), lang_emb=np.zeros(384),
+                          retrieved=[], demo_embs={}, frames=synthetic_frames(), retrieval_accuracy=1.0, gt_tasks={})
+
+    monkeypatch.setattr(review, "collect_review", fake_collect)
+    with RolloutPool(1) as pool:
+        out = list(review.collected_reviews(ckpts, None, cfg, [0, 2], pool))
+    assert [(c, s.task) for c, _, s, _ in out] == [(ckpts[0], 0), (ckpts[0], 2), (ckpts[1], 0), (ckpts[1], 2)]
+    assert len(seen) == 4 and all(set(d.stats) == {"agentview", "eye_in_hand"} for *_, d in out)
