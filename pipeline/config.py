@@ -209,6 +209,7 @@ WEIGHTING_MODES = ("rwla", "rula")
 BAND_REFERENCES = ("max", "range")
 WEIGHT_NORMS = ("mean", "l1")
 ADAPT_STARTS = ("fresh", "warmup", "low_lr", "prewarmed", "carried")
+RETRIEVAL_DISTANCES = ("paper", "scaled")
 
 
 @dataclass
@@ -219,6 +220,12 @@ class ReviewConfig:
     retrieval_weights: dict[str, tuple[float, float]] = field(
         default_factory=lambda: dict(DEFAULT_RETRIEVAL_WEIGHTS)
     )
+    #: How D_R weighs its two terms (``RETRIEVAL_DISTANCES``): "paper" = ``alpha_v * L2(scene) +
+    #: alpha_l * L2(language)``; "scaled" = each term divided by its median pairwise distance over
+    #: the memory M first (``pipeline.retrieval.scale_aware_weights``).  Default "scaled": with pooled
+    #: EfficientNet-Lite0 scene keys (distances ~10-15) the language gap (~0.5) barely counts, and
+    #: offline retrieval accuracy on libero_goal was 0.20 with "paper" against 0.86 (docs/review.md).
+    retrieval_distance: str = "scaled"
     max_failed_rollouts: int = 5
     smooth_window: int = 5
     low_frac: float = 1 / 8
@@ -269,7 +276,8 @@ class ReviewConfig:
 
     def __post_init__(self) -> None:
         for name, allowed in (("weighting", WEIGHTING_MODES), ("band_reference", BAND_REFERENCES),
-                              ("weight_norm", WEIGHT_NORMS), ("adapt_start", ADAPT_STARTS)):  # fmt: skip
+                              ("weight_norm", WEIGHT_NORMS), ("adapt_start", ADAPT_STARTS),
+                              ("retrieval_distance", RETRIEVAL_DISTANCES)):  # fmt: skip
             if getattr(self, name) not in allowed:
                 raise ValueError(f"review.{name} must be one of {', '.join(allowed)}; got {getattr(self, name)!r}")
         if self.rollout_inference not in (None, "mode", "sample"):

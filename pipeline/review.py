@@ -112,6 +112,7 @@ class ReviewData:
     gt_tasks: dict[str, str]  #: metric only: demo id -> ground-truth task
     base_tests: list[EpisodeResult] | None = None
     retrieval_path: str = "store"  #: "store" (LanceDB search of the store's M) or "run-memory"
+    retrieval_alphas: tuple[float, float] | None = None  #: the (alpha_v, alpha_l) D_R used
     image_encoder_id: str | None = None  #: the store's, checked against every rollout
     wall_s: float = 0.0
     #: retrieved demo id -> camera name -> (Td, D) embeddings (what the EDC features are built from)
@@ -159,6 +160,8 @@ class ReviewResult:
     edc_features: str = "agentview"
     weight_norm: str = "mean"
     adapt_start: str = "fresh"
+    retrieval_distance: str = "paper"
+    retrieval_alphas: list[float] | None = None
     retrieval_path: str = "store"
     #: The method of an earlier variant of this scenario whose adaptation this one reused: its
     #: weights, epochs and seed were identical, so its adapted policy and tests would be too.
@@ -455,7 +458,7 @@ def collect_review(
     logger.info("%s: %d review rollouts, %d failed (%.0f s)", scenario.task_name, len(episodes),
                 sum(not e.success for e in episodes), time.perf_counter() - start)
     scene_emb = episodes[0].agentview_emb[0]
-    alpha_v, alpha_l = cfg.review.alphas(scenario.suite)
+    alpha_v, alpha_l = retrieval_alphas(store, memory_ids, scenario.suite, cfg.review)
     retrieved, retrieval_path = retrieve_from_memory(store, memory_ids, scene_emb, lang_emb, cfg.review.k, alpha_v, alpha_l)
     if not retrieved:
         raise StoreError(f"retrieval for {scenario.task_name} returned no demos: the memory M is empty")
@@ -487,6 +490,7 @@ def collect_review(
         gt_tasks=gt,
         base_tests=base_tests,
         retrieval_path=retrieval_path,
+        retrieval_alphas=(float(alpha_v), float(alpha_l)),
         image_encoder_id=enc_id,
         wall_s=time.perf_counter() - start,
     )
@@ -587,6 +591,8 @@ def adapt_and_test(
         edc_features=cfg.review.edc_features,
         weight_norm=cfg.review.weight_norm,
         adapt_start=cfg.review.adapt_start,
+        retrieval_distance=cfg.review.retrieval_distance,
+        retrieval_alphas=list(data.retrieval_alphas) if data.retrieval_alphas else None,
         retrieval_path=data.retrieval_path,
         tests_shared_with=shared_with,
         adapt_losses=losses,
@@ -629,7 +635,8 @@ def review_variants(
     """
     variants = list(variants) if variants else [cfg]
     for v in variants:
-        for name in ("n_review_rollouts", "k", "retrieval_weights", "n_test_episodes", "test_base", "rollout_inference"):
+        for name in ("n_review_rollouts", "k", "retrieval_weights", "retrieval_distance", "n_test_episodes", "test_base",
+                     "rollout_inference"):
             if getattr(v.review, name) != getattr(cfg.review, name):
                 raise ValidationError(f"variant changes review.{name}, which the variants share; run it separately")
     source = base_checkpoint if isinstance(base_checkpoint, PolicySource) else PolicySource.from_path(base_checkpoint)
@@ -763,6 +770,36 @@ def check_memory_not_empty(store, memory_ids: Sequence[str] | None, what: str) -
                          "train a lifelong run on the store first")
 
 
+def memory_keys(store, memory_ids: Sequence[str] | None) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(demo ids, scene keys, language embeddings) of the memory M (the run's, else the store's flags)."""
+    frame = store.demos_frame(columns=["demo_id", "scene_key", "language_emb", "in_memory"])
+    if memory_ids is None:
+        frame = frame[frame["in_memory"]]
+    else:
+        wanted = set(memory_ids)
+        frame = frame[frame["demo_id"].isin(wanted)]
+        missing = sorted(wanted - set(frame["demo_id"]))
+        if missing:
+            raise StoreError(f"the reviewed run's memory M names demos not in the store: {missing[:5]}")
+    scene_keys = np.stack(frame["scene_key"].to_numpy()).astype(np.float32)
+    lang_embs = np.stack(frame["language_emb"].to_numpy()).astype(np.float32)
+    return list(frame["demo_id"]), scene_keys, lang_embs
+
+
+def retrieval_alphas(store, memory_ids: Sequence[str] | None, suite: str, review_cfg: ReviewConfig) -> tuple[float, float]:
+    """The weights D_R uses: the suite's (alpha_v, alpha_l), divided by each term's median pairwise
+    distance over M under ``retrieval_distance="scaled"`` (a memory of one demo keeps the suite's)."""
+    from pipeline.retrieval import scale_aware_weights
+
+    alpha_v, alpha_l = review_cfg.alphas(suite)
+    if review_cfg.retrieval_distance == "paper":
+        return alpha_v, alpha_l
+    _, scene_keys, lang_embs = memory_keys(store, memory_ids)
+    if len(scene_keys) < 2:
+        return alpha_v, alpha_l
+    return scale_aware_weights(scene_keys, lang_embs, alpha_v, alpha_l)
+
+
 def retrieve_from_memory(store, memory_ids: Sequence[str] | None, scene_emb: np.ndarray, lang_emb: np.ndarray,
                          k: int, alpha_v: float, alpha_l: float) -> tuple[list[Any], str]:  # fmt: skip
     """The k demos of the reviewed run's M with the smallest D_R, and which path found them.
@@ -777,15 +814,8 @@ def retrieve_from_memory(store, memory_ids: Sequence[str] | None, scene_emb: np.
 
     if memory_ids is None or sorted(set(memory_ids)) == store.demo_ids(in_memory=True):
         return store.retrieve(scene_emb, lang_emb, k=k, alpha_v=alpha_v, alpha_l=alpha_l), "store"
-    wanted = set(memory_ids)
-    frame = store.demos_frame(columns=["demo_id", "scene_key", "language_emb"])
-    frame = frame[frame["demo_id"].isin(wanted)]
-    missing = sorted(wanted - set(frame["demo_id"]))
-    if missing:
-        raise StoreError(f"the reviewed run's memory M names demos not in the store: {missing[:5]}")
-    scene_keys = np.stack(frame["scene_key"].to_numpy()).astype(np.float32)
-    lang_embs = np.stack(frame["language_emb"].to_numpy()).astype(np.float32)
-    found = brute_force_top_k(list(frame["demo_id"]), scene_keys, lang_embs, scene_emb, lang_emb, k, alpha_v, alpha_l)
+    ids, scene_keys, lang_embs = memory_keys(store, memory_ids)
+    found = brute_force_top_k(ids, scene_keys, lang_embs, scene_emb, lang_emb, k, alpha_v, alpha_l)
     return found, "run-memory"
 
 

@@ -557,3 +557,36 @@ def test_collected_reviews_walk_every_checkpoint_and_task_with_feature_stats(mon
         out = list(review.collected_reviews(ckpts, None, cfg, [0, 2], pool))
     assert [(c, s.task) for c, _, s, _ in out] == [(ckpts[0], 0), (ckpts[0], 2), (ckpts[1], 0), (ckpts[1], 2)]
     assert len(seen) == 4 and all(set(d.stats) == {"agentview", "eye_in_hand"} for *_, d in out)
+
+
+def test_retrieval_alphas_scale_each_term_over_the_runs_memory(tmp_path):
+    import dataclasses
+
+    from pipeline.config import ReviewConfig
+    from pipeline.retrieval import scale_aware_weights
+    from pipeline.review import memory_keys, retrieval_alphas
+    from store.memory import EncodedDemo, MemoryStore
+
+    rng = np.random.default_rng(1)
+    store = MemoryStore.open(str(tmp_path / "mem"))
+    for i in range(5):
+        store.add_demo(EncodedDemo(
+            content_hash=hashlib.sha256(str(i).encode()).hexdigest(), description="d",
+            language_emb=(lambda v: v / np.linalg.norm(v))(rng.standard_normal(384)).astype(np.float32),  # as MiniLM
+            agentview_emb=(10 * rng.standard_normal((4, DIM))).astype(np.float32),
+            eye_in_hand_emb=rng.standard_normal((4, DIM)).astype(np.float32),
+            joint_states=np.zeros((4, 7)), gripper_states=np.zeros((4, 2)), ee_pos=np.zeros((4, 3)),
+            ee_ori=np.zeros((4, 3)), actions=np.zeros((4, 7)), stage=0, source_file="f", source_demo=f"demo_{i}",
+            suite="libero_goal", gt_task="libero_goal/t", image_encoder_id="e", language_encoder_id="l",
+        ))  # fmt: skip
+    ids = store.demo_ids()
+    run_m = ids[1:4]
+    paper = dataclasses.replace(ReviewConfig(), retrieval_distance="paper")
+    assert retrieval_alphas(store, run_m, "libero_goal", paper) == (0.5, 1.0)
+    got_ids, keys, langs = memory_keys(store, run_m)
+    assert got_ids == sorted(run_m) and keys.shape == (3, DIM) and langs.shape == (3, 384)
+    scaled = retrieval_alphas(store, run_m, "libero_goal", ReviewConfig())
+    assert ReviewConfig().retrieval_distance == "scaled"
+    assert scaled == pytest.approx(scale_aware_weights(keys, langs, 0.5, 1.0))
+    assert scaled[1] / scaled[0] > 10  # the language term counts again next to distances ~10x larger
+    assert retrieval_alphas(store, run_m[:1], "libero_goal", ReviewConfig()) == (0.5, 1.0)  # one demo: no spread
