@@ -19,7 +19,9 @@ candidate finds a band where there is nothing to find.
         --checkpoints runs/cpu_powered/libero_object/er/seed{1,21,42}/checkpoints/stage_04.pt \\
         --out results/cpu_powered/libero_object/divergence.json
 
-Prints one table row per candidate and writes every pair's numbers to ``--out`` (JSON).
+Prints one table row per candidate, best first by score = (share of failed pairs whose padded
+segment covers the true divergence frame) - (share of successful pairs with a band), and writes
+every pair's numbers to ``--out`` (JSON).
 """
 
 from __future__ import annotations
@@ -80,6 +82,11 @@ def summarise(pairs: list[dict], candidates: list[tuple[str, str]]) -> list[dict
             "n_success_pairs": len(succeeded),
             "success_pairs_with_band": sum(p["candidates"][key]["band"] for p in succeeded),
         })  # fmt: skip
+        r = rows[-1]
+        # The choice of default: how often the weighted segment covers a real divergence, minus
+        # how often a band appears where the rollout did not diverge at all.
+        r["score"] = (r["covered"] / r["n_failed_pairs"] if r["n_failed_pairs"] else 0.0) - (
+            r["success_pairs_with_band"] / r["n_success_pairs"] if r["n_success_pairs"] else 0.0)
     return rows
 
 
@@ -158,12 +165,14 @@ def main(argv: list[str] | None = None) -> int:
     n_failed = summary[0]["n_failed_pairs"] if summary else 0
     print(f"\n{len(pairs)} pairs; {n_failed} failed-rollout pairs with a true divergence frame; "
           f"{summary[0]['n_success_pairs'] if summary else 0} successful-rollout pairs")  # fmt: skip
-    print("| EDC features | band | band found (failed) | covers the divergence | median abs start error (frames) | band on successful pairs |")
-    print("|---|---|---|---|---|---|")
-    for r in summary:
+    print("| EDC features | band | band found (failed) | covers the divergence | median abs start error (frames) "
+          "| band on successful pairs | score |")
+    print("|---|---|---|---|---|---|---|")
+    for r in sorted(summary, key=lambda r: -r["score"]):
         err = "-" if r["median_abs_start_error"] is None else f"{r['median_abs_start_error']:.0f}"
         print(f"| {r['features']} | {r['band_reference']} | {r['band_hits']}/{r['n_failed_pairs']} | "
-              f"{r['covered']}/{r['n_failed_pairs']} | {err} | {r['success_pairs_with_band']}/{r['n_success_pairs']} |")
+              f"{r['covered']}/{r['n_failed_pairs']} | {err} | {r['success_pairs_with_band']}/{r['n_success_pairs']} "
+              f"| {r['score']:+.2f} |")
     return 0
 
 

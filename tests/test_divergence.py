@@ -148,3 +148,24 @@ def test_goal_keypoints_of_a_real_task_follow_the_sim_state():
         np.testing.assert_allclose(along[0], k0, atol=1e-9)
         assert along[1, 0, 2] > along[0, 0, 2] + 0.005  # the hand rose
         np.testing.assert_allclose(along[1, 1:], along[0, 1:], atol=5e-3)  # the objects did not move
+
+
+def test_the_localisation_summary_scores_coverage_against_false_bands():
+    import importlib.util
+    from pathlib import Path
+
+    path = Path(__file__).resolve().parents[1] / "benchmarks" / "divergence_localisation.py"
+    spec = importlib.util.spec_from_file_location("divergence_localisation", path)
+    bench = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(bench)
+    hit = {"band": True, "covered": True, "start_error": 4}
+    miss = {"band": False, "covered": False, "start_error": None}
+    pairs = [
+        {"rollout_success": False, "divergence": 40, "candidates": {"a/max": hit, "b/max": miss}},
+        {"rollout_success": False, "divergence": 12, "candidates": {"a/max": {**hit, "start_error": -8}, "b/max": hit}},
+        {"rollout_success": False, "divergence": None, "candidates": {"a/max": miss, "b/max": miss}},  # not counted
+        {"rollout_success": True, "divergence": None, "candidates": {"a/max": hit, "b/max": miss}},
+    ]
+    a, b = bench.summarise(pairs, [("a", "max"), ("b", "max")])
+    assert (a["n_failed_pairs"], a["covered"], a["median_abs_start_error"], a["success_pairs_with_band"]) == (2, 2, 6.0, 1)
+    assert a["score"] == pytest.approx(1.0 - 1.0) and b["score"] == pytest.approx(0.5 - 0.0)
