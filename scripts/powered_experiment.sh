@@ -3,7 +3,7 @@
 # ER-RWLA with the paper's band rule on libero_object, protocol cpu_powered, seeds 1 21 42.
 #
 #   bash scripts/powered_experiment.sh              # every phase, each resumable: rerun to continue
-#   bash scripts/powered_experiment.sh train        # one phase: demos ingest train localise adapt review report
+#   bash scripts/powered_experiment.sh train        # one phase: demos ingest train reference localise adapt review report
 #
 # Every phase skips what is already done (demo shards, content-hashed ingest, resume.pt, the
 # review's episode cache), so a killed run, or a new session on a bare machine after
@@ -20,7 +20,7 @@ LL=.venv/bin/lifelong
 RUNS=runs/cpu_powered/libero_object
 LOGS=logs/powered
 mkdir -p "$LOGS"
-PHASES=${*:-demos ingest train localise adapt review report}
+PHASES=${*:-demos ingest train reference localise adapt review report}
 log() { echo "[$(date -u +%H:%M:%S)] $*"; }
 
 task_files() {  # the demo file of each protocol task, in stage order
@@ -59,6 +59,13 @@ for phase in $PHASES; do
             pids+=($!)
         done
         for pid in "${pids[@]}"; do wait "$pid"; done ;;
+    reference)
+        # The multitask reference on the same demos (issue 17: ER must land below it), evaluated on
+        # the review's 20 deployment init states per task.
+        log "reference: multitask on the same demos, seed ${SEEDS%% *}"
+        $LL train "${P[@]}" --algorithm multitask --seed "${SEEDS%% *}" --run-dir "$RUNS/multitask/seed${SEEDS%% *}" \
+            --no-progress --evaluate --workers "$WORKERS" --set train.num_threads=1 --set train.eval_every=15 \
+            --set train.eval_episodes=20 > "$LOGS/reference.log" 2>&1 ;;
     localise)
         log "localise: review rollouts of every scenario (cached for the review) + the divergence table"
         ckpts=(); for s in $SEEDS; do ckpts+=("$RUNS/er/seed$s/checkpoints/stage_04.pt"); done
@@ -85,7 +92,7 @@ for phase in $PHASES; do
         (cd "$RUNS" && find review -name '*.json' -not -path 'review/episodes/*' -print0 | \
             xargs -0 -r cp --parents -t "$OLDPWD/results/cpu_powered/libero_object")
         cp -r "$RUNS/report" results/cpu_powered/libero_object/ ;;
-    *) echo "unknown phase $phase (demos ingest train localise adapt review report)" >&2; exit 2 ;;
+    *) echo "unknown phase $phase (demos ingest train reference localise adapt review report)" >&2; exit 2 ;;
     esac
 done
 log "done: $PHASES"
