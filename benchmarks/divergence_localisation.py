@@ -40,6 +40,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.divergence import (  # noqa: E402
     DEFAULT_DIVERGENCE_THRESHOLD_M,
+    goal_along,
     keypoints_along,
     localise,
     relation_distance_curve,
@@ -99,19 +100,23 @@ def score_scenario(ckpt: str, scenario, data, cfg, sources, candidates: list[tup
     own = [d for d in data.demo_cams if data.gt_tasks[d] == label]
     with LiberoEnv(cfg.suite, scenario.task, cameras=False, settle_steps=cfg.env.settle_steps) as env:
         env.reset(scenario.review_init_states[0])
-        demo_rel = {}
+        demo_rel, demo_goal = {}, {}
         for d in own:
             with open_demo_file(sources.loc[d, "source_file"]) as reader:
-                demo_rel[d] = relations(keypoints_along(env, reader.states(sources.loc[d, "source_demo"])))
+                states = reader.states(sources.loc[d, "source_demo"])
+            demo_rel[d] = relations(keypoints_along(env, states))
+            reached = np.flatnonzero(goal_along(env, states))
+            demo_goal[d] = int(reached[0]) if len(reached) else len(states) - 1
         roll_rel = [relations(keypoints_along(env, e.sim_states)) for e in data.review_episodes]
     pairs = []
     for n, episode in enumerate(data.review_episodes):
         roll_feats = {f: edc_features(f, episode.camera_embeddings(), data.stats) for f, _ in candidates}
         for d in own:
-            divergence = true_divergence_frame(relation_distance_curve(demo_rel[d], roll_rel[n]), threshold)
+            divergence = true_divergence_frame(relation_distance_curve(demo_rel[d], roll_rel[n]), threshold, demo_goal[d])
             pair = {"checkpoint": ckpt, "task": scenario.task, "init_state": episode.init_state_index,
                     "demo_id": d, "rollout_success": bool(episode.success), "rollout_length": episode.length,
-                    "demo_length": len(demo_rel[d]), "divergence": divergence, "candidates": {}}  # fmt: skip
+                    "demo_length": len(demo_rel[d]), "demo_goal_frame": demo_goal[d], "divergence": divergence,
+                    "candidates": {}}  # fmt: skip
             for feat, ref in candidates:
                 demo_feat = edc_features(feat, data.demo_cams[d], data.stats)
                 edc = smooth(embedding_distance_curve(embedding_distance_matrix(demo_feat, roll_feats[feat])),

@@ -18,9 +18,9 @@ of the gripper and of the objects the task's goal predicates name (its *keypoint
 - ``relation_distance_curve(demo_rel, rollout_rel)``: for each demo frame, how far the closest
   rollout frame's relations are (largest absolute difference): the privileged twin of the EDC
   (time alignment by nearest frame, as the EDC's row minimum does).
-- ``true_divergence_frame(curve, threshold_m)``: the first demo frame after which the rollout
-  never again comes within ``threshold_m`` of the demo (None when the rollout reached the end of
-  the demo, i.e. did not diverge).
+- ``true_divergence_frame(curve, threshold_m, goal_frame)``: the first demo frame after which the
+  rollout never again comes within ``threshold_m`` of the demo, up to the demo's first goal frame
+  (``goal_along``; None when the rollout reached it, i.e. did not diverge).
 - ``localise(edc, divergence, ...)``: how a candidate EDC's band relates to that frame: did it find
   a band, does the padded segment cover the frame, and by how many frames is the band's start off.
 
@@ -81,6 +81,21 @@ def keypoints_along(env, states: np.ndarray) -> np.ndarray:
     return out
 
 
+def goal_along(env, states: np.ndarray) -> np.ndarray:
+    """``(T,)`` bool: whether the task's goal (the env's own predicate) holds in each state.
+
+    A demo goes on for ``DemoConfig.post_success_steps`` after its goal first holds (release,
+    retreat) while a rollout stops at success, so the truth compares a rollout with the demo up to
+    the demo's first goal frame (``true_divergence_frame(..., goal_frame)``)."""
+    states = np.asarray(states, dtype=np.float64)
+    out = np.zeros(len(states), dtype=bool)
+    for t, state in enumerate(states):
+        env.raw.set_state(state)
+        env.sim.forward()
+        out[t] = env.success()
+    return out
+
+
 def relations(kp: np.ndarray) -> np.ndarray:
     """``(T, K(K-1)/2)``: the distance between every pair of keypoints of every frame of ``(T, K, 3)``."""
     kp = np.asarray(kp, np.float64)
@@ -98,14 +113,23 @@ def relation_distance_curve(demo_rel: np.ndarray, rollout_rel: np.ndarray) -> np
     return np.abs(demo[:, None] - roll[None, :]).max(axis=-1).min(axis=1)
 
 
-def true_divergence_frame(curve: np.ndarray, threshold_m: float = DEFAULT_DIVERGENCE_THRESHOLD_M) -> int | None:
+def true_divergence_frame(
+    curve: np.ndarray, threshold_m: float = DEFAULT_DIVERGENCE_THRESHOLD_M, goal_frame: int | None = None
+) -> int | None:
     """The first demo frame from which ``curve`` stays above ``threshold_m`` to the end, or None
-    if the last frame is within the threshold (the rollout reached the demo's end state)."""
+    if the last frame is within the threshold (the rollout reached the demo's end state).
+
+    ``goal_frame``: the demo's first frame in which its goal holds; frames after it (the demo's
+    release and retreat, which a rollout that stops at success never shows) are not compared."""
     curve = np.asarray(curve, dtype=np.float64)
     if curve.ndim != 1 or len(curve) == 0:
         raise ValidationError(f"curve must be a non-empty 1-D array; got shape {curve.shape}")
     if threshold_m <= 0:
         raise ValidationError(f"threshold_m must be > 0; got {threshold_m}")
+    if goal_frame is not None:
+        if not 0 <= goal_frame < len(curve):
+            raise ValidationError(f"goal_frame {goal_frame} is outside the demo's {len(curve)} frames")
+        curve = curve[: goal_frame + 1]
     within = np.flatnonzero(curve <= threshold_m)
     if len(within) and within[-1] == len(curve) - 1:
         return None
@@ -135,6 +159,7 @@ def localise(
 __all__ = [
     "DEFAULT_DIVERGENCE_THRESHOLD_M",
     "Localisation",
+    "goal_along",
     "goal_bodies",
     "keypoints",
     "keypoints_along",

@@ -72,6 +72,11 @@ def test_true_divergence_frame_on_known_curves():
     assert true_divergence_frame(np.array([0.0, 0.0, 0.1, 0.0, 0.2, 0.3]), 0.05) == 4
     assert true_divergence_frame(np.array([0.2, 0.3]), 0.05) == 0  # never followed the demo
     assert true_divergence_frame(np.array([0.2, 0.0]), 0.05) is None  # reached the end
+    # Up to the demo's goal frame only: a rollout that stopped at success never shows the release.
+    assert true_divergence_frame(np.array([0.0, 0.01, 0.02, 0.3, 0.4]), 0.05) == 3
+    assert true_divergence_frame(np.array([0.0, 0.01, 0.02, 0.3, 0.4]), 0.05, goal_frame=2) is None
+    with pytest.raises(ValidationError, match="goal_frame"):
+        true_divergence_frame(np.array([0.0, 0.1]), 0.05, goal_frame=2)
     with pytest.raises(ValidationError):
         true_divergence_frame(np.array([]), 0.05)
     with pytest.raises(ValidationError):
@@ -132,7 +137,7 @@ def test_edc_features_by_name():
 
 @pytest.mark.sim
 def test_goal_keypoints_of_a_real_task_follow_the_sim_state():
-    from pipeline.divergence import goal_bodies, keypoints, keypoints_along
+    from pipeline.divergence import goal_along, goal_bodies, keypoints, keypoints_along
     from pipeline.envs import LiberoEnv
 
     with LiberoEnv("libero_object", 0, cameras=False) as env:
@@ -145,6 +150,7 @@ def test_goal_keypoints_of_a_real_task_follow_the_sim_state():
             env.step(np.array([0.0, 0.0, 1.0, 0.0, 0.0, 0.0, -1.0]))
         s1 = env.get_sim_state()
         along = keypoints_along(env, np.stack([s0, s1]))
+        assert not goal_along(env, np.stack([s0, s1])).any()  # nothing is in the basket yet
         np.testing.assert_allclose(along[0], k0, atol=1e-9)
         assert along[1, 0, 2] > along[0, 0, 2] + 0.005  # the hand rose
         np.testing.assert_allclose(along[1, 1:], along[0, 1:], atol=5e-3)  # the objects did not move
