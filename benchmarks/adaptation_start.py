@@ -80,8 +80,10 @@ def main(argv: list[str] | None = None) -> int:
                             carried_optimizer_state=carried[ckpt])  # fmt: skip
                 row["theta_nll"] = out.theta_nll
                 row["starts"][start] = {"nll_first_epoch": out.nll_first_epoch, "nll_last_epoch": out.nll_last_epoch,
-                                        "epoch_losses": out.losses, "seconds": time.perf_counter() - t0}  # fmt: skip
-                cells.append(f"{out.nll_first_epoch:.1f} / {out.nll_last_epoch:.1f} / {max(out.losses):.1f}")
+                                        "epoch_losses": out.losses, "worst_step_loss": max(out.step_losses),
+                                        "first_step_losses": out.step_losses[:20],
+                                        "seconds": time.perf_counter() - t0}  # fmt: skip
+                cells.append(f"{out.nll_first_epoch:.1f} / {out.nll_last_epoch:.1f} / {max(out.step_losses):.1f}")
             rows.append(row)
             print(f"| {Path(ckpt).parts[-3]} | {scenario.task} | {row['theta_nll']:.1f} | " + " | ".join(cells) + " |",
                   flush=True)  # fmt: skip

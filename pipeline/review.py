@@ -316,6 +316,7 @@ class Adaptation:
     theta_nll: float  #: eval-mode NLL of theta on the retrieved demos
     nll_first_epoch: float  #: eval-mode NLL of the copy after epoch 1
     nll_last_epoch: float  #: ... after the last epoch
+    step_losses: list[float] = field(default_factory=list)  #: train-mode loss of every step's batch
 
 
 def adaptation_train_config(cfg: RunConfig):
@@ -369,7 +370,7 @@ def adapt(
     adapted.eval()
     last = dataset_nll(adapted, dataset)
     return Adaptation(adapted, [float(x) for x in result.epoch_losses], theta_nll,
-                      first[0] if first else float("nan"), last)  # fmt: skip
+                      first[0] if first else float("nan"), last, [float(x) for x in result.step_losses])  # fmt: skip
 
 
 def adapt_policy(

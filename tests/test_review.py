@@ -475,6 +475,7 @@ def test_every_adaptation_start_adapts_a_copy_and_reports_theta_and_epoch_nlls(s
     out = adapt(theta, synthetic_frames(), weights, cfg, 2, seed=1, carried_optimizer_state=carried)
     assert param_digest(theta) == digest and param_digest(out.policy) != digest
     assert len(out.losses) == 2 and all(np.isfinite([out.theta_nll, out.nll_first_epoch, out.nll_last_epoch]))
+    assert len(out.step_losses) >= 2 and np.mean(out.step_losses) == pytest.approx(np.mean(out.losses), rel=1e-9)
     train = adaptation_train_config(cfg)
     assert (train.warmup_steps, train.lr) == {"warmup": (3, cfg.train.lr), "low_lr": (0, 1e-5)}.get(start, (0, cfg.train.lr))
     if start == "carried":
