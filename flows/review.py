@@ -109,7 +109,7 @@ def review_flow(
     """Review + test ``tasks`` (default: the protocol's) of ``suite`` with a base checkpoint.
 
     ``checkpoint=None`` uses the base checkpoint the lifelong flow recorded for
-    (protocol, suite, algorithm, seed).  ``sweep``: one of ``pipeline.review.SWEEPS`` (none / rula / band / epochs / sensitivity).
+    (protocol, suite, algorithm, seed).  ``sweep``: one of ``pipeline.review.SWEEPS`` (none / rula / band / powered / start / epochs / sensitivity).
     """
     logger = get_run_logger()
     cfg, seed, ckpt, run_dir = base_for_review(suite, protocol, overrides, algorithm, seed, checkpoint)
