@@ -96,6 +96,9 @@ def score_scenario(ckpt: str, scenario, data, cfg, sources, candidates: list[tup
     privileged divergence frame under every candidate."""
     from pipeline.envs import LiberoEnv
 
+    # Every distinct episode once: base tests on the review rollouts' init states are those rollouts.
+    episodes = {e.init_state_index: e for e in [*data.review_episodes, *(data.base_tests or [])]}
+    episodes = [episodes[i] for i in sorted(episodes)]
     label = gt_task_label(scenario.suite, scenario.task_name)
     own = [d for d in data.demo_cams if data.gt_tasks[d] == label]
     with LiberoEnv(cfg.suite, scenario.task, cameras=False, settle_steps=cfg.env.settle_steps) as env:
@@ -107,9 +110,9 @@ def score_scenario(ckpt: str, scenario, data, cfg, sources, candidates: list[tup
             demo_rel[d] = relations(keypoints_along(env, states))
             reached = np.flatnonzero(goal_along(env, states))
             demo_goal[d] = int(reached[0]) if len(reached) else len(states) - 1
-        roll_rel = [relations(keypoints_along(env, e.sim_states)) for e in data.review_episodes]
+        roll_rel = [relations(keypoints_along(env, e.sim_states)) for e in episodes]
     pairs = []
-    for n, episode in enumerate(data.review_episodes):
+    for n, episode in enumerate(episodes):
         roll_feats = {f: edc_features(f, episode.camera_embeddings(), data.stats) for f, _ in candidates}
         for d in own:
             divergence = true_divergence_frame(relation_distance_curve(demo_rel[d], roll_rel[n]), threshold, demo_goal[d])
@@ -139,6 +142,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--threshold", type=float, default=DEFAULT_DIVERGENCE_THRESHOLD_M,
                         help="metres (default: %(default)s)")
+    parser.add_argument("--with-base-tests", action="store_true",
+                        help="also score the base policy's test episodes (init states 30-49; run and cached if missing)")
     parser.add_argument("--out", required=True, help="JSON file of every pair and the summary")
     args = parser.parse_args(argv)
 
@@ -146,7 +151,9 @@ def main(argv: list[str] | None = None) -> int:
     from store.memory import MemoryStore
 
     cfg = config_from_args(args)
-    cfg.review = dataclasses.replace(cfg.review, test_base=False)  # the rollouts and retrieval only
+    # The review rollouts and retrieval; with --with-base-tests also the base policy's test
+    # episodes (the review's own, from the cache once it ran): more failed rollouts to score.
+    cfg.review = dataclasses.replace(cfg.review, test_base=args.with_base_tests)
     store = MemoryStore.open(args.store or cfg.store.uri, create=False)
     sources = store.demos_frame(columns=["demo_id", "source_file", "source_demo"]).set_index("demo_id")
     tasks = args.tasks if args.tasks is not None else list(cfg.tasks or [])
