@@ -111,19 +111,21 @@ def score_scenario(ckpt: str, scenario, data, cfg, sources, candidates: list[tup
             reached = np.flatnonzero(goal_along(env, states))
             demo_goal[d] = int(reached[0]) if len(reached) else len(states) - 1
         roll_rel = [relations(keypoints_along(env, e.sim_states)) for e in episodes]
+    features = sorted({f for f, _ in candidates})
+    demo_feats = {(d, f): edc_features(f, data.demo_cams[d], data.stats) for d in own for f in features}
     pairs = []
     for n, episode in enumerate(episodes):
-        roll_feats = {f: edc_features(f, episode.camera_embeddings(), data.stats) for f, _ in candidates}
+        roll_feats = {f: edc_features(f, episode.camera_embeddings(), data.stats) for f in features}
         for d in own:
             divergence = true_divergence_frame(relation_distance_curve(demo_rel[d], roll_rel[n]), threshold, demo_goal[d])
             pair = {"checkpoint": ckpt, "task": scenario.task, "init_state": episode.init_state_index,
                     "demo_id": d, "rollout_success": bool(episode.success), "rollout_length": episode.length,
                     "demo_length": len(demo_rel[d]), "demo_goal_frame": demo_goal[d], "divergence": divergence,
                     "candidates": {}}  # fmt: skip
+            edcs = {f: smooth(embedding_distance_curve(embedding_distance_matrix(demo_feats[d, f], roll_feats[f])),
+                              cfg.review.smooth_window) for f in features}  # fmt: skip
             for feat, ref in candidates:
-                demo_feat = edc_features(feat, data.demo_cams[d], data.stats)
-                edc = smooth(embedding_distance_curve(embedding_distance_matrix(demo_feat, roll_feats[feat])),
-                             cfg.review.smooth_window)  # fmt: skip
+                edc = edcs[feat]
                 loc = localise(edc, divergence if divergence is not None else -1, cfg.review.low_frac,
                                cfg.review.high_frac, cfg.review.pad, ref)  # fmt: skip
                 floor, peak, argmax = edc_summary(edc)

@@ -47,10 +47,10 @@ from typing import Any, Iterator, Sequence
 
 import numpy as np
 
-from pipeline.checkpoint import param_digest
+from pipeline.checkpoint import load_checkpoint, load_policy, param_digest
 from pipeline.config import ADAPT_STARTS, ReviewConfig, RunConfig
 from pipeline.errors import StoreError, ValidationError
-from pipeline.retrieval import gt_task_label, retrieval_accuracy
+from pipeline.retrieval import brute_force_top_k, gt_task_label, retrieval_accuracy, scale_aware_weights
 from pipeline.rollout import (
     EpisodeCache,
     EpisodeResult,
@@ -240,8 +240,8 @@ def gt_tasks_of(store, demo_ids: Sequence[str]) -> dict[str, str]:
     return dict(zip(demo_ids, store.gt_tasks_for_metrics(list(demo_ids))))
 
 
-def per_demo_embeddings(frames, demo_ids: Sequence[str]) -> dict[str, np.ndarray]:
-    """Agentview embeddings of each demo, in frame order, from FrameArrays."""
+def per_demo_cameras(frames, demo_ids: Sequence[str]) -> dict[str, dict[str, np.ndarray]]:
+    """Both cameras' embeddings of each demo, in frame order, from FrameArrays."""
     ids = np.asarray(frames.demo_id).astype(str)
     order = np.lexsort((np.asarray(frames.frame_index), ids))
     out = {}
@@ -249,24 +249,13 @@ def per_demo_embeddings(frames, demo_ids: Sequence[str]) -> dict[str, np.ndarray
         rows = order[ids[order] == demo_id]
         if len(rows) == 0:
             raise StoreError(f"retrieved demo {demo_id!r} has no frames in the store")
-        out[demo_id] = np.asarray(frames.agentview[rows], dtype=np.float32)
+        out[demo_id] = {cam: np.asarray(getattr(frames, cam)[rows], dtype=np.float32) for cam in ("agentview", "eye_in_hand")}
     return out
 
 
-def per_demo_cameras(frames, demo_ids: Sequence[str]) -> dict[str, dict[str, np.ndarray]]:
-    """Both cameras' embeddings of each demo, in frame order, from FrameArrays."""
-    slices = frames.demo_slices()
-    missing = [d for d in demo_ids if d not in slices]
-    if missing:
-        raise StoreError(f"retrieved demo(s) {missing[:3]} have no frames in the store")
-    order = {d: np.argsort(np.asarray(frames.frame_index[slices[d]])) for d in demo_ids}
-    return {
-        d: {
-            "agentview": np.asarray(frames.agentview[slices[d]][order[d]], dtype=np.float32),
-            "eye_in_hand": np.asarray(frames.eye_in_hand[slices[d]][order[d]], dtype=np.float32),
-        }
-        for d in demo_ids
-    }
+def per_demo_embeddings(frames, demo_ids: Sequence[str]) -> dict[str, np.ndarray]:
+    """Agentview embeddings of each demo, in frame order, from FrameArrays."""
+    return {d: cams["agentview"] for d, cams in per_demo_cameras(frames, demo_ids).items()}
 
 
 def feature_stats(policy, frames) -> dict[str, tuple[np.ndarray, np.ndarray]]:
@@ -465,6 +454,7 @@ def collect_review(
         raise StoreError(f"retrieval for {scenario.task_name} returned no demos: the memory M is empty")
     ids = [r.demo_id for r in retrieved]
     frames = store.load_frames(ids)
+    cams = per_demo_cameras(frames, ids)
     gt = gt_tasks_of(store, ids)
     accuracy = retrieval_accuracy([gt[d] for d in ids], gt_task_label(scenario.suite, scenario.task_name))
     logger.info("%s: retrieved %d demos from M (%s), retrieval accuracy %.2f", scenario.task_name, len(ids),
@@ -484,8 +474,8 @@ def collect_review(
         scene_emb=scene_emb,
         lang_emb=lang_emb,
         retrieved=retrieved,
-        demo_embs=per_demo_embeddings(frames, ids),
-        demo_cams=per_demo_cameras(frames, ids),
+        demo_embs={d: c["agentview"] for d, c in cams.items()},
+        demo_cams=cams,
         frames=frames,
         retrieval_accuracy=accuracy,
         gt_tasks=gt,
@@ -744,16 +734,12 @@ def variant_dir(run_dir: str | os.PathLike, result: ReviewResult, sweep: str) ->
 
 def run_optimizer_state(checkpoint: str | os.PathLike) -> dict[str, Any] | None:
     """The optimiser state the lifelong run that wrote ``checkpoint`` ended with (its ``resume.pt``)."""
-    from pipeline.checkpoint import load_checkpoint
-
     resume = Path(checkpoint).parent / "resume.pt"
     return load_checkpoint(resume).get("optimizer_state") if resume.is_file() else None
 
 
 def run_memory_ids(checkpoint: str | os.PathLike) -> list[str] | None:
     """The memory M of the lifelong run that wrote ``checkpoint`` (its ``resume.pt``), if recorded."""
-    from pipeline.checkpoint import load_checkpoint
-
     resume = Path(checkpoint).parent / "resume.pt"
     if not resume.is_file():
         return None
@@ -790,8 +776,6 @@ def memory_keys(store, memory_ids: Sequence[str] | None) -> tuple[list[str], np.
 def retrieval_alphas(store, memory_ids: Sequence[str] | None, suite: str, review_cfg: ReviewConfig) -> tuple[float, float]:
     """The weights D_R uses: the suite's (alpha_v, alpha_l), divided by each term's median pairwise
     distance over M under ``retrieval_distance="scaled"`` (a memory of one demo keeps the suite's)."""
-    from pipeline.retrieval import scale_aware_weights
-
     alpha_v, alpha_l = review_cfg.alphas(suite)
     if review_cfg.retrieval_distance == "paper":
         return alpha_v, alpha_l
@@ -811,8 +795,6 @@ def retrieve_from_memory(store, memory_ids: Sequence[str] | None, scene_emb: np.
     over the run's M does (``"run-memory"``: ``pipeline.retrieval.brute_force_top_k``, the
     reference the store's search is tested to equal).  The store is never modified.
     """
-    from pipeline.retrieval import brute_force_top_k
-
     if memory_ids is None or sorted(set(memory_ids)) == store.demo_ids(in_memory=True):
         return store.retrieve(scene_emb, lang_emb, k=k, alpha_v=alpha_v, alpha_l=alpha_l), "store"
     ids, scene_keys, lang_embs = memory_keys(store, memory_ids)
@@ -831,8 +813,6 @@ def collected_reviews(
     """``(checkpoint, theta, scenario, review data with feature stats)`` for every checkpoint x task:
     the shared first steps of ``lifelong review`` (``collect_review``), for diagnostics that study
     them (benchmarks/divergence_localisation.py, benchmarks/adaptation_start.py)."""
-    from pipeline.checkpoint import load_policy
-
     for ckpt in checkpoints:
         theta, _ = load_policy(ckpt)
         memory_ids = run_memory_ids(ckpt)

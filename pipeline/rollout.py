@@ -351,8 +351,9 @@ class EpisodeCache:
     """Finished episodes on disk, one ``.npz`` per episode, keyed by everything that decides it.
 
     The key covers the policy's weights (``param_digest``: a lifelong evaluation of an in-memory
-    policy and a review of the checkpoint it was saved to share episodes), the suite, task, init state, the description's embedding and the config fields the rollout loop
-    reads (``_EPISODE_CFG_FIELDS``).  Under ``inference="mode"`` an episode is deterministic, so the
+    policy and a review of the checkpoint it was saved to share episodes), the suite, task, init
+    state, the description's embedding and the config fields the rollout loop reads
+    (``_EPISODE_CFG_FIELDS``).  Under ``inference="mode"`` an episode is deterministic, so the
     episode index and seed are left out: a base-policy test on an init state that a review rollout
     already ran is that rollout (the review's base tests on init states 30-34 reuse its review
     rollouts).  Under ``"sample"`` the key adds the seed and episode index that fix its RNG.
@@ -398,7 +399,7 @@ class EpisodeCache:
             with np.load(path, allow_pickle=False) as data:
                 meta = json.loads(str(data["meta"]))
                 arrays = {name: data[name] for name in ("agentview_emb", "eye_in_hand_emb", "sim_states") if name in data}
-        except (OSError, ValueError, KeyError) as exc:  # a torn or foreign file: run the episode again
+        except (OSError, ValueError, KeyError) as exc:  # a foreign or damaged file: refuse, naming it
             raise CheckpointError(f"episode cache file {str(path)!r} is unreadable ({exc}); delete it") from exc
         return EpisodeResult(
             suite=meta["suite"], task_name=meta["task_name"], init_state_index=meta["init_state_index"],

@@ -97,8 +97,6 @@ def smooth(curve: np.ndarray, window: int) -> np.ndarray:
     return (csum[hi] - csum[lo]) / (hi - lo)
 
 
-
-
 def separation_segment(
     edc_smoothed: np.ndarray, low_frac: float, high_frac: float, pad: int, reference: str = "max"
 ) -> Segment | None:
