@@ -35,8 +35,14 @@ from tqdm.auto import tqdm
 
 from models.policy import NORMALIZED_INPUTS, BCTransformerPolicy
 from pipeline.algos import Algorithm, make_algorithm
-from pipeline.checkpoint import architecture_diff, load_checkpoint, load_policy_state, save_checkpoint
-from pipeline.config import RunConfig
+from pipeline.checkpoint import (
+    architecture_diff,
+    build_policy,
+    load_checkpoint,
+    load_policy_state,
+    save_checkpoint,
+)
+from pipeline.config import RunConfig, TrainConfig
 from pipeline.data import WindowDataset
 from pipeline.errors import CheckpointError, StoreError
 from pipeline.provenance import write_provenance
@@ -367,6 +373,43 @@ def run_lifelong(
     )
 
 
+def evaluate_stage_checkpoints(run_dir: str | Path, evaluator: Evaluator) -> list[list[float | None]]:
+    """The success matrix of a trained run, measured afterwards on its saved stage checkpoints.
+
+    Row ``i`` is ``checkpoints/stage_{i:02d}.pt`` evaluated on every stage task seen by then (all of
+    them for joint training), through ``evaluate_seen`` (PackNet runs each task with its stage's
+    network), so training never waits on rollouts.  The rows replace those in
+    ``<run_dir>/success_matrix.json`` (training's ``eval_log`` is kept) and are returned.  With an
+    episode-caching evaluator a rerun only plays the missing episodes.
+    """
+    from pipeline.algos import ALGORITHMS
+
+    run_dir = Path(run_dir)
+    matrix_path = run_dir / "success_matrix.json"
+    if not matrix_path.is_file():
+        raise CheckpointError(f"{matrix_path} does not exist: train the run before evaluating its stages")
+    recorded = json.loads(matrix_path.read_text())
+    tasks = [int(t) for t in recorded["stage_tasks"]]
+    paths = sorted((run_dir / "checkpoints").glob("stage_*.pt"))
+    if not paths:
+        raise CheckpointError(f"{run_dir / 'checkpoints'} has no stage_XX.pt checkpoints")
+    rows: list[list[float | None]] = []
+    for position, path in enumerate(paths):
+        payload = load_checkpoint(path)
+        algorithm_cls = ALGORITHMS.get(payload["algorithm"])
+        policy = build_policy(payload["architecture"])
+        load_policy_state(policy, payload, source=f"checkpoint {path}")
+        algorithm = make_algorithm(payload["algorithm"], policy, TrainConfig())
+        algorithm.load_state_dict(payload["algorithm_state"])
+        meta = {k: v for k, v in payload.items() if k not in ("policy_state", "algorithm_state")}
+        seen = list(range(len(tasks))) if algorithm_cls.joint_training else list(range(position + 1))
+        success = evaluate_seen(evaluator, algorithm, seen, tasks, {**meta, "stage": position})
+        logger.info("%s %s: success %s", run_dir, path.name, {tasks[p]: round(v, 3) for p, v in success.items()})
+        rows.append([success.get(p) for p in range(len(tasks))])
+    _write_json(matrix_path, {**recorded, "rows": _matrix_to_list(rows), "rows_from": "stage checkpoints"})
+    return rows
+
+
 def _check_resumable(state: dict[str, Any], cfg: RunConfig, stages: list[int], path: Path) -> None:
     if "lifelong" not in state:
         raise CheckpointError(f"checkpoint {path} is not a resume checkpoint")
@@ -408,6 +451,9 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--workers", type=int, default=0, help="rollout worker processes (0 = one per core)")
     parser.add_argument("--episode-cache", default=None, metavar="DIR",
                         help="keep evaluation episodes in DIR (a review's <run_dir>/review/episodes reuses them)")
+    parser.add_argument("--evaluate-stages", action="store_true",
+                        help="after training, evaluate every saved stage checkpoint on the tasks seen by then "
+                             "(the success matrix, without pausing training for rollouts)")
     parser.add_argument("--no-resume", action="store_true", help="start fresh even if run_dir has a checkpoint")
     parser.add_argument("--no-progress", action="store_true")
     parser.set_defaults(func=run_train_cli)
@@ -435,13 +481,18 @@ def run_train_cli(args: argparse.Namespace) -> int:
     cfg = train_config_from_args(args)
     store = MemoryStore.open(cfg.store.uri, dtype=cfg.store.dtype, create=False)
     evaluator = None
-    if args.evaluate:
+    if args.evaluate or args.evaluate_stages:
         from pipeline.rollout import EpisodeCache, make_evaluator
 
         cache = EpisodeCache(args.episode_cache) if args.episode_cache else None
-        evaluator = make_evaluator(cfg, n_workers=args.workers, image_encoder_id=store.image_encoder_id, cache=cache)
+        evaluator = make_evaluator(cfg, n_workers=args.workers, image_encoder_id=store.image_encoder_id,
+                                   progress=not args.no_progress, cache=cache)
     try:
-        result = run_lifelong(cfg, store, evaluator=evaluator, progress=not args.no_progress, resume=not args.no_resume)
+        result = run_lifelong(cfg, store, evaluator=evaluator if args.evaluate else None,
+                              progress=not args.no_progress, resume=not args.no_resume)
+        if args.evaluate_stages:
+            assert evaluator is not None
+            result.success_matrix = success_matrix_array(evaluate_stage_checkpoints(result.run_dir, evaluator))
     finally:
         if evaluator is not None:
             evaluator.close()

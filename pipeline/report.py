@@ -65,7 +65,8 @@ def result_rows(results: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
         tests = {"init_states": list(r.get("test_init_states") or [])}
         rows.append({**common, **variant, **tests, "method": r["method"], "asr": 100.0 * float(r["adapted_asr"]),
                      "kind": "adapted", "retrieval_accuracy": r.get("retrieval_accuracy"),
-                     "base_method": r.get("base_method"), "outcomes": list(r.get("adapted_successes") or [])})  # fmt: skip
+                     "base_method": r.get("base_method"), "outcomes": list(r.get("adapted_successes") or []),
+                     **{k: r.get(k) for k in DIAGNOSTIC_FIELDS}})  # fmt: skip
         if r.get("base_asr") is not None:
             key = (r["base_method"], r["suite"], r["task_name"], r["seed"])
             if key not in seen_base:
@@ -74,6 +75,11 @@ def result_rows(results: Iterable[dict[str, Any]]) -> list[dict[str, Any]]:
                              "kind": "base", "retrieval_accuracy": None,
                              "outcomes": list(r.get("base_successes") or [])})  # fmt: skip
     return rows
+
+
+#: Per-result numbers the diagnostics table averages (``ReviewResult`` fields; None when absent).
+DIAGNOSTIC_FIELDS = ("n_failed_used", "n_no_band", "theta_nll", "adapt_nll_first_epoch", "adapt_nll_last_epoch",
+                     "heldout_nll_theta", "heldout_nll_adapted")
 
 
 def wilson_interval(successes: int, n: int, z: float = 1.96) -> tuple[float, float]:
@@ -246,6 +252,43 @@ def pooled_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Tabl
                       paired, ", ".join(map(str, seeds))])  # fmt: skip
         records.append(record)
     header = ["suite", "method", "successes", "Wilson 95% (%)", "vs base, paired (points, 95%)", "seeds"]
+    return header, cells, records
+
+
+def diagnostics_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
+    """Per suite and review method, the measured parts of the review (which part fails when the
+    tests show no gain): mean retrieval accuracy, the share of demo/failed-rollout pairs that found a
+    band, the eval NLL on the retrieved demos (theta, after the first and the last adaptation
+    epoch) and on the deployment task's demos outside M (theta, adapted), each a mean over
+    scenarios (a scenario without a value is left out of that mean)."""
+    picked = [r for r in default_rows(rows, defaults) if r["kind"] == "adapted"]
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in picked:
+        groups.setdefault((r["suite"], r["method"]), []).append(r)
+
+    def mean_of(group: list[dict[str, Any]], key: str, scale: float = 1.0) -> float | None:
+        vals = [scale * float(r[key]) for r in group if r.get(key) is not None and not math.isnan(float(r[key]))]
+        return float(np.mean(vals)) if vals else None
+
+    def show(v: float | None, digits: int = 1) -> str:
+        return "-" if v is None else f"{v:.{digits}f}"
+
+    cells, records = [], []
+    order = _method_order(m for _, m in groups)
+    for suite, method in sorted(groups, key=lambda k: (k[0], order.index(k[1]))):
+        group = groups[(suite, method)]
+        pairs = sum(int(r.get("n_failed_used") or 0) for r in group)
+        banded = pairs - sum(int(r.get("n_no_band") or 0) for r in group)
+        record = {"suite": suite, "method": method, "scenarios": len(group), "pairs": pairs, "pairs_with_band": banded,
+                  "retrieval_accuracy": mean_of(group, "retrieval_accuracy", 100.0),
+                  **{k: mean_of(group, k) for k in DIAGNOSTIC_FIELDS[2:]}}  # fmt: skip
+        cells.append([suite, method, str(len(group)), show(record["retrieval_accuracy"]),
+                      f"{banded}/{pairs}" if pairs else "-",
+                      " / ".join(show(record[k]) for k in ("theta_nll", "adapt_nll_first_epoch", "adapt_nll_last_epoch")),
+                      " / ".join(show(record[k]) for k in ("heldout_nll_theta", "heldout_nll_adapted"))])  # fmt: skip
+        records.append(record)
+    header = ["suite", "method", "scenarios", "retrieval accuracy (%)", "pairs with a band",
+              "NLL retrieved demos: theta / epoch 1 / last", "NLL task demos outside M: theta / adapted"]
     return header, cells, records
 
 
@@ -443,6 +486,8 @@ def write_report(run_dir: str | os.PathLike, defaults: ReviewConfig | None = Non
     parts.append(_write_table(out, "table2_epochs", "Table 2: RULA vs RWLA by adaptation epochs", table2_epochs(rows, defaults)))
     parts.append(_write_table(out, "pooled", "Pooled test episodes and paired differences to the base policy",
                               pooled_table(rows, defaults)))
+    parts.append(_write_table(out, "diagnostics", "What the review did, measured (means over scenarios)",
+                              diagnostics_table(rows, defaults)))
     parts.append(_write_table(out, "per_task", "Per-task ASR", per_task_table(rows, defaults)))
     parts.append(_write_table(out, "retrieval_accuracy", "Retrieval accuracy per task (metric only)", retrieval_table(rows, defaults)))
     parts.append(_write_table(out, "sensitivity", "Selective-weighting sensitivity", sensitivity_table(rows, defaults)))

@@ -3,7 +3,7 @@
 # ER-RWLA with the paper's band rule on libero_object, protocol cpu_powered, seeds 1 21 42.
 #
 #   bash scripts/powered_experiment.sh              # every phase, each resumable: rerun to continue
-#   bash scripts/powered_experiment.sh train        # one phase: demos ingest train reference localise adapt review report
+#   bash scripts/powered_experiment.sh train        # one phase: demos ingest train matrix reference localise adapt review report
 #
 # Every phase skips what is already done (demo shards, content-hashed ingest, resume.pt, the
 # review's episode cache), so a killed run, or a new session on a bare machine after
@@ -20,7 +20,7 @@ LL=.venv/bin/lifelong
 RUNS=runs/cpu_powered/libero_object
 LOGS=logs/powered
 mkdir -p "$LOGS"
-PHASES=${*:-demos ingest train reference localise adapt review report}
+PHASES=${*:-demos ingest train localise adapt review matrix reference report}
 log() { echo "[$(date -u +%H:%M:%S)] $*"; }
 
 task_files() {  # the demo file of each protocol task, in stage order
@@ -46,26 +46,32 @@ for phase in $PHASES; do
     train)
         # One torch thread per seed, all seeds at once: two 1-thread trainers do ~1.5x the samples
         # per second of one 2-thread trainer on 2 cores (docs/policy.md, train_throughput).
-        # The first seed is also evaluated after every stage (10 episodes per seen task): the
-        # lifelong success matrix with FWT/NBT/AUC.  Its episodes go to the review's episode cache,
-        # so the review's base tests of the final checkpoint reuse the last evaluation.
-        log "train: ER, seeds $SEEDS in parallel (seed ${SEEDS%% *} with the per-stage evaluation)"
+        # No evaluation here: the lifelong success matrix is the `matrix` phase, run on the saved
+        # stage checkpoints, so training never waits on rollouts.
+        log "train: ER, seeds $SEEDS in parallel"
         pids=()
         for s in $SEEDS; do
-            eval=(); [ "$s" = "${SEEDS%% *}" ] && eval=(--evaluate --workers "$WORKERS" --set train.eval_every=15
-                                                         --episode-cache "$RUNS/review/episodes")
             $LL train "${P[@]}" --algorithm er --seed "$s" --run-dir "$RUNS/er/seed$s" --no-progress \
-                --set train.num_threads=1 "${eval[@]}" > "$LOGS/train_seed$s.log" 2>&1 &
+                --set train.num_threads=1 > "$LOGS/train_seed$s.log" 2>&1 &
             pids+=($!)
         done
         for pid in "${pids[@]}"; do wait "$pid"; done ;;
+    matrix)
+        # The lifelong success matrix (FWT/NBT/AUC) of the first seed, measured on its saved stage
+        # checkpoints: 10 episodes per seen task on the deployment init states.  Its episodes go to
+        # the review's cache, so the review's base tests of stage_04 reuse the last row's.
+        s=${SEEDS%% *}
+        log "matrix: ER seed $s, every stage checkpoint on the tasks seen by then"
+        $LL train "${P[@]}" --algorithm er --seed "$s" --run-dir "$RUNS/er/seed$s" --no-progress --evaluate-stages \
+            --workers "$WORKERS" --set train.num_threads=1 --episode-cache "$RUNS/review/episodes" \
+            > "$LOGS/matrix.log" 2>&1 ;;
     reference)
-        # The multitask reference on the same demos (issue 17: ER must land below it), evaluated on
-        # the review's 20 deployment init states per task.
-        log "reference: multitask on the same demos, seed ${SEEDS%% *}"
-        $LL train "${P[@]}" --algorithm multitask --seed "${SEEDS%% *}" --run-dir "$RUNS/multitask/seed${SEEDS%% *}" \
-            --no-progress --evaluate --workers "$WORKERS" --set train.num_threads=1 --set train.eval_every=15 \
-            --set train.eval_episodes=20 > "$LOGS/reference.log" 2>&1 ;;
+        # The multitask reference on the same demos and epochs (issue 17: ER must land below it),
+        # evaluated like the matrix: 10 episodes per task on the deployment init states.
+        s=${SEEDS%% *}
+        log "reference: multitask on the same demos, seed $s"
+        $LL train "${P[@]}" --algorithm multitask --seed "$s" --run-dir "$RUNS/multitask/seed$s" --no-progress \
+            --evaluate-stages --workers "$WORKERS" --set train.num_threads=1 > "$LOGS/reference.log" 2>&1 ;;
     localise)
         log "localise: review rollouts of every scenario (cached for the review) + the divergence table"
         ckpts=(); for s in $SEEDS; do ckpts+=("$RUNS/er/seed$s/checkpoints/stage_04.pt"); done
@@ -92,7 +98,7 @@ for phase in $PHASES; do
         (cd "$RUNS" && find review -name '*.json' -not -path 'review/episodes/*' -print0 | \
             xargs -0 -r cp --parents -t "$OLDPWD/results/cpu_powered/libero_object")
         cp -r "$RUNS/report" results/cpu_powered/libero_object/ ;;
-    *) echo "unknown phase $phase (demos ingest train reference localise adapt review report)" >&2; exit 2 ;;
+    *) echo "unknown phase $phase (demos ingest train matrix reference localise adapt review report)" >&2; exit 2 ;;
     esac
 done
 log "done: $PHASES"

@@ -18,7 +18,7 @@ from pipeline.checkpoint import load_checkpoint, load_policy
 from pipeline.config import PolicyConfig, RunConfig, TrainConfig
 from pipeline.data import WindowDataset, synthetic_frame_arrays
 from pipeline.errors import CheckpointError
-from pipeline.lifelong import run_lifelong
+from pipeline.lifelong import evaluate_stage_checkpoints, run_lifelong
 from store.memory import EncodedDemo, MemoryStore
 
 DIM = 16
@@ -147,6 +147,35 @@ def test_every_algorithm_runs_two_stages_with_evaluation(store, tmp_path, algori
     assert (tmp_path / "run" / "provenance.json").exists()
     policy, meta = load_policy(result.final_checkpoint, stage=0)
     assert meta["algorithm"] == algorithm and meta["image_encoder_id"] == "synthetic-image"
+
+
+@pytest.mark.parametrize("algorithm", ["er", "packnet", "multitask"])
+def test_stage_checkpoints_give_the_success_matrix_after_training(store, tmp_path, algorithm):
+    cfg = tiny_config(tmp_path / "run", algorithm)  # eval_every 0: training measures nothing
+    result = run_lifelong(cfg, store, progress=False)
+    assert result.success_matrix is None
+    evaluator = HeldOutEvaluator(store, cfg)
+    rows = evaluate_stage_checkpoints(tmp_path / "run", evaluator)
+    # the same numbers as evaluating each stage's saved weights directly
+    expected = []
+    for position, path in enumerate(result.checkpoints):
+        seen = [0, 1] if algorithm == "multitask" else list(range(position + 1))
+        row = [None, None]
+        for p in seen:
+            policy, _ = load_policy(path, stage=p)
+            row[p] = HeldOutEvaluator(store, cfg)(policy, [cfg.tasks[p]])[cfg.tasks[p]]
+        expected.append(row)
+    assert rows == expected
+    asked = [tasks for tasks, _ in evaluator.calls]
+    assert asked == {"er": [[3], [3, 7]], "packnet": [[3], [3], [7]], "multitask": [[3, 7]]}[algorithm]
+    written = json.loads((tmp_path / "run" / "success_matrix.json").read_text())
+    assert written["rows"] == expected and written["rows_from"] == "stage checkpoints"
+    assert written["stage_tasks"] == [3, 7]
+
+
+def test_stage_evaluation_refuses_an_untrained_run(tmp_path):
+    with pytest.raises(CheckpointError, match="train the run"):
+        evaluate_stage_checkpoints(tmp_path / "nothing", lambda *a: {})
 
 
 class CrashingStore:

@@ -92,8 +92,29 @@ def test_report_tables_and_plots(tmp_path):
     for png in ("asr_bars.png", "edm_example.png", "weights.png"):
         assert (out / png).stat().st_size > 10_000
     assert "band of 'range'" in text and "band of 'max'" in text
-    for md in ("table1_asr.md", "pooled.md", "table2_epochs.md", "per_task.md", "retrieval_accuracy.md", "sensitivity.md"):
+    for md in ("table1_asr.md", "pooled.md", "diagnostics.md", "table2_epochs.md", "per_task.md",
+               "retrieval_accuracy.md", "sensitivity.md"):
         assert (out / md).read_text().startswith("## ")
+
+
+def test_diagnostics_table_averages_what_the_review_measured():
+    from pipeline.report import diagnostics_table
+
+    results = []
+    for seed, task, nll in ((1, 0, -20.0), (1, 1, -24.0), (21, 0, -22.0)):
+        r = _result("ER-RWLA", "rwla", seed, task, 0.5, 0.5, acc=0.5 + 0.25 * task)
+        r.n_failed_used, r.n_no_band = 4, task  # 4 pairs, 0 or 1 without a band
+        r.theta_nll, r.adapt_nll_first_epoch, r.adapt_nll_last_epoch = nll, nll + 1, nll - 2
+        r.heldout_nll_theta, r.heldout_nll_adapted = nll + 5, (None if seed == 21 else nll + 3)
+        results.append(r)
+    header, cells, records = diagnostics_table(result_rows([r.summary() for r in results]), ReviewConfig())
+    (rec,) = records  # base rows are not review methods
+    assert (rec["method"], rec["scenarios"], rec["pairs"], rec["pairs_with_band"]) == ("ER-RWLA", 3, 12, 11)
+    assert rec["retrieval_accuracy"] == pytest.approx(100 * (0.5 + 0.75 + 0.5) / 3)
+    assert rec["theta_nll"] == pytest.approx(-22.0) and rec["adapt_nll_last_epoch"] == pytest.approx(-24.0)
+    assert rec["heldout_nll_theta"] == pytest.approx(-17.0)
+    assert rec["heldout_nll_adapted"] == pytest.approx((-17.0 - 21.0) / 2)  # the scenario without one left out
+    assert cells[0][4] == "11/12" and cells[0][5] == "-22.0 / -21.0 / -24.0" and len(header) == len(cells[0])
 
 
 def test_paired_difference_matches_hand_computation():
