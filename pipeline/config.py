@@ -249,7 +249,9 @@ class ReviewConfig:
     #: ``adapt_warmup_steps``, "low_lr" = a new AdamW at ``adapt_low_lr``, "prewarmed" = Adam's
     #: moments first filled over ``adapt_prewarm_steps`` batches of the retrieved demos at lr 0,
     #: "carried" = the lifelong run's last optimiser state (its ``resume.pt``), at ``TrainConfig.lr``.
-    adapt_start: str = "fresh"
+    #: The default differs from the paper: on real reviews only "low_lr" kept the first epoch's NLL
+    #: on the retrieved demos no worse than theta's (docs/review.md, "adaptation starts").
+    adapt_start: str = "low_lr"
     adapt_warmup_steps: int = 50
     adapt_low_lr: float = 1e-5
     adapt_prewarm_steps: int = 50

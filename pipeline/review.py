@@ -119,6 +119,11 @@ class ReviewData:
     demo_cams: dict[str, dict[str, np.ndarray]] = field(default_factory=dict)
     #: per-camera (mean, std) the standardised EDC features use (``feature_stats``)
     stats: dict[str, tuple[np.ndarray, np.ndarray]] | None = None
+    #: METRICS ONLY: the deployment task's demos outside M (``heldout_demo_ids``), their frames,
+    #: and theta's NLL on them (``review_variants`` fills it in)
+    heldout_ids: list[str] = field(default_factory=list)
+    heldout_frames: Any = None
+    heldout_theta_nll: float | None = None
 
     @property
     def failed_embs(self) -> list[np.ndarray]:
@@ -172,6 +177,11 @@ class ReviewResult:
     theta_nll: float | None = None
     adapt_nll_first_epoch: float | None = None
     adapt_nll_last_epoch: float | None = None
+    #: METRICS ONLY: NLL on the deployment task's demos outside M (``heldout_demo_ids``: never
+    #: retrieved, so the adaptation never saw them), theta's and the adapted copy's.
+    heldout_demo_ids: list[str] | None = None
+    heldout_nll_theta: float | None = None
+    heldout_nll_adapted: float | None = None
     #: demo id -> one [floor / max, max, argmax] per failed rollout used (``weighting.edc_summary``)
     edc_stats: dict[str, list[list[float]]] = field(default_factory=dict)
     wall_s: dict[str, float] = field(default_factory=dict)
@@ -430,6 +440,28 @@ def episode_config(cfg: RunConfig) -> RunConfig:
     return out
 
 
+def heldout_demo_ids(store, memory_ids: Sequence[str] | None, task_label: str) -> list[str]:
+    """METRICS ONLY (reads the ground-truth task labels): the demos of ``task_label`` in the store
+    that are not in the memory M (the run's ``memory_ids``, else the store's flags), sorted.  The
+    lifelong run trained on them in their own stage, but retrieval can never return them, so they
+    show whether a local adaptation generalises beyond the demos it was tuned on."""
+    frame = store.demos_frame(columns=["demo_id", "in_memory"])
+    ids = list(frame["demo_id"])
+    in_memory = set(memory_ids) if memory_ids is not None else set(frame["demo_id"][frame["in_memory"]])
+    labels = store.gt_tasks_for_metrics(ids)
+    return sorted(d for d, label in zip(ids, labels) if label == task_label and d not in in_memory)
+
+
+def frames_nll(policy, frames) -> float | None:
+    """The policy's unweighted eval-mode NLL over ``frames`` (None when there are none)."""
+    from pipeline.data import WindowDataset
+    from pipeline.train import dataset_nll
+
+    if frames is None:
+        return None
+    return dataset_nll(policy, WindowDataset.for_policy(frames, policy.cfg, None))
+
+
 def collect_review(
     base: PolicySource, store, scenario: Scenario, cfg: RunConfig, pool: RolloutPool, progress: bool = True,
     memory_ids: Sequence[str] | None = None,
@@ -459,6 +491,7 @@ def collect_review(
     accuracy = retrieval_accuracy([gt[d] for d in ids], gt_task_label(scenario.suite, scenario.task_name))
     logger.info("%s: retrieved %d demos from M (%s), retrieval accuracy %.2f", scenario.task_name, len(ids),
                 retrieval_path, accuracy)
+    heldout = heldout_demo_ids(store, memory_ids, gt_task_label(scenario.suite, scenario.task_name))
     base_tests = None
     if cfg.review.test_base:
         t0 = time.perf_counter()
@@ -484,7 +517,13 @@ def collect_review(
         retrieval_alphas=(float(alpha_v), float(alpha_l)),
         image_encoder_id=enc_id,
         wall_s=time.perf_counter() - start,
+        heldout_ids=heldout,
+        heldout_frames=store.load_frames(heldout) if heldout else None,
     )
+
+
+def _fmt(value: float | None) -> str:
+    return "-" if value is None else f"{value:.2f}"
 
 
 def adapt_and_test(
@@ -522,6 +561,7 @@ def adapt_and_test(
         losses, adapted_successes, shared_with = list(earlier.adapt_losses), list(earlier.adapted_successes), earlier.method
         adapted_asr = earlier.adapted_asr
         nlls = (earlier.theta_nll, earlier.adapt_nll_first_epoch, earlier.adapt_nll_last_epoch)
+        heldout_nll = earlier.heldout_nll_adapted
         t2 = t3 = time.perf_counter()
         logger.info("%s %s: same weights, epochs and seed as %s: its adaptation and tests %d/%d are reused",
                     scenario.task_name, method, shared_with, sum(adapted_successes), len(adapted_successes))
@@ -533,10 +573,13 @@ def adapt_and_test(
         nlls = (adaptation.theta_nll, adaptation.nll_first_epoch, adaptation.nll_last_epoch)
         if param_digest(base_policy) != start_digest:  # a guard: theta must survive every adaptation
             raise RuntimeError(f"{scenario.task_name}: local adaptation modified the base policy theta")
+        heldout_nll = frames_nll(adapted, data.heldout_frames)
         t2 = time.perf_counter()
         logger.info("%s %s: adapted %d epochs (%s start), loss %.3f -> %.3f; eval NLL theta %.2f, epoch 1 %.2f, "
-                    "last %.2f (%.0f s)", scenario.task_name, method, cfg.review.adapt_epochs, cfg.review.adapt_start,
-                    losses[0] if losses else float("nan"), losses[-1] if losses else float("nan"), *nlls, t2 - t1)
+                    "last %.2f; on %d demos outside M theta %s, adapted %s (%.0f s)", scenario.task_name, method,
+                    cfg.review.adapt_epochs, cfg.review.adapt_start, losses[0] if losses else float("nan"),
+                    losses[-1] if losses else float("nan"), *nlls, len(data.heldout_ids),
+                    _fmt(data.heldout_theta_nll), _fmt(heldout_nll), t2 - t1)
         source = save_policy_module(adapted, worker_meta(meta), scratch_dir)
         tests = run_episodes(
             source, scenario.suite, scenario.task, list(scenario.test_init_states), scenario.description, episode_config(cfg),
@@ -590,6 +633,9 @@ def adapt_and_test(
         theta_nll=nlls[0],
         adapt_nll_first_epoch=nlls[1],
         adapt_nll_last_epoch=nlls[2],
+        heldout_demo_ids=list(data.heldout_ids),
+        heldout_nll_theta=data.heldout_theta_nll,
+        heldout_nll_adapted=heldout_nll,
         edc_stats={d: [list(edc_summary(e)) for e in w.edcs] for d, w in weighting.items()},
         wall_s={
             "review_and_base_tests": data.wall_s,
@@ -638,6 +684,7 @@ def review_variants(
         with tempfile.TemporaryDirectory(prefix="rwla-review-") as scratch:
             data = collect_review(source, store, scenario, cfg, pool, progress, memory_ids=memory_ids)
             data.stats = feature_stats(base_policy, data.frames)
+            data.heldout_theta_nll = frames_nll(base_policy, data.heldout_frames)
             done: dict[str, ReviewResult] = {}
             return [adapt_and_test(base_policy, meta, data, v, pool, scratch, progress, done, carried_optimizer_state)
                     for v in variants]  # fmt: skip
@@ -718,18 +765,52 @@ def variant_configs(cfg: RunConfig, sweep: str) -> list[RunConfig]:
     raise ValidationError(f"unknown sweep {sweep!r}; known: {', '.join(SWEEPS)}")
 
 
-def variant_dir(run_dir: str | os.PathLike, result: ReviewResult, sweep: str) -> Path:
-    """Where a result goes: ``<run_dir>/review/<sweep>/<method>/e<epochs>_lo.._hi.._pad../seed<seed>``."""
-    tag = f"e{result.adapt_epochs}_lo{result.low_frac:.4f}_hi{result.high_frac:.4f}_pad{result.pad}"
-    if result.band_reference != "max":
-        tag += f"_{result.band_reference}"
-    if result.weighting == "rwla" and result.edc_features != PAPER_EDC_FEATURES:
-        tag += f"_{result.edc_features}"
-    if result.adapt_start != PAPER_ADAPT_START:
-        tag += f"_{result.adapt_start}"
-    if result.weight_norm != "mean":
-        tag += f"_{result.weight_norm}"
-    return Path(run_dir) / "review" / sweep / result.method / tag / f"seed{result.seed}"
+def variant_dir(run_dir: str | os.PathLike, result: ReviewResult | ReviewConfig, sweep: str,
+                method: str | None = None, seed: int | None = None) -> Path:  # fmt: skip
+    """Where a result goes: ``<run_dir>/review/<sweep>/<method>/e<epochs>_lo.._hi.._pad../seed<seed>``.
+
+    From a ``ReviewResult``, or from the ``ReviewConfig`` that will produce one (then ``method``
+    and ``seed`` are needed): both give the same directory."""
+    r = result
+    tag = f"e{r.adapt_epochs}_lo{r.low_frac:.4f}_hi{r.high_frac:.4f}_pad{r.pad}"
+    if r.band_reference != "max":
+        tag += f"_{r.band_reference}"
+    if r.weighting == "rwla" and r.edc_features != PAPER_EDC_FEATURES:
+        tag += f"_{r.edc_features}"
+    if r.adapt_start != PAPER_ADAPT_START:
+        tag += f"_{r.adapt_start}"
+    if r.weight_norm != "mean":
+        tag += f"_{r.weight_norm}"
+    if isinstance(r, ReviewResult):
+        method, seed = r.method, r.seed
+    elif method is None or seed is None:
+        raise ValidationError("variant_dir from a ReviewConfig needs the method and the seed")
+    return Path(run_dir) / "review" / sweep / str(method) / tag / f"seed{seed}"
+
+
+#: ReviewConfig fields a finished result must agree on to count as the same variant (``finished_results``).
+_RESULT_SETTINGS = ("weighting", "adapt_epochs", "low_frac", "high_frac", "pad", "band_reference", "edc_features",
+                    "weight_norm", "adapt_start", "retrieval_distance")
+
+
+def finished_results(run_dir: str | os.PathLike, variants: Sequence[RunConfig], meta: dict[str, Any], digest: str,
+                     scenario: Scenario, sweep: str) -> list[dict[str, Any]] | None:  # fmt: skip
+    """The result JSONs of every variant of ``scenario`` when all exist and were made from the
+    weights ``digest`` with these settings and test init states; None if any is missing or differs."""
+    found = []
+    for v in variants:
+        path = variant_dir(run_dir, v.review, sweep, method_names(meta, v)[1], v.seed) / f"{scenario.task_name}.json"
+        if not path.is_file():
+            return None
+        data = json.loads(path.read_text())
+        same = (data.get("start_digest") == digest and data.get("test_init_states") == list(scenario.test_init_states)
+                and data.get("review_init_states") == list(scenario.review_init_states)
+                and len(data.get("retrieved_ids") or []) == v.review.k
+                and all(data.get(name) == getattr(v.review, name) for name in _RESULT_SETTINGS))  # fmt: skip
+        if not same:
+            return None
+        found.append(data)
+    return found
 
 
 def run_optimizer_state(checkpoint: str | os.PathLike) -> dict[str, Any] | None:
@@ -833,8 +914,13 @@ def review_run(
     sweep: str = "none",
     progress: bool = True,
     episode_cache: bool = True,
+    skip_done: bool = False,
 ) -> list[ReviewResult]:
     """Review every task of ``cfg.tasks`` (or ``tasks``) as a deployment scenario; write the results.
+
+    ``skip_done``: leave out a scenario whose every variant already has its result, made from the
+    same weights and settings (``finished_results``), so a resumed sweep does not adapt again;
+    only the newly reviewed results are returned.
 
     Retrieval searches the reviewed run's own M when it recorded one (``retrieve_from_memory``).
     With ``episode_cache`` every finished episode is kept under ``<run_dir>/review/episodes``
@@ -851,9 +937,17 @@ def review_run(
         carried = run_optimizer_state(base_checkpoint)
     cache = review_episode_cache(cfg) if episode_cache else None
     results: list[ReviewResult] = []
+    theta_meta: tuple[dict[str, Any], str] | None = None
+    if skip_done and not isinstance(base_checkpoint, PolicySource):
+        theta, meta = load_policy(base_checkpoint)
+        theta_meta = (meta, param_digest(theta))
     with RolloutPool(cfg.review.n_workers, cache=cache) as pool:
         for task in task_ids:
             scenario = make_scenario(cfg.suite, task, cfg)
+            if theta_meta is not None and finished_results(cfg.run_dir, variants, *theta_meta, scenario, sweep):
+                logger.info("%s: every variant of sweep %r already reviewed from these weights; skipped",
+                            scenario.task_name, sweep)
+                continue
             for res in review_variants(base_checkpoint, store, scenario, cfg, variants, pool=pool, progress=progress,
                                        memory_ids=memory_ids, carried_optimizer_state=carried):  # fmt: skip
                 res.write(variant_dir(cfg.run_dir, res, sweep))
@@ -879,6 +973,9 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-episode-cache", action="store_true",
                         help="run every episode even if <run_dir>/review/episodes has it (default: reuse finished episodes)")
+    parser.add_argument("--skip-done", action="store_true",
+                        help="skip a scenario whose every variant already has its result from these weights and "
+                             "settings (a resumed sweep does not adapt again)")
     parser.set_defaults(func=_cli_review)
     return parser
 
@@ -893,7 +990,7 @@ def _cli_review(args: argparse.Namespace) -> int:
     torch.set_num_threads(cfg.train.num_threads)
     store = MemoryStore.open(args.store or cfg.store.uri, create=False)
     results = review_run(args.checkpoint, store, cfg, tasks=args.tasks, sweep=args.sweep, progress=not args.no_progress,
-                         episode_cache=not args.no_episode_cache)  # fmt: skip
+                         episode_cache=not args.no_episode_cache, skip_done=args.skip_done)  # fmt: skip
     for r in results:
         base = "n/a" if r.base_asr is None else f"{r.base_asr:.2f}"
         print(

@@ -87,7 +87,7 @@ for phase in $PHASES; do
     review)
         for s in $SEEDS; do
             log "review: seed $s, sweep powered"
-            $LL review "${P[@]}" --checkpoint "$RUNS/er/seed$s/checkpoints/stage_04.pt" --sweep powered --no-progress \
+            $LL review "${P[@]}" --checkpoint "$RUNS/er/seed$s/checkpoints/stage_04.pt" --sweep powered --no-progress --skip-done \
                 --set seed="$s" --set review.n_workers="$WORKERS" --set train.num_threads=2 \
                 2>&1 | sed '/WARNING/d' > "$LOGS/review_seed$s.log"
         done ;;

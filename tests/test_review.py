@@ -154,6 +154,7 @@ def test_variants_with_identical_weights_share_one_adaptation_and_its_tests(monk
         scenario=scenario, review_episodes=[failed], scene_emb=np.zeros(DIM, np.float32),
         lang_emb=np.zeros(384, np.float32), retrieved=[], frames=frames, retrieval_accuracy=1.0, gt_tasks={},
         demo_embs={"demo0": curve_far_from_the_demo(60), "demo1": curve_far_from_the_demo(45)},
+        heldout_ids=["demo0"], heldout_frames=synthetic_frames(lengths=(30,), seed=3), heldout_theta_nll=1.5,
     )  # fmt: skip
     calls: list[list[int]] = []
 
@@ -170,19 +171,22 @@ def test_variants_with_identical_weights_share_one_adaptation_and_its_tests(monk
     done: dict = {}
     meta = {"algorithm": "er"}
     first = adapt_and_test(theta, meta, data, rwla, None, str(tmp_path), False, done)
-    assert first.method == "ER-RWLA" and first.n_no_band == 2 and first.tests_shared_with is None
+    assert first.method == "ER-RWLA-low_lr" and first.n_no_band == 2 and first.tests_shared_with is None
     second = adapt_and_test(theta, meta, data, rula, None, str(tmp_path), False, done)
     # No band on any pair: RWLA's weights are RULA's uniform ones, so RULA reuses RWLA's tests.
-    assert second.method == "ER-RULA" and second.tests_shared_with == "ER-RWLA"
+    assert second.method == "ER-RULA-low_lr" and second.tests_shared_with == "ER-RWLA-low_lr"
     assert second.adapted_successes == first.adapted_successes and second.adapt_losses == first.adapt_losses
     assert len(calls) == 1
+    # The held-out NLL is the adapted copy's, shared with the adaptation; theta's is the data's.
+    assert (first.heldout_demo_ids, first.heldout_nll_theta) == (["demo0"], 1.5)
+    assert np.isfinite(first.heldout_nll_adapted) and second.heldout_nll_adapted == first.heldout_nll_adapted
     # The reused result is what a real adaptation gives (CPU training is deterministic for a seed).
     alone = adapt_and_test(theta, meta, data, rula, None, str(tmp_path), False, None)
     assert alone.tests_shared_with is None and alone.adapted_successes == first.adapted_successes
     assert alone.adapt_losses == first.adapt_losses
     # The range band finds a block on these curves: other weights, its own adaptation and tests.
     third = adapt_and_test(theta, meta, data, rwla_range, None, str(tmp_path), False, done)
-    assert third.method == "ER-RWLA-range" and third.n_no_band == 0 and third.tests_shared_with is None
+    assert third.method == "ER-RWLA-range-low_lr" and third.n_no_band == 0 and third.tests_shared_with is None
     assert len(calls) == 3
     assert not np.allclose(third.weights["demo0"], first.weights["demo0"])
 
@@ -299,7 +303,7 @@ def test_review_end_to_end_in_the_real_simulator(tmp_path):
         for demo_id, w in res.weights.items():
             assert w.mean() == pytest.approx(1.0, rel=1e-5) and w.max() <= cfg.review.clip_max + 1e-6
         assert res.wall_s["adaptation"] > 0
-    assert (rwla.method, rula.method) == ("ER-RWLA", "ER-RULA")
+    assert (rwla.method, rula.method) == ("ER-RWLA-low_lr", "ER-RULA-low_lr")
     for w in rula.weights.values():
         np.testing.assert_array_equal(w, 1.0)
     # Same rollouts and retrieval shared by the variants; the base tests too.
@@ -309,7 +313,7 @@ def test_review_end_to_end_in_the_real_simulator(tmp_path):
     # Results round-trip to disk for the report.
     path = rwla.write(tmp_path / "out")
     loaded = load_review_results(tmp_path / "out")
-    assert len(loaded) == 1 and loaded[0]["method"] == "ER-RWLA"
+    assert len(loaded) == 1 and loaded[0]["method"] == "ER-RWLA-low_lr"
     assert json.loads(path.read_text())["adapted_asr"] == rwla.adapted_asr
     with np.load(path.with_suffix(".npz")) as arrays:
         assert {f"weights/{d}" for d in rwla.weights} <= set(arrays.files)
@@ -360,16 +364,13 @@ def test_lora_starts_from_the_pretrained_function_and_trains_only_adapters_and_h
         torch.testing.assert_close(tuned2(batch).means, merge_lora(tuned2)(batch).means, rtol=1e-4, atol=1e-5)
 
 
-def test_retrieval_searches_the_reviewed_runs_memory(tmp_path):
-    from pipeline.errors import StoreError
-    from pipeline.retrieval import brute_force_top_k
-    from pipeline.review import retrieve_from_memory, run_memory_ids
+def six_demo_store(path, gt_tasks, rng, length: int = 5):
+    """A store of ``len(gt_tasks)`` random 5-frame demos of stage 0 with these ground-truth labels."""
     from store.memory import EncodedDemo, MemoryStore
 
-    rng = np.random.default_rng(0)
-    store = MemoryStore.open(str(tmp_path / "mem"))
-    for i in range(6):
-        t = 5
+    store = MemoryStore.open(str(path))
+    for i, gt in enumerate(gt_tasks):
+        t = length
         store.add_demo(EncodedDemo(
             content_hash=hashlib.sha256(str(i).encode()).hexdigest(), description="d",
             language_emb=rng.standard_normal(384).astype(np.float32),
@@ -377,8 +378,42 @@ def test_retrieval_searches_the_reviewed_runs_memory(tmp_path):
             eye_in_hand_emb=rng.standard_normal((t, DIM)).astype(np.float32),
             joint_states=np.zeros((t, 7)), gripper_states=np.zeros((t, 2)), ee_pos=np.zeros((t, 3)),
             ee_ori=np.zeros((t, 3)), actions=np.zeros((t, 7)), stage=0, source_file="f", source_demo=f"demo_{i}",
-            suite="libero_object", gt_task="libero_object/t", image_encoder_id="e", language_encoder_id="l",
+            suite="libero_object", gt_task=gt, image_encoder_id="e", language_encoder_id="l",
         ))  # fmt: skip
+    return store
+
+
+def test_heldout_demos_are_the_deployment_tasks_demos_outside_memory(tmp_path):
+    from pipeline.review import frames_nll, heldout_demo_ids
+
+    store = six_demo_store(tmp_path / "mem", ["libero_object/t", "libero_object/u"] * 3, np.random.default_rng(1))
+    ids = store.demo_ids()
+    labels = dict(zip(ids, store.gt_tasks_for_metrics(ids)))
+    of_t = sorted(d for d in ids if labels[d] == "libero_object/t")
+    # The run's M decides; the store's flags are another run's and are ignored then.
+    store.add_to_memory([d for d in ids if labels[d] == "libero_object/u"], n_per_stage=3)
+    assert heldout_demo_ids(store, of_t[:1], "libero_object/t") == of_t[1:]
+    assert heldout_demo_ids(store, None, "libero_object/t") == of_t  # flags: M holds only task u
+    assert heldout_demo_ids(store, ids, "libero_object/t") == []
+    assert heldout_demo_ids(store, None, "libero_object/nope") == []
+    # The NLL on them is dataset_nll over their windows, None without frames.
+    from pipeline.data import WindowDataset
+    from pipeline.train import dataset_nll
+
+    cfg = tiny_cfg()
+    policy = tiny_policy(cfg, dim=DIM)
+    frames = store.load_frames(of_t)
+    assert frames_nll(policy, frames) == dataset_nll(policy, WindowDataset.for_policy(frames, policy.cfg, None))
+    assert frames_nll(policy, None) is None
+
+
+def test_retrieval_searches_the_reviewed_runs_memory(tmp_path):
+    from pipeline.errors import StoreError
+    from pipeline.retrieval import brute_force_top_k
+    from pipeline.review import retrieve_from_memory, run_memory_ids
+
+    rng = np.random.default_rng(0)
+    store = six_demo_store(tmp_path / "mem", ["libero_object/t"] * 6, rng)
     ids = store.demo_ids()
     store.add_to_memory(ids[:3], n_per_stage=3)  # the store's flags: another run's M
     scene, lang = rng.standard_normal(DIM).astype(np.float32), rng.standard_normal(384).astype(np.float32)
@@ -506,7 +541,8 @@ def test_powered_and_start_sweeps_and_their_names_and_directories(tmp_path):
     arms = variant_configs(cfg, "powered")
     assert [(a.review.weighting, a.review.edc_features) for a in arms] == [
         ("rwla", "eye_in_hand"), ("rula", "eye_in_hand"), ("rwla", PAPER_EDC_FEATURES)]  # fmt: skip
-    assert [method_names({"algorithm": "er"}, a)[1] for a in arms] == ["ER-RWLA-eye_in_hand", "ER-RULA", "ER-RWLA"]
+    assert [method_names({"algorithm": "er"}, a)[1] for a in arms] == [
+        "ER-RWLA-eye_in_hand-low_lr", "ER-RULA-low_lr", "ER-RWLA-low_lr"]  # the default start is marked: not the paper's
     # With the paper's reading configured, the paper arm is the first one: not run twice.
     assert len(variant_configs(RunConfig(), "powered")) == 2
     starts = variant_configs(cfg, "start")
@@ -591,3 +627,65 @@ def test_retrieval_alphas_scale_each_term_over_the_runs_memory(tmp_path):
     assert scaled == pytest.approx(scale_aware_weights(keys, langs, 0.5, 1.0))
     assert scaled[1] / scaled[0] > 10  # the language term counts again next to distances ~10x larger
     assert retrieval_alphas(store, run_m[:1], "libero_goal", ReviewConfig()) == (0.5, 1.0)  # one demo: no spread
+
+
+def test_the_default_adaptation_start_refines_theta_instead_of_restarting():
+    """Issue 17: a fresh AdamW at lr 1e-4 throws a converged base off its own demos (every weight
+    moves by ~lr on the first step); the default start (lr ``adapt_low_lr``, docs/review.md) moves
+    no weight by more than that on its first step, the paper's ``fresh`` by ten times more."""
+    import dataclasses
+
+    from pipeline.config import ReviewConfig
+    from pipeline.review import adapt
+
+    assert ReviewConfig().adapt_start == "low_lr"
+    cfg = tiny_cfg()
+    cfg.train.batch_size = 64  # one step per epoch over the 23 windows
+    theta = tiny_policy(cfg, dim=DIM)
+    before = {k: v.clone() for k, v in theta.state_dict().items()}
+    weights = {"demo0": np.ones(14, np.float32), "demo1": np.ones(9, np.float32)}
+    moved = {}
+    for start in ("low_lr", "fresh"):
+        c = dataclasses.replace(cfg, review=dataclasses.replace(cfg.review, adapt_start=start))
+        out = adapt(theta, synthetic_frames(), weights, c, 1, seed=1)
+        assert len(out.step_losses) == 1
+        moved[start] = max(float((v - before[k]).abs().max()) for k, v in out.policy.state_dict().items()
+                           if v.is_floating_point())
+    assert 0 < moved["low_lr"] <= 1.05 * cfg.review.adapt_low_lr
+    assert moved["fresh"] > 5 * cfg.review.adapt_low_lr
+
+
+def test_finished_results_find_every_variants_json_from_the_same_weights_and_settings(tmp_path):
+    import dataclasses
+
+    from pipeline.review import finished_results, method_names, variant_dir
+
+    cfg = RunConfig(seed=21)
+    scenario = make_scenario("libero_object", 0, cfg)
+    arms = variant_configs(cfg, "rula")
+    meta = {"algorithm": "er"}
+    assert finished_results(tmp_path, arms, meta, "abc", scenario, "rula") is None
+    for arm in arms:
+        r = arm.review
+        res = ReviewResult(
+            method=method_names(meta, arm)[1], base_method="ER", seed=21, suite="libero_object", task=0,
+            task_name=scenario.task_name, description="d", weighting=r.weighting, adapt_epochs=r.adapt_epochs,
+            low_frac=r.low_frac, high_frac=r.high_frac, pad=r.pad, review_init_states=list(scenario.review_init_states),
+            review_successes=[], retrieved_ids=[f"d{i}" for i in range(r.k)], retrieved_distances=[],
+            retrieval_accuracy=1.0, n_failed_used=0, n_no_band=0, test_init_states=list(scenario.test_init_states),
+            adapted_successes=[], base_successes=None, adapted_asr=0.0, base_asr=None, start_digest="abc",
+            band_reference=r.band_reference, edc_features=r.edc_features, weight_norm=r.weight_norm,
+            adapt_start=r.adapt_start, retrieval_distance=r.retrieval_distance,
+        )  # fmt: skip
+        # the directory a config predicts is the one its result is written to
+        assert variant_dir(tmp_path, res, "rula") == variant_dir(tmp_path, r, "rula", res.method, 21)
+        res.write(variant_dir(tmp_path, res, "rula"))
+        if arm is arms[0]:
+            assert finished_results(tmp_path, arms, meta, "abc", scenario, "rula") is None  # RULA still missing
+    found = finished_results(tmp_path, arms, meta, "abc", scenario, "rula")
+    assert [d["weighting"] for d in found] == ["rwla", "rula"]
+    assert finished_results(tmp_path, arms, meta, "other weights", scenario, "rula") is None
+    changed = [dataclasses.replace(a, review=dataclasses.replace(a.review, retrieval_distance="paper")) for a in arms]
+    assert finished_results(tmp_path, changed, meta, "abc", scenario, "rula") is None
+    with pytest.raises(Exception, match="method and the seed"):
+        variant_dir(tmp_path, cfg.review, "rula")
