@@ -726,8 +726,9 @@ def variant_configs(cfg: RunConfig, sweep: str) -> list[RunConfig]:
 
     ``none``: ``cfg`` itself.  ``rula``: RWLA and RULA.  ``band``: RWLA, RULA and RWLA with the
     ``range`` band (``ER-RWLA-range``; for encoders whose curves never fall into the paper's band,
-    docs/review.md).  ``powered``: the issue-17 arms: RWLA as configured, RULA, and RWLA with
-    the paper's reading (raw agentview EDC, ``max`` band), deduplicated.  ``start``: RWLA under
+    docs/review.md).  ``powered``: the issue-17 arms: RWLA as configured, RULA, RWLA with
+    the paper's reading (raw agentview EDC, ``max`` band), and that with the paper's adaptation
+    start too (the paper's method as published), deduplicated.  ``start``: RWLA under
     every ``ADAPT_STARTS`` mode.  ``epochs``: RWLA and RULA x
     ``sweep_adapt_epochs`` (Table 2).  ``sensitivity``: ``low_frac``, ``high_frac`` and ``pad`` each
     varied over its sweep list with the others at their defaults (the appendix figure).
@@ -741,8 +742,9 @@ def variant_configs(cfg: RunConfig, sweep: str) -> list[RunConfig]:
         return [_with_review(cfg, weighting="rwla", band_reference="max"), _with_review(cfg, weighting="rula"),
                 _with_review(cfg, weighting="rwla", band_reference="range")]  # fmt: skip
     if sweep == "powered":
-        arms = [_with_review(cfg, weighting="rwla"), _with_review(cfg, weighting="rula"),
-                _with_review(cfg, weighting="rwla", edc_features=PAPER_EDC_FEATURES, band_reference="max")]  # fmt: skip
+        paper_band = dict(weighting="rwla", edc_features=PAPER_EDC_FEATURES, band_reference="max")
+        arms = [_with_review(cfg, weighting="rwla"), _with_review(cfg, weighting="rula"), _with_review(cfg, **paper_band),
+                _with_review(cfg, **paper_band, adapt_start=PAPER_ADAPT_START)]  # fmt: skip
         unique: list[RunConfig] = []
         for arm in arms:
             if all(arm.review != u.review for u in unique):

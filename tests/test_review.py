@@ -539,12 +539,13 @@ def test_powered_and_start_sweeps_and_their_names_and_directories(tmp_path):
     cfg = RunConfig()
     cfg.review = dataclasses.replace(cfg.review, edc_features="eye_in_hand")
     arms = variant_configs(cfg, "powered")
-    assert [(a.review.weighting, a.review.edc_features) for a in arms] == [
-        ("rwla", "eye_in_hand"), ("rula", "eye_in_hand"), ("rwla", PAPER_EDC_FEATURES)]  # fmt: skip
+    assert [(a.review.weighting, a.review.edc_features, a.review.adapt_start) for a in arms] == [
+        ("rwla", "eye_in_hand", "low_lr"), ("rula", "eye_in_hand", "low_lr"), ("rwla", PAPER_EDC_FEATURES, "low_lr"),
+        ("rwla", PAPER_EDC_FEATURES, "fresh")]  # fmt: skip
     assert [method_names({"algorithm": "er"}, a)[1] for a in arms] == [
-        "ER-RWLA-eye_in_hand-low_lr", "ER-RULA-low_lr", "ER-RWLA-low_lr"]  # the default start is marked: not the paper's
-    # With the paper's reading configured, the paper arm is the first one: not run twice.
-    assert len(variant_configs(RunConfig(), "powered")) == 2
+        "ER-RWLA-eye_in_hand-low_lr", "ER-RULA-low_lr", "ER-RWLA-low_lr", "ER-RWLA"]  # only the paper's method is unmarked
+    # With the paper's reading configured, the paper-band arm is the first one: not run twice.
+    assert len(variant_configs(RunConfig(), "powered")) == 3
     starts = variant_configs(cfg, "start")
     assert [v.review.adapt_start for v in starts] == ["fresh", "warmup", "low_lr", "prewarmed", "carried"]
     assert method_names({"algorithm": "er"}, starts[3])[1] == "ER-RWLA-eye_in_hand-prewarmed"
