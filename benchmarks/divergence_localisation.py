@@ -79,6 +79,8 @@ def summarise(pairs: list[dict], candidates: list[tuple[str, str]]) -> list[dict
         rows.append({
             "features": feat, "band_reference": ref, "n_failed_pairs": len(locs),
             "band_hits": sum(x["band"] for x in locs), "covered": sum(x["covered"] for x in locs),
+            # what a segment of the same lengths placed at random in each demo would cover
+            "chance_covered": float(sum(x.get("segment_frac", 0.0) for x in locs)),
             "median_abs_start_error": float(np.median(errors)) if errors else None,
             "n_success_pairs": len(succeeded),
             "success_pairs_with_band": sum(p["candidates"][key]["band"] for p in succeeded),
@@ -179,14 +181,14 @@ def main(argv: list[str] | None = None) -> int:
     n_failed = summary[0]["n_failed_pairs"] if summary else 0
     print(f"\n{len(pairs)} pairs; {n_failed} failed-rollout pairs with a true divergence frame; "
           f"{summary[0]['n_success_pairs'] if summary else 0} successful-rollout pairs")  # fmt: skip
-    print("| EDC features | band | band found (failed) | covers the divergence | median abs start error (frames) "
-          "| band on successful pairs | score |")
-    print("|---|---|---|---|---|---|---|")
+    print("| EDC features | band | band found (failed) | covers the divergence | by chance | median abs start error "
+          "(frames) | band on successful pairs | score |")
+    print("|---|---|---|---|---|---|---|---|")
     for r in sorted(summary, key=lambda r: -r["score"]):
         err = "-" if r["median_abs_start_error"] is None else f"{r['median_abs_start_error']:.0f}"
         print(f"| {r['features']} | {r['band_reference']} | {r['band_hits']}/{r['n_failed_pairs']} | "
-              f"{r['covered']}/{r['n_failed_pairs']} | {err} | {r['success_pairs_with_band']}/{r['n_success_pairs']} "
-              f"| {r['score']:+.2f} |")
+              f"{r['covered']}/{r['n_failed_pairs']} | {r['chance_covered']:.1f} | {err} | "
+              f"{r['success_pairs_with_band']}/{r['n_success_pairs']} | {r['score']:+.2f} |")
     return 0
 
 

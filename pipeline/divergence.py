@@ -143,6 +143,9 @@ class Localisation:
     band: bool  #: the band found a block
     covered: bool  #: the padded segment contains the true divergence frame
     start_error: int | None  #: (band block's first frame) - (true divergence frame); None without a band
+    #: share of the demo's frames inside the padded segment (0 without a band): the chance that the
+    #: segment covers a divergence frame drawn uniformly from the demo, the baseline for ``covered``
+    segment_frac: float = 0.0
 
 
 def localise(
@@ -153,7 +156,8 @@ def localise(
     if block is None:
         return Localisation(band=False, covered=False, start_error=None)
     start, stop = max(0, block[0] - pad), min(len(edc_smoothed), block[1] + pad)
-    return Localisation(band=True, covered=start <= divergence < stop, start_error=int(block[0] - divergence))
+    return Localisation(band=True, covered=start <= divergence < stop, start_error=int(block[0] - divergence),
+                        segment_frac=(stop - start) / len(edc_smoothed))
 
 
 __all__ = [

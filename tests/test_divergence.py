@@ -19,6 +19,7 @@ from pipeline.weighting import (
     edc_summary,
     embedding_distance_curve,
     embedding_distance_matrix,
+    separation_segment,
     smooth,
 )
 
@@ -104,10 +105,12 @@ def test_localise_scores_the_band_against_the_known_divergence_frame():
     loc = localise(edc, 40, r.low_frac, r.high_frac, r.pad)
     # The band is 1/8..1/3 of max (59): frames ~47..60, the padded segment reaches back over 40.
     assert loc.band and loc.covered and 5 <= loc.start_error <= 9
+    block = separation_segment(edc, r.low_frac, r.high_frac, 0, "max")
+    assert loc.segment_frac == pytest.approx((min(len(edc), block[1] + r.pad) - max(0, block[0] - r.pad)) / len(edc))
     far = localise(edc, 5, r.low_frac, r.high_frac, r.pad)
     assert far.band and not far.covered and far.start_error > 30
     flat = localise(np.ones(50), 10, r.low_frac, r.high_frac, r.pad)
-    assert flat == type(flat)(band=False, covered=False, start_error=None)
+    assert flat == type(flat)(band=False, covered=False, start_error=None, segment_frac=0.0)
     floor, peak, arg = edc_summary(edc)
     assert floor == pytest.approx(0.0, abs=1e-9) and peak == pytest.approx(edc.max()) and arg == int(edc.argmax())
 
@@ -164,7 +167,7 @@ def test_the_localisation_summary_scores_coverage_against_false_bands():
     spec = importlib.util.spec_from_file_location("divergence_localisation", path)
     bench = importlib.util.module_from_spec(spec)
     spec.loader.exec_module(bench)
-    hit = {"band": True, "covered": True, "start_error": 4}
+    hit = {"band": True, "covered": True, "start_error": 4, "segment_frac": 0.25}
     miss = {"band": False, "covered": False, "start_error": None}
     pairs = [
         {"rollout_success": False, "divergence": 40, "candidates": {"a/max": hit, "b/max": miss}},
@@ -175,3 +178,5 @@ def test_the_localisation_summary_scores_coverage_against_false_bands():
     a, b = bench.summarise(pairs, [("a", "max"), ("b", "max")])
     assert (a["n_failed_pairs"], a["covered"], a["median_abs_start_error"], a["success_pairs_with_band"]) == (2, 2, 6.0, 1)
     assert a["score"] == pytest.approx(1.0 - 1.0) and b["score"] == pytest.approx(0.5 - 0.0)
+    # chance: the segments' shares of their demos, summed over the counted failed pairs
+    assert a["chance_covered"] == pytest.approx(0.5) and b["chance_covered"] == pytest.approx(0.25)
