@@ -52,8 +52,8 @@ generator would otherwise mix a 2-demo smoke file into a 30-demo paper run).
 
 ``cpu_powered``  (the powered review experiment of issue 17, several hours on 2 cores)
     libero_object tasks 0-4 (five stages), 20 DART demos per task (init states 0-19), ER with 8
-    demos per stage in M, 5 epochs per stage (15 left ER at ~90-96 %, no room for a review;
-    docs/review.md), seeds 1, 21, 42; reviews with 5 review rollouts and
+    demos per stage in M, 3 epochs per stage (15 left ER at ~90-96 % and 5 at 60-92 % by seed:
+    little room for a review; docs/review.md), seeds 1, 21, 42; reviews with 5 review rollouts and
     20 test episodes per arm on the deployment init states 30-49 (paired).  5 tasks x 3 seeds x 20
     = 300 paired test episodes per arm, which bounds the 95 % half-width of the pooled paired
     difference at <= 7 points for up to ~38 % discordant pairs (the power calculation and the
