@@ -17,17 +17,18 @@ candidate finds a band where there is nothing to find.
 
     .venv/bin/python benchmarks/divergence_localisation.py --protocol cpu_powered --suite libero_object \\
         --checkpoints runs/cpu_powered/libero_object/er/seed{1,21,42}/checkpoints/stage_04.pt \\
-        --out results/cpu_powered/libero_object/divergence.json
+        --out results/cpu_powered/libero_object/divergence_summary.json
 
 Prints one table row per candidate, best first by score = (share of failed pairs whose padded
 segment covers the true divergence frame) - (share of successful pairs with a band), and writes
-every pair's numbers to ``--out`` (JSON).
+the summary to ``--out`` (JSON) and every pair's numbers beside it (``<out>_pairs.json.gz``).
 """
 
 from __future__ import annotations
 
 import argparse
 import dataclasses
+import gzip
 import json
 import os
 import sys
@@ -173,8 +174,13 @@ def main(argv: list[str] | None = None) -> int:
     summary = summarise(pairs, candidates)
     out = Path(args.out)
     out.parent.mkdir(parents=True, exist_ok=True)
+    pairs_path = out.with_name(f"{out.stem}_pairs.json.gz")
     payload = {"threshold_m": args.threshold, "review": dataclasses.asdict(cfg.review), "checkpoints": args.checkpoints,
-               "tasks": tasks, "summary": summary, "pairs": pairs}  # fmt: skip
+               "tasks": tasks, "summary": summary, "n_pairs": len(pairs), "pairs_in": pairs_path.name}  # fmt: skip
+    tmp = pairs_path.with_name(f".{pairs_path.name}.tmp")
+    with gzip.open(tmp, "wt") as f:  # every pair's numbers: ~2 MB as plain JSON, ~0.2 MB compressed
+        json.dump(pairs, f)
+    os.replace(tmp, pairs_path)
     tmp = out.with_name(f".{out.name}.tmp")
     tmp.write_text(json.dumps(payload, indent=1))
     os.replace(tmp, out)

@@ -234,9 +234,13 @@ class ReviewConfig:
     #: What the band fractions are of: "max" = the smoothed EDC's maximum (the paper), "range" =
     #: min + frac * (max - min), for encoders whose EDC never approaches 0 (docs/review.md).
     band_reference: str = "max"
-    #: What the EDM compares (``pipeline.weighting.EDC_FEATURES``): "agentview" = raw pooled
-    #: agentview embeddings (the paper names no camera; this is the reading it was run with here).
-    edc_features: str = "agentview"
+    #: What the EDM compares (``pipeline.weighting.EDC_FEATURES``).  The default differs from the
+    #: paper's reading ("agentview" = raw pooled agentview embeddings; the paper names no camera):
+    #: "agentview_rel" (each frame minus its episode's first frame) removes the render-to-render
+    #: offset that keeps the raw curve's floor above the band; on 329 real failed pairs its band
+    #: covered the true divergence frame 176 times against 39 by chance, the raw one 0 times
+    #: (docs/review.md, "divergence localisation").
+    edc_features: str = "agentview_rel"
     seg_bonus: float = 0.3
     clip_max: float = 2.0
     #: How a demo's clipped weights are normalised: "mean" = mean 1 per demo (every demo keeps the

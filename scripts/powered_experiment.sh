@@ -76,7 +76,7 @@ for phase in $PHASES; do
         log "localise: review rollouts of every scenario (cached for the review) + the divergence table"
         ckpts=(); for s in $SEEDS; do ckpts+=("$RUNS/er/seed$s/checkpoints/stage_04.pt"); done
         .venv/bin/python benchmarks/divergence_localisation.py "${P[@]}" --workers "$WORKERS" \
-            --checkpoints "${ckpts[@]}" --out results/cpu_powered/libero_object/divergence.json \
+            --checkpoints "${ckpts[@]}" --out results/cpu_powered/libero_object/divergence_summary.json \
             2>&1 | sed '/WARNING/d' | tee "$LOGS/localise.log" ;;
     adapt)
         log "adapt: every adaptation start on the reviews' retrieved demos (2 epochs, no rendering)"

@@ -146,6 +146,7 @@ def test_variants_with_identical_weights_share_one_adaptation_and_its_tests(monk
     cfg.train.batch_size = 8
     cfg.review.adapt_epochs = 2
     cfg.review.n_test_episodes = 3
+    cfg.review.edc_features = "agentview"  # the curves below are raw agentview ones
     theta = tiny_policy(cfg, dim=DIM)
     scenario = make_scenario("libero_object", 0, cfg)
     frames = synthetic_frames(lengths=(60, 45))  # longer than 2 x pad, or the padded block is all of a demo
@@ -545,7 +546,9 @@ def test_powered_and_start_sweeps_and_their_names_and_directories(tmp_path):
     assert [method_names({"algorithm": "er"}, a)[1] for a in arms] == [
         "ER-RWLA-eye_in_hand-low_lr", "ER-RULA-low_lr", "ER-RWLA-low_lr", "ER-RWLA"]  # only the paper's method is unmarked
     # With the paper's reading configured, the paper-band arm is the first one: not run twice.
-    assert len(variant_configs(RunConfig(), "powered")) == 3
+    paper_reading = RunConfig()
+    paper_reading.review = dataclasses.replace(paper_reading.review, edc_features=PAPER_EDC_FEATURES)
+    assert len(variant_configs(paper_reading, "powered")) == 3 and len(variant_configs(RunConfig(), "powered")) == 4
     starts = variant_configs(cfg, "start")
     assert [v.review.adapt_start for v in starts] == ["fresh", "warmup", "low_lr", "prewarmed", "carried"]
     assert method_names({"algorithm": "er"}, starts[3])[1] == "ER-RWLA-eye_in_hand-prewarmed"
