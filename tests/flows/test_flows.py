@@ -151,7 +151,7 @@ def test_review_flow_writes_results_and_report(trained):
     root, files, overrides, out = trained
     result = review_flow(suite=SUITE, protocol="smoke", overrides=overrides, tasks=[0], task_runner="inline")
     (row,) = result["results"]
-    assert row["task"] == 0 and row["method"] == "ER-RWLA-low_lr"
+    assert row["task"] == 0 and row["method"] == "ER-RWLA-agentview_rel-low_lr"
     assert len(row["adapted_successes"]) == 1 and row["base_successes"] is not None
     assert Path(row["result_dir"], f"{row['task_name']}.json").is_file()
     report = Path(result["report_files"][0])
