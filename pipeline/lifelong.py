@@ -34,14 +34,8 @@ import torch
 from tqdm.auto import tqdm
 
 from models.policy import NORMALIZED_INPUTS, BCTransformerPolicy
-from pipeline.algos import Algorithm, make_algorithm
-from pipeline.checkpoint import (
-    architecture_diff,
-    build_policy,
-    load_checkpoint,
-    load_policy_state,
-    save_checkpoint,
-)
+from pipeline.algos import ALGORITHMS, Algorithm, make_algorithm
+from pipeline.checkpoint import architecture_diff, load_checkpoint, load_policy, load_policy_state, save_checkpoint
 from pipeline.config import RunConfig, TrainConfig
 from pipeline.data import WindowDataset
 from pipeline.errors import CheckpointError, StoreError
@@ -236,8 +230,6 @@ def run_lifelong(
     ``<run_dir>/checkpoints/resume.pt`` if it exists (CheckpointError if it was made by another
     config); otherwise start fresh.
     """
-    from pipeline.algos import ALGORITHMS
-
     torch.set_num_threads(cfg.train.num_threads)
     run_dir = Path(cfg.run_dir)
     ckpt_dir = run_dir / "checkpoints"
@@ -382,8 +374,6 @@ def evaluate_stage_checkpoints(run_dir: str | Path, evaluator: Evaluator) -> lis
     ``<run_dir>/success_matrix.json`` (training's ``eval_log`` is kept) and are returned.  With an
     episode-caching evaluator a rerun only plays the missing episodes.
     """
-    from pipeline.algos import ALGORITHMS
-
     run_dir = Path(run_dir)
     matrix_path = run_dir / "success_matrix.json"
     if not matrix_path.is_file():
@@ -395,14 +385,10 @@ def evaluate_stage_checkpoints(run_dir: str | Path, evaluator: Evaluator) -> lis
         raise CheckpointError(f"{run_dir / 'checkpoints'} has no stage_XX.pt checkpoints")
     rows: list[list[float | None]] = []
     for position, path in enumerate(paths):
-        payload = load_checkpoint(path)
-        algorithm_cls = ALGORITHMS.get(payload["algorithm"])
-        policy = build_policy(payload["architecture"])
-        load_policy_state(policy, payload, source=f"checkpoint {path}")
-        algorithm = make_algorithm(payload["algorithm"], policy, TrainConfig())
-        algorithm.load_state_dict(payload["algorithm_state"])
-        meta = {k: v for k, v in payload.items() if k not in ("policy_state", "algorithm_state")}
-        seen = list(range(len(tasks))) if algorithm_cls.joint_training else list(range(position + 1))
+        policy, meta = load_policy(path)
+        algorithm = make_algorithm(meta["algorithm"], policy, TrainConfig())
+        algorithm.load_state_dict(meta.pop("algorithm_state"))
+        seen = list(range(len(tasks))) if algorithm.joint_training else list(range(position + 1))
         success = evaluate_seen(evaluator, algorithm, seen, tasks, {**meta, "stage": position})
         logger.info("%s %s: success %s", run_dir, path.name, {tasks[p]: round(v, 3) for p, v in success.items()})
         rows.append([success.get(p) for p in range(len(tasks))])
@@ -434,7 +420,6 @@ def _check_resumable(state: dict[str, Any], cfg: RunConfig, stages: list[int], p
 
 def add_cli(subparsers) -> argparse.ArgumentParser:
     """``lifelong train``: the lifelong phase for one suite / algorithm / seed."""
-    from pipeline.algos import ALGORITHMS
     from pipeline.protocols import add_config_arguments, add_store_argument
 
     parser = subparsers.add_parser(

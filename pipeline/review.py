@@ -46,9 +46,11 @@ from pathlib import Path
 from typing import Any, Iterator, Sequence
 
 import numpy as np
+import torch
 
 from pipeline.checkpoint import load_checkpoint, load_policy, param_digest
 from pipeline.config import ADAPT_STARTS, ReviewConfig, RunConfig
+from pipeline.data import WindowDataset
 from pipeline.errors import StoreError, ValidationError
 from pipeline.retrieval import brute_force_top_k, gt_task_label, retrieval_accuracy, scale_aware_weights
 from pipeline.rollout import (
@@ -64,6 +66,7 @@ from pipeline.rollout import (
     success_rate,
     worker_meta,
 )
+from pipeline.train import dataset_nll, prewarm_moments, train_epochs
 from pipeline.weighting import WeightingResult, demo_weighting, edc_features, edc_summary, embedding_distance_matrix
 
 #: One INFO line per phase of a scenario (rollouts, retrieval, weighting, adaptation, tests), so a
@@ -338,11 +341,6 @@ def adapt(
     says (``adaptation_train_config``; "prewarmed" fills Adam's moments first, "carried" needs
     ``carried_optimizer_state``, the lifelong run's).  ``base_policy`` is left untouched.
     """
-    import torch
-
-    from pipeline.data import WindowDataset
-    from pipeline.train import dataset_nll, prewarm_moments, train_epochs
-
     start = cfg.review.adapt_start
     train_cfg = adaptation_train_config(cfg)
     adapted = copy.deepcopy(base_policy)
@@ -454,9 +452,6 @@ def heldout_demo_ids(store, memory_ids: Sequence[str] | None, task_label: str) -
 
 def frames_nll(policy, frames) -> float | None:
     """The policy's unweighted eval-mode NLL over ``frames`` (None when there are none)."""
-    from pipeline.data import WindowDataset
-    from pipeline.train import dataset_nll
-
     if frames is None:
         return None
     return dataset_nll(policy, WindowDataset.for_policy(frames, policy.cfg, None))
@@ -488,10 +483,11 @@ def collect_review(
     frames = store.load_frames(ids)
     cams = per_demo_cameras(frames, ids)
     gt = gt_tasks_of(store, ids)
-    accuracy = retrieval_accuracy([gt[d] for d in ids], gt_task_label(scenario.suite, scenario.task_name))
+    task_label = gt_task_label(scenario.suite, scenario.task_name)
+    accuracy = retrieval_accuracy([gt[d] for d in ids], task_label)
     logger.info("%s: retrieved %d demos from M (%s), retrieval accuracy %.2f", scenario.task_name, len(ids),
                 retrieval_path, accuracy)
-    heldout = heldout_demo_ids(store, memory_ids, gt_task_label(scenario.suite, scenario.task_name))
+    heldout = heldout_demo_ids(store, memory_ids, task_label)
     base_tests = None
     if cfg.review.test_base:
         t0 = time.perf_counter()
@@ -983,8 +979,6 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
 
 
 def _cli_review(args: argparse.Namespace) -> int:
-    import torch
-
     from pipeline.protocols import config_from_args
     from store.memory import MemoryStore
 
