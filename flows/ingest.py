@@ -32,6 +32,14 @@ def ingest_stage(cfg: dict[str, Any], path: str, stage: int) -> dict[str, Any]:
     return report_dict(report)
 
 
+@task(name="validate-demo-files")
+def validate_files(paths: list[str]) -> dict[str, int]:
+    """Read and validate every demo of every file before any is encoded: one bad file writes nothing."""
+    from pipeline.ingest import validate_demo_files
+
+    return validate_demo_files(paths)
+
+
 @task(name="memory-stats", tags=["store"])
 def memory_stats(store_uri: str) -> dict[str, Any]:
     from store.memory import MemoryStore
@@ -51,6 +59,8 @@ def ingest_flow(
     cfg = flow_config(suite, protocol, overrides)
     files = list(paths) if paths is not None else generated_demo_files(cfg)
     logger.info("ingesting %d demo file(s) into %s", len(files), cfg.store.uri)
+    counts = validate_files(files)
+    logger.info("validated %d demos in %d file(s)", sum(counts.values()), len(files))
     progress = Progress(len(files), f"ingest into {cfg.store.uri}")
     reports = []
     for stage, path in enumerate(files):

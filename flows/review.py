@@ -40,23 +40,32 @@ SUMMARY_COLUMNS = ("task", "task_name", "method", "base_method", "seed", "base_a
 
 
 @task(name="review-scenario", tags=["sim", "review"], **SIM_RETRIES)
-def review_scenario_task(checkpoint: str, cfg: dict[str, Any], task_index: int, sweep: str) -> list[dict[str, Any]]:
-    """Review one scenario; returns the JSON summaries of its results (one per variant)."""
+def review_scenario_task(checkpoint: str, cfg: dict[str, Any], task_index: int, sweep: str,
+                         resume: bool = True) -> list[dict[str, Any]]:
+    """Review one scenario; returns the JSON summaries of its results (one per variant).
+
+    ``resume``: a scenario whose every variant already has its result from these weights and
+    settings (a killed flow run's finished work) is not reviewed again; its results are read back
+    (``"resumed": True``).  Episodes of an unfinished scenario come from the episode cache.
+    """
     exit_with_parent()  # in a process-runner worker: do not outlive a killed flow
     import torch
 
-    from pipeline.review import review_run, variant_dir
+    from pipeline.review import review_run, scenario_results, variant_dir
     from store.memory import MemoryStore
 
     run_cfg = cfg_of(cfg)
     torch.set_num_threads(run_cfg.train.num_threads)
     store = MemoryStore.open(run_cfg.store.uri, create=False)
     with forward_logs():  # no progress bars in a worker: one log line per review phase instead
-        results = review_run(checkpoint, store, run_cfg, tasks=[task_index], sweep=sweep, progress=False)
-    return [
-        json_safe({**r.summary(), "result_dir": str(variant_dir(run_cfg.run_dir, r, sweep)), "worker": worker_name()})
-        for r in results
-    ]
+        results = review_run(checkpoint, store, run_cfg, tasks=[task_index], sweep=sweep, progress=False,
+                             skip_done=resume)
+    rows = [{**r.summary(), "result_dir": str(variant_dir(run_cfg.run_dir, r, sweep)), "resumed": False}
+            for r in results]
+    if not results:  # skipped by review_run: every variant was finished before this run
+        rows = [{**data, "result_dir": str(path.parent), "resumed": True}
+                for path, data in scenario_results(checkpoint, run_cfg, task_index, sweep) or []]
+    return [json_safe({**row, "worker": worker_name()}) for row in rows]
 
 
 def resolve_checkpoint(cfg, algorithm: str, seed: int, checkpoint: str | None) -> tuple[str, str]:
@@ -84,10 +93,10 @@ def base_for_review(
 
 @flow(name="review-scenarios")
 def review_scenarios(checkpoint: str, cfg: dict[str, Any], tasks: list[int], sweep: str,
-                     inline: bool = False) -> list[dict[str, Any]]:
+                     inline: bool = False, resume: bool = True) -> list[dict[str, Any]]:
     """Map ``review_scenario_task`` over ``tasks`` on this subflow's task runner (or inline)."""
     progress = Progress(len(tasks), f"review of {len(tasks)} scenario(s)")
-    rows = run_mapped(review_scenario_task, [(checkpoint, cfg, t, sweep) for t in tasks], inline, progress,
+    rows = run_mapped(review_scenario_task, [(checkpoint, cfg, t, sweep, resume) for t in tasks], inline, progress,
                       names=[f"review-task-{t}" for t in tasks])
     return [row for per_task in rows for row in per_task]
 
@@ -105,8 +114,13 @@ def review_flow(
     task_runner: str = "process",
     max_workers: int | None = None,
     dask_address: str | None = None,
+    resume: bool = True,
 ) -> dict[str, Any]:
     """Review + test ``tasks`` (default: the protocol's) of ``suite`` with a base checkpoint.
+
+    ``resume`` (default): re-running a killed flow run with the same parameters skips the scenarios
+    it finished (their results are read back) and reuses the finished episodes of the others;
+    ``resume=False`` reviews every scenario again (episodes still come from the cache).
 
     ``checkpoint=None`` uses the base checkpoint the lifelong flow recorded for
     (protocol, suite, algorithm, seed).  ``sweep``: one of ``pipeline.review.SWEEPS`` (none / rula / band / powered / start / epochs / sensitivity).
@@ -121,7 +135,11 @@ def review_flow(
         cfg.review.n_workers = 1
     logger.info("reviewing %s scenarios %s with %s (%s)", suite, scenario_tasks, ckpt, task_runner)
     mapper = on_runner(review_scenarios, runner)
-    rows = mapper(ckpt, cfg.to_dict(), scenario_tasks, sweep, inline=runner is None)
+    rows = mapper(ckpt, cfg.to_dict(), scenario_tasks, sweep, inline=runner is None, resume=resume)
+    resumed = sorted({r["task"] for r in rows if r.get("resumed")})
+    if resumed:
+        logger.info("scenarios %s were finished by an earlier run with these weights and settings: read back, "
+                    "not reviewed again", resumed)
     table = [{c: r.get(c) for c in SUMMARY_COLUMNS} for r in rows]
     report_files = write_report_files(run_dir, cfg)
     key = f"review-{suite}-{protocol}-seed{seed}"

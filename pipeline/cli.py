@@ -33,7 +33,7 @@ import logging
 import sys
 from typing import Sequence
 
-from pipeline.errors import LifelongError
+from pipeline.errors import LifelongError, one_line
 from pipeline.logs import logs_to
 
 #: Modules that contribute commands, in the order ``--help`` lists them.
@@ -77,6 +77,8 @@ def build_parser(modules: Sequence[str] = COMMAND_MODULES) -> tuple[argparse.Arg
         description="Lifelong robot learning with RWLA on LIBERO: generate demos, ingest them into the "
         "memory, train lifelong, review deployment scenarios, report, inspect the memory.",
     )
+    parser.add_argument("--debug", action="store_true",
+                        help="on an error, show the full traceback instead of the one-line message")
     subparsers = parser.add_subparsers(dest="command", metavar="COMMAND")
     missing: list[str] = []
     for name in modules:
@@ -117,9 +119,19 @@ def main(argv: Sequence[str] | None = None) -> int:
     try:
         with logs:
             status = func(args)
-    except LifelongError as exc:
-        # Our own errors name the offending thing; a traceback adds nothing for the user.
-        print(f"lifelong {args.command}: error: {exc}", file=sys.stderr)
+    except KeyboardInterrupt:
+        print(f"lifelong {args.command}: interrupted", file=sys.stderr)
+        return 130
+    except Exception as exc:
+        if args.debug:
+            raise
+        # Our own errors name the offending thing; a traceback adds nothing for the user.  Any
+        # other error is still one line, with its type, and --debug shows where it came from.
+        if isinstance(exc, LifelongError):
+            message = one_line(exc)
+        else:
+            message = f"{type(exc).__name__}: {one_line(exc)} (lifelong --debug {args.command} ... shows the traceback)"
+        print(f"lifelong {args.command}: error: {message}", file=sys.stderr)
         return 1
     return 0 if status is None else int(status)
 

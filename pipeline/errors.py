@@ -50,3 +50,19 @@ class CheckpointError(LifelongError):
 
 class ReadOnlyViolation(LifelongError):
     """A SQL statement tried to modify data or touch files."""
+
+
+class IngestError(StoreError):
+    """An ingest call failed after validation; the message says what was committed before it."""
+
+
+class SqlError(LifelongError):
+    """A read-only SQL query parsed but failed when DuckDB bound or ran it (unknown column, bad cast)."""
+
+
+def one_line(text: object) -> str:
+    """``text`` on one line: its lines joined by " | ", blank lines and surrounding space dropped.
+
+    DuckDB and other libraries put context on extra lines (``LINE 1: ...``); a CLI error is one line.
+    """
+    return " | ".join(line.strip() for line in str(text).splitlines() if line.strip())

@@ -16,15 +16,17 @@ from __future__ import annotations
 import argparse
 import hashlib
 import os
+import shutil
 import time
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass, field
+from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
-from pipeline.errors import EncoderMismatchError, ValidationError
+from pipeline.errors import EncoderMismatchError, IngestError, ValidationError, one_line
 from pipeline.retrieval import gt_task_label
 
 if TYPE_CHECKING:
@@ -167,6 +169,15 @@ def _iter_demos(path: str):
     return iter_demo_file(path)
 
 
+def validate_demo_files(paths: Sequence[str | os.PathLike]) -> dict[str, int]:
+    """Read and validate every demo of every file; the number of demos per file, in order.
+
+    Raises the first bad file's error (``DemoFileError`` / ``ValidationError``, naming the file)
+    before anything is encoded or written, so a caller can refuse a whole call on one bad demo.
+    """
+    return {str(path): sum(1 for _ in _iter_demos(str(path))) for path in paths}
+
+
 def ingest_demo_files(
     paths: Sequence[str | os.PathLike],
     store: "MemoryStore",
@@ -202,7 +213,7 @@ def ingest_demo_files(
     # Every demo of every file is read and validated before anything is encoded or written: a bad
     # demo anywhere in the input (truncated file, NaN actions, missing key) must write nothing,
     # not the write batches of valid demos before it.
-    total = sum(1 for path in paths for _ in _iter_demos(str(path)))  # reading validates each demo
+    total = sum(validate_demo_files(paths).values())
     present = store.content_hashes()
     bar = tqdm(total=total, desc=f"ingest stage {stage}", unit="demo", disable=not progress)
     pending: list["EncodedDemo"] = []
@@ -282,6 +293,21 @@ def paraphraser_from_config(cfg: "RunConfig") -> Any:
     return get_paraphraser(name, **kwargs)
 
 
+def encoders_from_config(cfg: "RunConfig", image_encoder: Any = None, language_encoder: Any = None) -> tuple[Any, Any]:
+    """The given encoders, or for each one not given the one the run's EncoderConfig names."""
+    from models.encoders import get_image_encoder, get_language_encoder
+
+    if image_encoder is None:
+        image_encoder = get_image_encoder(
+            cfg.encoder.image_encoder, checkpoint=cfg.encoder.image_checkpoint,
+            num_threads=cfg.encoder.num_threads, batch_size=cfg.encoder.batch_size)
+    if language_encoder is None:
+        language_encoder = get_language_encoder(
+            cfg.encoder.language_encoder, num_threads=cfg.encoder.num_threads,
+            batch_size=cfg.encoder.batch_size)
+    return image_encoder, language_encoder
+
+
 def ingest_from_config(
     paths: Sequence[str | os.PathLike],
     cfg: "RunConfig",
@@ -293,22 +319,58 @@ def ingest_from_config(
     language_encoder: Any = None,
 ) -> IngestReport:
     """``ingest_demo_files`` with the store, encoders and paraphraser of a RunConfig."""
-    from models.encoders import get_image_encoder, get_language_encoder
     from store.memory import MemoryStore
 
     if store is None:
         store = MemoryStore.from_config(cfg.store)
-    if image_encoder is None:
-        image_encoder = get_image_encoder(
-            cfg.encoder.image_encoder, checkpoint=cfg.encoder.image_checkpoint,
-            num_threads=cfg.encoder.num_threads, batch_size=cfg.encoder.batch_size)
-    if language_encoder is None:
-        language_encoder = get_language_encoder(
-            cfg.encoder.language_encoder, num_threads=cfg.encoder.num_threads,
-            batch_size=cfg.encoder.batch_size)
+    image_encoder, language_encoder = encoders_from_config(cfg, image_encoder, language_encoder)
     return ingest_demo_files(paths, store, image_encoder, language_encoder, stage=stage,
                              seed=cfg.store.description_seed, paraphraser=paraphraser_from_config(cfg),
                              progress=progress)
+
+
+def ingest_files_as_stages(
+    paths: Sequence[str | os.PathLike],
+    stages: Sequence[int],
+    cfg: "RunConfig",
+    *,
+    progress: bool = True,
+    image_encoder: Any = None,
+    language_encoder: Any = None,
+) -> list[IngestReport]:
+    """Ingest ``paths[i]`` as arrival ``stages[i]`` into the run's store; one report per file.
+
+    Every demo of every file is validated before the store is opened, so one bad file writes
+    nothing and creates no store.  A failure while encoding or writing (after validation) raises
+    ``IngestError`` naming the failing file and what was committed before it: the reports of the
+    earlier files, plus any whole write batches of the failing file (a re-run skips them by content
+    hash).  A store this call created and left without a committed demo is removed again.
+    The encoders (default: the config's) are built once for all files.
+    """
+    from store.memory import MemoryStore
+
+    if len(paths) != len(stages):
+        raise ValidationError(f"{len(paths)} file(s) but {len(stages)} stage(s)")
+    validate_demo_files(paths)
+    image_encoder, language_encoder = encoders_from_config(cfg, image_encoder, language_encoder)
+    uri = cfg.store.uri
+    created = "://" not in uri and not Path(uri).exists()
+    store = MemoryStore.from_config(cfg.store)
+    reports: list[IngestReport] = []
+    for path, stage in zip(paths, stages):
+        try:
+            reports.append(ingest_from_config([path], cfg, stage=stage, store=store, progress=progress,
+                                              image_encoder=image_encoder, language_encoder=language_encoder))
+        except Exception as err:
+            if created and store.stats()["demos"] == 0:
+                shutil.rmtree(uri, ignore_errors=True)
+            done = "; ".join(f"{r.files[0]} (stage {r.stage}): {r.demos_added} demos added" for r in reports)
+            raise IngestError(
+                f"ingest of {path} (stage {stage}) failed: {type(err).__name__}: {one_line(err)}. "
+                + (f"Committed before it: {done}" if reports else "No earlier file was committed")
+                + "; whole write batches of the failing file stay committed and a re-run skips them"
+            ) from err
+    return reports
 
 
 # ---------------------------------------------------------------------------------------------
@@ -338,17 +400,15 @@ def add_cli(subparsers: Any) -> argparse.ArgumentParser:
 
 def run_ingest_cli(args: argparse.Namespace) -> int:
     from pipeline.protocols import config_from_args
-    from store.memory import MemoryStore
 
     cfg = config_from_args(args)
     if args.store:
         cfg.store.uri = args.store
-    store = MemoryStore.from_config(cfg.store)
-    for i, path in enumerate(args.files):
-        stage = args.stage if args.stage is not None else args.first_stage + i
-        report = ingest_from_config([path], cfg, stage=stage, store=store)
+    stages = [args.stage if args.stage is not None else args.first_stage + i for i in range(len(args.files))]
+    for report in ingest_files_as_stages(args.files, stages, cfg):
         print(report.summary())
     from store.cli import format_stats
+    from store.memory import MemoryStore
 
-    print(format_stats(store.stats()))
+    print(format_stats(MemoryStore.from_config(cfg.store, create=False).stats()))
     return 0

@@ -792,9 +792,10 @@ _RESULT_SETTINGS = ("weighting", "adapt_epochs", "low_frac", "high_frac", "pad",
 
 
 def finished_results(run_dir: str | os.PathLike, variants: Sequence[RunConfig], meta: dict[str, Any], digest: str,
-                     scenario: Scenario, sweep: str) -> list[dict[str, Any]] | None:  # fmt: skip
-    """The result JSONs of every variant of ``scenario`` when all exist and were made from the
-    weights ``digest`` with these settings and test init states; None if any is missing or differs."""
+                     scenario: Scenario, sweep: str) -> list[tuple[Path, dict[str, Any]]] | None:  # fmt: skip
+    """(path, summary) of the result JSON of every variant of ``scenario`` when all exist and were
+    made from the weights ``digest`` with these settings and test init states; None if any is
+    missing or differs."""
     found = []
     for v in variants:
         path = variant_dir(run_dir, v.review, sweep, method_names(meta, v)[1], v.seed) / f"{scenario.task_name}.json"
@@ -807,8 +808,18 @@ def finished_results(run_dir: str | os.PathLike, variants: Sequence[RunConfig], 
                 and all(data.get(name) == getattr(v.review, name) for name in _RESULT_SETTINGS))  # fmt: skip
         if not same:
             return None
-        found.append(data)
+        found.append((path, data))
     return found
+
+
+def scenario_results(base_checkpoint: str | os.PathLike, cfg: RunConfig, task: int,
+                     sweep: str = "none") -> list[tuple[Path, dict[str, Any]]] | None:  # fmt: skip
+    """``finished_results`` of one scenario (task index ``task``) of a review of ``base_checkpoint``
+    under ``cfg.run_dir``: what ``review_run(skip_done=True)`` skips, for a caller that still
+    reports it (the review flow's resumed runs)."""
+    theta, meta = load_policy(base_checkpoint)
+    return finished_results(cfg.run_dir, variant_configs(cfg, sweep), meta, param_digest(theta),
+                            make_scenario(cfg.suite, task, cfg), sweep)
 
 
 def run_optimizer_state(checkpoint: str | os.PathLike) -> dict[str, Any] | None:

@@ -28,7 +28,7 @@ import duckdb
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from pipeline.errors import ReadOnlyViolation, ValidationError
+from pipeline.errors import ReadOnlyViolation, SqlError, ValidationError, one_line
 from store.schema import DEMOS_TABLE, FRAMES_TABLE
 
 if TYPE_CHECKING:
@@ -84,7 +84,7 @@ def check_read_only(query: str) -> dict:
     try:
         statements = duckdb.extract_statements(query)
     except duckdb.Error as err:
-        raise ValidationError(f"SQL does not parse: {err}") from None
+        raise ValidationError(f"SQL does not parse: {one_line(err)}") from None
     if len(statements) != 1:
         raise ReadOnlyViolation(f"exactly one SQL statement is allowed; got {len(statements)}")
     try:
@@ -147,13 +147,16 @@ def run_sql_arrow(store: "MemoryStore", query: str) -> pa.Table:
     """Run a read-only query over the store's tables; the result as an Arrow table."""
     refs = check_read_only(query)
     try:
-        return _execute(store, query, refs["tables"], refs["columns"])
-    except duckdb.BinderException:
-        if refs["columns"] is None:
-            raise
-        # The column projection missed a reference the syntax tree spells differently: run on
-        # whole tables (slower, same result).
-        return _execute(store, query, refs["tables"], None)
+        try:
+            return _execute(store, query, refs["tables"], refs["columns"])
+        except duckdb.BinderException:
+            if refs["columns"] is None:
+                raise
+            # The column projection missed a reference the syntax tree spells differently: run on
+            # whole tables (slower, same result).
+            return _execute(store, query, refs["tables"], None)
+    except duckdb.Error as err:  # binds or runs badly: unknown column, failed cast, division by zero
+        raise SqlError(f"SQL error: {one_line(err)}") from None
 
 
 def committed_snapshot(store: "MemoryStore", wanted: dict[str, list[str] | None]) -> dict[str, pa.Table]:

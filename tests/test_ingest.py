@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 
 from pipeline.demos_hdf5 import read_demo_file, write_demo_file
-from pipeline.errors import EncoderMismatchError, ValidationError
-from pipeline.ingest import arrival_stream, demo_content_hash, ingest_demo_files
+from pipeline.errors import DemoFileError, EncoderMismatchError, IngestError, ValidationError
+from pipeline.ingest import arrival_stream, demo_content_hash, ingest_demo_files, ingest_files_as_stages
 from store.memory import MemoryStore
 from test_demos import SUITE, TASK_NAME, make_demo, write_official_libero_file
 
@@ -156,3 +156,58 @@ def test_content_hash():
     images = demo.agentview_rgb.copy()
     images[0, 0, 0, 0] ^= 1
     assert demo_content_hash(dataclasses.replace(demo, agentview_rgb=images)) != h
+
+
+def _run_config(tmp_path):
+    from pipeline.protocols import get_protocol
+
+    cfg = get_protocol("smoke", SUITE)
+    cfg.store.uri = str(tmp_path / "memory")
+    return cfg
+
+
+def test_a_bad_file_anywhere_in_a_multi_file_ingest_writes_nothing_and_creates_no_store(tmp_path, encoders):
+    soup_file, cheese_file = _files(tmp_path)
+    bad = tmp_path / "bad.hdf5"
+    bad.write_bytes(b"not an hdf5 file")
+    cfg = _run_config(tmp_path)
+    run = dict(progress=False, image_encoder=encoders[0], language_encoder=encoders[1])
+    with pytest.raises(DemoFileError, match="bad.hdf5"):
+        ingest_files_as_stages([soup_file, bad], [0, 1], cfg, **run)
+    assert not (tmp_path / "memory").exists()
+    reports = ingest_files_as_stages([soup_file, cheese_file], [0, 1], cfg, **run)
+    assert [(r.stage, r.demos_added) for r in reports] == [(0, 3), (1, 3)]
+    with pytest.raises(DemoFileError, match="bad.hdf5"):
+        ingest_files_as_stages([cheese_file, bad], [2, 3], cfg, **run)
+    assert MemoryStore.open(cfg.store.uri, create=False).stats()["demos_per_stage"] == {0: 3, 1: 3}
+
+
+def test_a_failure_after_validation_says_what_was_committed(tmp_path, encoders):
+    soup_file, cheese_file = _files(tmp_path)
+    cfg = _run_config(tmp_path)
+    # Calls 1-6 encode the soup file's 3 demos (two cameras each); call 9 is the second cheese demo.
+    corrupt = CountingEncoder(encoders[0], corrupt_call=9)
+    with pytest.raises(IngestError, match=r"cheese.*stage 1.*NaN.*Committed before it: .*soup.*stage 0\): 3 demos added"):
+        ingest_files_as_stages([soup_file, cheese_file], [0, 1], cfg, progress=False,
+                               image_encoder=corrupt, language_encoder=encoders[1])
+    assert MemoryStore.open(cfg.store.uri, create=False).stats()["demos_per_stage"] == {0: 3}
+    # A store created by a call that commits nothing is removed again.
+    cfg.store.uri = str(tmp_path / "fresh")
+    with pytest.raises(IngestError, match="No earlier file was committed"):
+        ingest_files_as_stages([soup_file], [0], cfg, progress=False,
+                               image_encoder=CountingEncoder(encoders[0], corrupt_call=1),
+                               language_encoder=encoders[1])
+    assert not (tmp_path / "fresh").exists()
+
+
+def test_ingest_cli_refuses_a_bad_file_in_one_line_without_creating_the_store(tmp_path, capsys):
+    from pipeline.cli import main
+
+    soup_file, _ = _files(tmp_path)
+    bad = tmp_path / "bad.hdf5"
+    bad.write_bytes(b"")
+    status = main(["ingest", str(soup_file), str(bad), "--store", str(tmp_path / "memory"), "--suite", SUITE,
+                   "--protocol", "smoke"])
+    err = capsys.readouterr().err.strip()
+    assert status == 1 and "bad.hdf5" in err and err.count("\n") == 0
+    assert not (tmp_path / "memory").exists()

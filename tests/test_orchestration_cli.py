@@ -52,6 +52,20 @@ def test_project_errors_are_printed_without_a_traceback(tmp_path, capsys):
     assert status == 1 and "absent" in err and "Traceback" not in err
 
 
+def test_unexpected_errors_are_one_line_and_debug_shows_the_traceback(tmp_path, capsys, monkeypatch):
+    import store.cli
+
+    def broken(args):
+        raise RuntimeError("deep failure\n  with a second line")
+
+    monkeypatch.setattr(store.cli, "run_stats_cli", broken)
+    assert main(["memory", "stats", "--store", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and "RuntimeError: deep failure | with a second line" in err and "--debug" in err
+    with pytest.raises(RuntimeError, match="deep failure"):
+        main(["--debug", "memory", "stats", "--store", str(tmp_path)])
+
+
 def test_no_command_prints_help(capsys):
     assert main([]) == 2
     assert "COMMAND" in capsys.readouterr().out

@@ -9,7 +9,8 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.errors import ReadOnlyViolation, ValidationError
+from pipeline.cli import main as lifelong
+from pipeline.errors import ReadOnlyViolation, SqlError, ValidationError
 from store.cli import main as store_cli
 from store.memory import MemoryStore
 from store.sql import check_read_only
@@ -87,6 +88,18 @@ def test_unparseable_and_empty_sql():
         check_read_only("SELEKT nothing")
     with pytest.raises(ValidationError, match="empty"):
         check_read_only("   ")
+
+
+@pytest.mark.parametrize("query, message", [
+    ("SELECT nonexistent_col FROM demos", "nonexistent_col"),
+    ("SELECT CAST('x' AS INTEGER) FROM demos", "Conversion Error"),
+])
+def test_sql_that_parses_but_fails_to_run_is_one_line(store, query, message, capsys):
+    with pytest.raises(SqlError, match=message):
+        store.sql(query)
+    assert lifelong(["memory", "sql", query, "--store", store.uri]) == 1
+    err = capsys.readouterr().err.strip()
+    assert err.count("\n") == 0 and message in err and "Traceback" not in err
 
 
 def test_sql_cli_prints_and_writes(store, tmp_path, capsys):

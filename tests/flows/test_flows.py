@@ -9,6 +9,11 @@ encoders, LanceDB, training, rollouts in the simulator (with a short step cap), 
 from __future__ import annotations
 
 import json
+import os
+import signal
+import subprocess
+import sys
+import time
 from pathlib import Path
 
 import numpy as np
@@ -239,6 +244,55 @@ def test_review_schedule_is_registered_through_the_client():
     assert not quick.schedules
 
 
+def kill_flow_run_when(call: str, ready, timeout_s: float = 600) -> None:
+    """Run ``call`` (Python source calling a flow) in a subprocess against this session's harness
+    server and SIGKILL its whole process group as soon as ``ready()`` holds: a flow run killed
+    mid-way, as a crashed machine or ``kill -9`` leaves it."""
+    from prefect.settings import PREFECT_API_URL
+
+    env = dict(os.environ, PREFECT_API_URL=str(PREFECT_API_URL.value()))
+    repo = Path(__file__).resolve().parents[2]
+    proc = subprocess.Popen([sys.executable, "-c", call], cwd=repo, env=env, start_new_session=True)
+    try:
+        deadline = time.time() + timeout_s
+        while not ready() and time.time() < deadline and proc.poll() is None:
+            time.sleep(0.05)
+        assert proc.poll() is None, f"the flow run ended (rc {proc.returncode}) before it could be killed"
+        assert ready(), "the flow run never reached the point where it is to be killed"
+    finally:
+        if proc.poll() is None:
+            os.killpg(proc.pid, signal.SIGKILL)
+        proc.wait(timeout=60)
+
+
+@pytest.mark.sim
+def test_a_killed_review_flow_run_resumes_without_reviewing_finished_scenarios_again(trained):
+    from pipeline.suites import get_task
+
+    root, files, overrides, out = trained
+    run_dir = Path(out["runs"][0]["run_dir"])
+    names = [get_task(SUITE, t).name for t in TASKS]
+    args = dict(suite=SUITE, protocol="smoke", overrides=overrides, tasks=TASKS, sweep="rula", task_runner="inline")
+
+    def results_of(name: str) -> list[Path]:
+        return sorted((run_dir / "review" / "rula").rglob(f"{name}.json"))
+
+    kill_flow_run_when(f"from flows.review import review_flow; review_flow(**{args!r})",
+                       lambda: len(results_of(names[0])) == 2)  # both variants (RWLA, RULA) of the first scenario
+    assert not results_of(names[1])  # killed inside the second scenario
+    finished = {p: p.stat().st_mtime_ns for p in results_of(names[0])}
+    result = review_flow(**args)
+    rows = {(r["task"], r["method"]): r for r in result["results"]}
+    assert sorted(rows) == [(t, m) for t in TASKS for m in ("ER-RULA-low_lr", "ER-RWLA-agentview_rel-low_lr")]
+    assert all(rows[(TASKS[0], m)]["resumed"] for m in ("ER-RULA-low_lr", "ER-RWLA-agentview_rel-low_lr"))
+    assert not any(rows[(TASKS[1], m)]["resumed"] for m in ("ER-RULA-low_lr", "ER-RWLA-agentview_rel-low_lr"))
+    assert {p: p.stat().st_mtime_ns for p in results_of(names[0])} == finished  # not reviewed again
+    assert len(results_of(names[1])) == 2
+    messages = run_log_messages()
+    assert any(names[0] in m and "already reviewed" in m for m in messages)
+    assert any("read back, not reviewed again" in m for m in messages)
+
+
 # ------------------------------------------------------------------------------------------------
 # Slow: the task runners that scale out, and real demo generation
 # ------------------------------------------------------------------------------------------------
@@ -291,3 +345,21 @@ def test_generate_demos_flow_records_real_demos_once(tmp_path):
     (rerun,) = again["reports"][0]["tasks"]
     assert rerun["written"] == 0 and rerun["skipped"] == 1 and len(read_demo_index(rerun["path"])) == 1
     assert artifacts_with_key_prefix("demos-libero-object-smoke%")
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+def test_a_killed_lifelong_flow_run_resumes_from_its_last_finished_stage(tmp_path):
+    files = synthetic_demo_files(tmp_path)
+    # Enough epochs that a stage takes seconds, so the kill lands inside the second stage.
+    overrides = smoke_overrides(tmp_path, train={"n_epochs": 300})
+    checkpoints = tmp_path / "runs" / "er" / "seed1" / "checkpoints"
+    args = dict(suite=SUITE, protocol="smoke", algorithm="er", overrides=overrides, demo_files=files)
+    kill_flow_run_when(f"from flows.lifelong import lifelong_flow; lifelong_flow(**{args!r})",
+                       lambda: (checkpoints / "stage_00.pt").is_file() and (checkpoints / "resume.pt").is_file())
+    assert not (checkpoints / "stage_01.pt").exists()
+    stage_0 = (checkpoints / "stage_00.pt").stat().st_mtime_ns
+    out = lifelong_flow(**args)
+    (run,) = out["runs"]
+    assert run["resumed_from_stage"] == 1 and len(run["checkpoints"]) == 2
+    assert (checkpoints / "stage_00.pt").stat().st_mtime_ns == stage_0  # the finished stage was not trained again
