@@ -4,7 +4,7 @@
         --out docs/expert_success_object.md
 
 Per task: success rate, mean and max episode length (steps including the post-success phase)
-against the suite's step cap (``EnvConfig.step_caps``).  An episode succeeds when the expert
+against the suite's step cap (``EnvConfig.step_cap``).  An episode succeeds when the expert
 reports success and the env's own goal check holds at its last step.  ``--json`` also writes the
 per-episode records.  At most 2 worker processes (one env per task per process).
 """
@@ -27,7 +27,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 import numpy as np  # noqa: E402
 
 from pipeline.config import DemoConfig, EnvConfig  # noqa: E402
-from pipeline.suites import SUITES, list_tasks  # noqa: E402
+from pipeline.suites import check_suite, known_suites, list_tasks  # noqa: E402
 
 
 @dataclass
@@ -94,9 +94,10 @@ def run_task(job: tuple[str, int, list[int], int, float]) -> list[EpisodeRecord]
 
 
 def summarise(records: list[EpisodeRecord]) -> list[dict]:
-    caps = EnvConfig().step_caps
+    env_cfg = EnvConfig()
     rows = []
-    keys = sorted({(r.suite, r.task) for r in records}, key=lambda k: (SUITES.index(k[0]), k[1]))
+    order = known_suites()
+    keys = sorted({(r.suite, r.task) for r in records}, key=lambda k: (order.index(k[0]), k[1]))
     for suite, task in keys:
         rs = [r for r in records if r.suite == suite and r.task == task]
         lengths = [r.length for r in rs if r.success]
@@ -109,7 +110,7 @@ def summarise(records: list[EpisodeRecord]) -> list[dict]:
                 success_rate=sum(r.success for r in rs) / len(rs),
                 mean_length=float(np.mean(lengths)) if lengths else float("nan"),
                 max_length=int(max(lengths)) if lengths else 0,
-                cap=caps[suite],
+                cap=env_cfg.step_cap(suite),
                 failed_inits=[r.init_state for r in rs if not r.success],
                 seconds_per_episode=float(np.mean([r.seconds for r in rs])),
             )
@@ -139,7 +140,8 @@ def markdown_table(rows: list[dict]) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--suite", action="append", required=True, choices=SUITES, help="repeatable")
+    ap.add_argument("--suite", action="append", required=True, type=check_suite,
+                    help="repeatable; a paper suite or any installed LIBERO benchmark (`lifelong suites`)")
     ap.add_argument("--tasks", default=None, help="task indices, e.g. '0-9' or '1,2,4' (default: all)")
     ap.add_argument("--inits", default="0-9", help="init-state indices, e.g. '0-49'")
     ap.add_argument("--workers", type=int, default=2)

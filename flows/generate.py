@@ -13,13 +13,12 @@ from typing import Any
 from prefect import flow, get_run_logger, task
 
 from flows.common import SIM_RETRIES, Progress, cfg_of, flow_config, markdown_table, publish_markdown
+from pipeline.suites import list_tasks, resolve_tasks
 from pipeline.workers import exit_with_parent
 
 
 def task_indices(cfg) -> list[int]:
     """The task indices a run covers, in stage order (``cfg.tasks``, or every task of the suite)."""
-    from pipeline.suites import list_tasks
-
     return list(cfg.tasks) if cfg.tasks is not None else list(range(len(list_tasks(cfg.suite))))
 
 
@@ -62,13 +61,14 @@ def generate_demos_flow(
     suite: str = "libero_object",
     protocol: str = "smoke",
     overrides: dict[str, Any] | None = None,
-    tasks: list[int] | None = None,
+    tasks: list[int | str] | None = None,
 ) -> dict[str, Any]:
-    """Generate the demos of ``tasks`` (default: the protocol's) of ``suite``; returns the reports."""
+    """Generate the demos of ``tasks`` (indices or LIBERO names; default: the protocol's) of
+    ``suite``; returns the reports."""
     logger = get_run_logger()
     cfg = flow_config(suite, protocol, overrides)
     if tasks is not None:
-        cfg.tasks = list(tasks)
+        cfg.tasks = resolve_tasks(cfg.suite, tasks)
     indices = task_indices(cfg)
     logger.info("generating %d demos per task for %s tasks %s (protocol %s) into %s",
                 cfg.demos.n_demos_per_task, suite, indices, protocol, cfg.demos.out_dir)

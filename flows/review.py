@@ -32,6 +32,7 @@ from flows.common import (
 )
 from flows.generate import json_safe, task_indices
 from flows.runners import make_task_runner, on_runner, run_mapped
+from pipeline.suites import resolve_tasks
 from pipeline.workers import exit_with_parent
 
 #: Columns of the per-scenario table artifact (ReviewResult summary fields).
@@ -106,7 +107,7 @@ def review_flow(
     suite: str = "libero_object",
     protocol: str = "smoke",
     overrides: dict[str, Any] | None = None,
-    tasks: list[int] | None = None,
+    tasks: list[int | str] | None = None,
     checkpoint: str | None = None,
     algorithm: str = "er",
     seed: int | None = None,
@@ -116,7 +117,8 @@ def review_flow(
     dask_address: str | None = None,
     resume: bool = True,
 ) -> dict[str, Any]:
-    """Review + test ``tasks`` (default: the protocol's) of ``suite`` with a base checkpoint.
+    """Review + test ``tasks`` (indices or LIBERO names; default: the protocol's) of ``suite`` with
+    a base checkpoint.  ``suite`` is any suite ``pipeline.suites.known_suites`` lists.
 
     ``resume`` (default): re-running a killed flow run with the same parameters skips the scenarios
     it finished (their results are read back) and reuses the finished episodes of the others;
@@ -128,7 +130,7 @@ def review_flow(
     logger = get_run_logger()
     cfg, seed, ckpt, run_dir = base_for_review(suite, protocol, overrides, algorithm, seed, checkpoint)
     cfg.run_dir = run_dir
-    scenario_tasks = list(tasks) if tasks is not None else task_indices(cfg)
+    scenario_tasks = resolve_tasks(cfg.suite, tasks) if tasks is not None else task_indices(cfg)
     runner = make_task_runner(task_runner, max_workers=max_workers, address=dask_address)
     if len(scenario_tasks) > 1:
         # Scenarios already run in parallel; each one's rollouts stay in its own process.

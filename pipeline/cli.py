@@ -18,6 +18,7 @@ command            module                  runs
 ``memory sql``     ``store.cli``           read-only SQL over the memory's tables
 ``memory stats``   ``store.cli``           counts per stage, encoder ids, sizes
 ``protocols``      ``pipeline.cli``        print a protocol's RunConfig as JSON
+``suites``         ``pipeline.cli``        the suites (paper + installed LIBERO) or a suite's tasks
 =================  ======================  ==============================================
 
 Shared options for building a run's config (``--protocol``, ``--suite``, ``--config``,
@@ -33,8 +34,10 @@ import logging
 import sys
 from typing import Sequence
 
-from pipeline.errors import LifelongError, one_line
+from pipeline.config import EnvConfig
+from pipeline.errors import LifelongError, UnknownSuiteError, one_line
 from pipeline.logs import logs_to
+from pipeline.suites import SUITES, known_suites, list_tasks
 
 #: Modules that contribute commands, in the order ``--help`` lists them.
 COMMAND_MODULES: tuple[str, ...] = (
@@ -60,6 +63,33 @@ def _add_protocols_command(subparsers: argparse._SubParsersAction) -> None:
 
     def run(args: argparse.Namespace) -> int:
         print(config_from_args(args).to_json())
+        return 0
+
+    parser.set_defaults(func=run)
+
+
+def _add_suites_command(subparsers: argparse._SubParsersAction) -> None:
+    parser = subparsers.add_parser(
+        "suites",
+        help="list the suites (the paper's and every LIBERO benchmark installed) or one suite's tasks",
+        description="Without SUITE: every suite any command accepts, with its task count and episode step cap. "
+        "With SUITE: its tasks (index, LIBERO name, instruction); --tasks and every command take either.",
+    )
+    parser.add_argument("suite", nargs="?", default=None, help="a suite whose tasks to list")
+
+    def run(args: argparse.Namespace) -> int:
+        env = EnvConfig()
+        if args.suite is not None:
+            for info in list_tasks(args.suite):
+                print(f"{info.index:3d}  {info.name}  ({info.language})")
+            return 0
+        for name in known_suites():
+            try:
+                count = f"{len(list_tasks(name)):3d} tasks"
+            except UnknownSuiteError as err:
+                count = f"unavailable: {err}"
+            origin = "paper" if name in SUITES else "LIBERO"
+            print(f"{name:40s} {origin:6s} {count}, step cap {env.step_cap(name)}")
         return 0
 
     parser.set_defaults(func=run)
@@ -95,6 +125,7 @@ def build_parser(modules: Sequence[str] = COMMAND_MODULES) -> tuple[argparse.Arg
             continue
         add_cli(subparsers)
     _add_protocols_command(subparsers)
+    _add_suites_command(subparsers)
     if missing:
         parser.epilog = "not available in this checkout: " + ", ".join(missing)
     return parser, missing

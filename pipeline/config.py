@@ -29,6 +29,10 @@ DEFAULT_STEP_CAPS: dict[str, int] = {
     "libero_different_scenes": 400,
 }
 
+#: The cap of every other suite: LIBERO's own evaluation convention (``eval.max_steps: 600`` in
+#: its lifelong configs, one value for all of its suites).
+LIBERO_EVAL_MAX_STEPS = 600
+
 
 @dataclass
 class EnvConfig:
@@ -45,9 +49,8 @@ class EnvConfig:
     deploy_init_states: list[int] = field(default_factory=lambda: list(range(30, 50)))
 
     def step_cap(self, suite: str) -> int:
-        if suite not in self.step_caps:
-            raise KeyError(f"no step cap configured for suite {suite!r}; known: {sorted(self.step_caps)}")
-        return self.step_caps[suite]
+        """``step_caps[suite]``, else LIBERO's own cap for every suite (``LIBERO_EVAL_MAX_STEPS``)."""
+        return int(self.step_caps.get(suite, LIBERO_EVAL_MAX_STEPS))
 
     def train_init_states(self, n_init_states: int = 50) -> list[int]:
         reserved = set(self.deploy_init_states)
@@ -201,7 +204,14 @@ DEFAULT_RETRIEVAL_WEIGHTS: dict[str, tuple[float, float]] = {
     "libero_object": (1.0, 0.5),
     "libero_goal": (0.5, 1.0),
     "libero_different_scenes": (1.0, 0.1),
+    # Not the paper's: libero_different_scenes is 20 of libero_90's tasks, so libero_90 takes its value.
+    "libero_90": (1.0, 0.1),
 }
+
+#: (alpha_v, alpha_l) of a suite that neither has its own entry nor derives from one that has
+#: (below): both terms alike, which under the default "scaled" distance means each term counts by
+#: its spread over M.
+FALLBACK_RETRIEVAL_WEIGHTS: tuple[float, float] = (1.0, 1.0)
 
 
 #: Modes of ``ReviewConfig`` (checked when a config is built).
@@ -295,9 +305,14 @@ class ReviewConfig:
             raise ValueError(f"review.adapt_low_lr must be > 0; got {self.adapt_low_lr}")
 
     def alphas(self, suite: str) -> tuple[float, float]:
-        if suite not in self.retrieval_weights:
-            raise KeyError(f"no retrieval weights for suite {suite!r}")
-        a_v, a_l = self.retrieval_weights[suite]
+        """``retrieval_weights[suite]``; a LIBERO-PRO perturbation suite (``libero_object_swap``, ...)
+        keeps the task structure of the suite its name extends and takes that suite's weights (the
+        longest such prefix); any other suite ``FALLBACK_RETRIEVAL_WEIGHTS``."""
+        if suite in self.retrieval_weights:
+            a_v, a_l = self.retrieval_weights[suite]
+        else:
+            bases = [name for name in self.retrieval_weights if suite.startswith(name + "_")]
+            a_v, a_l = self.retrieval_weights[max(bases, key=len)] if bases else FALLBACK_RETRIEVAL_WEIGHTS
         return float(a_v), float(a_l)
 
 
@@ -309,7 +324,8 @@ class ReviewConfig:
 @dataclass
 class RunConfig:
     suite: str = "libero_object"
-    #: Task indices of the suite to use (None = all); stage order follows this list.
+    #: Task indices of the suite to use (None = all); stage order follows this list.  Overrides may
+    #: name tasks by their LIBERO name; ``pipeline.protocols.resolve_config`` turns them into indices.
     tasks: list[int] | None = None
     seed: int = 1
     seeds: list[int] = field(default_factory=lambda: [1, 21, 42])

@@ -61,7 +61,7 @@ from pipeline.demos_hdf5 import (
     write_demo_file,
 )
 from pipeline.errors import DemoFileError, ValidationError
-from pipeline.suites import SUITES, TaskInfo, get_init_state, get_task, list_tasks, load_init_states
+from pipeline.suites import TaskInfo, get_init_state, get_task, list_tasks, load_init_states, parse_task_spec, suite_seed_index
 from pipeline.workers import exit_with_parent
 
 __all__ = [
@@ -129,7 +129,7 @@ class Rollout:
 def demo_seed(base_seed: int, suite: str, task_index: int, init_state_index: int) -> int:
     """The seed of one demo: a pure function of (run seed, suite, task, init state), so a resumed
     or re-run generation records the same demo for the same init state."""
-    seq = np.random.SeedSequence([int(base_seed), SUITES.index(suite), int(task_index), int(init_state_index)])
+    seq = np.random.SeedSequence([int(base_seed), suite_seed_index(suite), int(task_index), int(init_state_index)])
     return int(seq.generate_state(1, dtype=np.uint32)[0])
 
 
@@ -960,7 +960,7 @@ def parse_task_list(text: str | None) -> list[int | str] | None:
     """``"0,2,pick_up_the_ketchup_and_place_it_in_the_basket"`` -> ``[0, 2, "pick_up_..."]``."""
     if text is None or not text.strip():
         return None
-    return [int(t) if t.strip().isdigit() else t.strip() for t in text.split(",") if t.strip()]
+    return [parse_task_spec(t) for t in text.split(",") if t.strip()]
 
 
 def generate_config_from_args(args: argparse.Namespace) -> RunConfig:

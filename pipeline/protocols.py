@@ -81,17 +81,16 @@ from pathlib import Path
 from typing import Any, Callable
 
 from pipeline.config import RunConfig
-from pipeline.errors import UnknownNameError, UnknownSuiteError
+from pipeline.errors import UnknownNameError
 from pipeline.registry import Registry
-from pipeline.suites import SUITES
+from pipeline.suites import SUITES, check_suite, resolve_tasks
 
 PROTOCOLS: Registry[Callable[[str], RunConfig]] = Registry("protocol")
 
 
 def _base(name: str, suite: str, root: str | Path) -> RunConfig:
     """The paper's config for ``suite`` with paths of protocol ``name`` under ``root``."""
-    if suite not in SUITES:
-        raise UnknownSuiteError(f"unknown suite {suite!r}; known suites: {', '.join(SUITES)}")
+    check_suite(suite)
     root = Path(root)
     cfg = RunConfig(suite=suite, protocol=name)
     cfg.run_dir = str(root / "runs" / name / suite)
@@ -251,12 +250,16 @@ def resolve_config(
     """The one way flows and the CLI build a run's config.
 
     ``config_file`` (a ``RunConfig`` JSON, e.g. a run's recorded config) replaces the protocol's
-    config; ``overrides`` are applied last.
+    config; ``overrides`` are applied last.  Tasks given by LIBERO name (``tasks=["KITCHEN_..."]``)
+    become their indices in the suite, so every run records indices.
     """
     cfg = RunConfig.from_json(config_file) if config_file else get_protocol(protocol, suite, root=root)
     if config_file and suite != cfg.suite:
-        cfg.suite = suite
-    return apply_overrides(cfg, overrides)
+        cfg.suite = check_suite(suite)
+    cfg = apply_overrides(cfg, overrides)
+    if cfg.tasks is not None and not all(isinstance(t, int) for t in cfg.tasks):
+        cfg.tasks = resolve_tasks(cfg.suite, cfg.tasks)
+    return cfg
 
 
 def add_config_arguments(parser: argparse.ArgumentParser, *, default_suite: str = "libero_object") -> None:
@@ -265,7 +268,9 @@ def add_config_arguments(parser: argparse.ArgumentParser, *, default_suite: str 
     Use ``config_from_args(args)`` on the parsed namespace.
     """
     group = parser.add_argument_group("run configuration")
-    group.add_argument("--suite", default=default_suite, choices=list(SUITES), help="benchmark suite (default: %(default)s)")
+    group.add_argument("--suite", default=default_suite, metavar="SUITE",
+                       help=f"benchmark suite: one of the paper's ({', '.join(SUITES)}) or any benchmark of the "
+                       "installed LIBERO, e.g. libero_90 (`lifelong suites` lists them; default: %(default)s)")
     group.add_argument(
         "--protocol",
         default="smoke",

@@ -66,6 +66,7 @@ from pipeline.rollout import (
     success_rate,
     worker_meta,
 )
+from pipeline.suites import list_tasks, resolve_tasks
 from pipeline.train import dataset_nll, prewarm_moments, train_epochs
 from pipeline.weighting import WeightingResult, demo_weighting, edc_features, edc_summary, embedding_distance_matrix
 
@@ -936,8 +937,6 @@ def review_run(
     (``EpisodeCache``): a killed review resumes where it stopped, and base-policy tests on the
     review rollouts' init states reuse those rollouts (mode inference is deterministic).
     """
-    from pipeline.suites import list_tasks
-
     task_ids = list(tasks if tasks is not None else (cfg.tasks if cfg.tasks is not None else range(len(list_tasks(cfg.suite)))))
     variants = variant_configs(cfg, sweep)
     memory_ids = run_memory_ids(base_checkpoint) if not isinstance(base_checkpoint, PolicySource) else None
@@ -977,7 +976,8 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     add_config_arguments(parser)
     parser.add_argument("--checkpoint", required=True, help="base policy checkpoint (theta) of the lifelong phase")
     add_store_argument(parser)
-    parser.add_argument("--tasks", type=int, nargs="*", default=None, help="task indices (default: the config's tasks)")
+    parser.add_argument("--tasks", nargs="*", default=None,
+                        help="task indices or LIBERO task names (default: the config's tasks)")
     parser.add_argument("--sweep", default="none", choices=list(SWEEPS))
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-episode-cache", action="store_true",
@@ -996,7 +996,8 @@ def _cli_review(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     torch.set_num_threads(cfg.train.num_threads)
     store = MemoryStore.open(args.store or cfg.store.uri, create=False)
-    results = review_run(args.checkpoint, store, cfg, tasks=args.tasks, sweep=args.sweep, progress=not args.no_progress,
+    tasks = resolve_tasks(cfg.suite, args.tasks) if args.tasks is not None else None
+    results = review_run(args.checkpoint, store, cfg, tasks=tasks, sweep=args.sweep, progress=not args.no_progress,
                          episode_cache=not args.no_episode_cache, skip_done=args.skip_done)  # fmt: skip
     for r in results:
         base = "n/a" if r.base_asr is None else f"{r.base_asr:.2f}"

@@ -8,7 +8,7 @@ import pytest
 
 from pipeline.cli import COMMAND_MODULES, build_parser, main
 
-COMMANDS = {"generate", "ingest", "train", "review", "report", "memory", "protocols"}
+COMMANDS = {"generate", "ingest", "train", "review", "report", "memory", "protocols", "suites"}
 
 
 def subcommands(parser) -> dict:

@@ -8,6 +8,7 @@ import pytest
 
 from pipeline.config import RunConfig
 from pipeline.errors import UnknownNameError, UnknownSuiteError
+from pipeline.suites import get_task
 from pipeline.protocols import (
     add_config_arguments,
     apply_overrides,
@@ -67,8 +68,9 @@ def test_reduced_protocols_are_smaller_and_keep_train_and_test_apart():
 def test_unknown_protocol_and_suite_raise_named_errors():
     with pytest.raises(UnknownNameError, match="'gpu'.*cpu, cpu_powered, paper, quickstart, smoke"):
         get_protocol("gpu", "libero_object")
-    with pytest.raises(UnknownSuiteError, match="libero_10"):
-        get_protocol("smoke", "libero_10")
+    with pytest.raises(UnknownSuiteError, match="libero_9'"):
+        get_protocol("smoke", "libero_9")
+    assert get_protocol("smoke", "libero_90").suite == "libero_90"  # any installed LIBERO benchmark
 
 
 def test_overrides_merge_nested_fields_and_refuse_typos():
@@ -88,6 +90,9 @@ def test_cli_arguments_build_the_same_config_as_the_flows():
     cfg = config_from_args(args)
     assert cfg.protocol == "cpu" and cfg.suite == "libero_goal" and cfg.train.n_epochs == 3
     assert cfg.run_dir == "runs/x" and cfg.tasks == [1]
+    # tasks by LIBERO name, on any installed benchmark: the config records their indices
+    args = parser.parse_args(["--suite", "libero_90", "--set", 'tasks=["KITCHEN_SCENE3_turn_on_the_stove", 0]'])
+    assert config_from_args(args).tasks == [get_task("libero_90", "KITCHEN_SCENE3_turn_on_the_stove").index, 0]
     assert parse_overrides(["a.b.c=1"]) == {"a": {"b": {"c": 1}}}
     with pytest.raises(ValueError, match="FIELD=VALUE"):
         parse_overrides(["train.n_epochs"])

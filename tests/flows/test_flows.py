@@ -363,3 +363,42 @@ def test_a_killed_lifelong_flow_run_resumes_from_its_last_finished_stage(tmp_pat
     (run,) = out["runs"]
     assert run["resumed_from_stage"] == 1 and len(run["checkpoints"]) == 2
     assert (checkpoints / "stage_00.pt").stat().st_mtime_ns == stage_0  # the finished stage was not trained again
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_libero_90_task_by_name_from_demos_to_review_through_the_cli_and_the_flows(tmp_path, capsys):
+    """libero_90 is none of the paper's suites: one of its tasks, named by its LIBERO name, goes
+    through generation (flow, then the CLI, which finds the flow's demo), ingest, training and a
+    review from the CLI and through the review flow."""
+    from flows.generate import generate_demos_flow
+    from pipeline.cli import main
+    from pipeline.suites import get_task
+
+    suite, name = "libero_90", "KITCHEN_SCENE3_turn_on_the_stove"
+    info = get_task(suite, name)
+    root = tmp_path
+    overrides = {"tasks": [name], "run_dir": str(root / "runs"), "demos": {"out_dir": str(root / "demos"),
+                 "n_demos_per_task": 1}, "store": {"uri": str(root / "memory")}}
+    first = generate_demos_flow(suite=suite, protocol="smoke", overrides=overrides, tasks=[name])
+    (report,) = first["reports"][0]["tasks"]
+    assert report["written"] == 1 and report["task_name"] == name
+    common = ["--suite", suite, "--protocol", "smoke", "--set", f"run_dir={json.dumps(str(root / 'runs'))}",
+              "--set", f"store.uri={json.dumps(str(root / 'memory'))}"]
+    assert main(["generate", "--tasks", name, "--n-demos", "1", "--out-dir", str(root / "demos"), "--no-progress",
+                 *common]) == 0
+    assert "0 new demos" in capsys.readouterr().out  # the flow's demo is found, not recorded again
+    demo_file = report["path"]
+    assert main(["ingest", demo_file, *common]) == 0
+    run_dir = root / "runs" / "er" / "seed1"
+    assert main(["train", "--algorithm", "er", "--run-dir", str(run_dir), "--no-progress", *common,
+                 "--set", f"tasks={json.dumps([name])}"]) == 0
+    checkpoint = run_dir / "checkpoints" / "stage_00.pt"
+    short = ["--set", 'env.step_caps={"libero_90": 12}', "--set", f"run_dir={json.dumps(str(run_dir))}"]
+    assert main(["review", "--checkpoint", str(checkpoint), "--tasks", name, "--no-progress", *common, *short]) == 0
+    assert name in capsys.readouterr().out
+    result = review_flow(suite=suite, protocol="smoke", checkpoint=str(checkpoint), tasks=[name], task_runner="inline",
+                         overrides={**overrides, "env": {"step_caps": {suite: 12}}}, resume=False)
+    (row,) = result["results"]
+    assert row["task"] == info.index and row["task_name"] == name and row["suite"] == suite and not row["resumed"]
+    assert Path(row["result_dir"]).is_relative_to(run_dir)
