@@ -687,7 +687,9 @@ def test_finished_results_find_every_variants_json_from_the_same_weights_and_set
         if arm is arms[0]:
             assert finished_results(tmp_path, arms, meta, "abc", scenario, "rula") is None  # RULA still missing
     found = finished_results(tmp_path, arms, meta, "abc", scenario, "rula")
-    assert [d["weighting"] for d in found] == ["rwla", "rula"]
+    assert [d["weighting"] for _, d in found] == ["rwla", "rula"]
+    assert [path.parent for path, _ in found] == [variant_dir(tmp_path, a.review, "rula", method_names(meta, a)[1], 21)
+                                                  for a in arms]
     assert finished_results(tmp_path, arms, meta, "other weights", scenario, "rula") is None
     changed = [dataclasses.replace(a, review=dataclasses.replace(a.review, retrieval_distance="paper")) for a in arms]
     assert finished_results(tmp_path, changed, meta, "abc", scenario, "rula") is None
