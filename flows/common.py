@@ -12,6 +12,7 @@ import hashlib
 import json
 import logging
 import os
+import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
@@ -219,7 +220,8 @@ def forward_logs(logger_name: str = "pipeline") -> Iterator[None]:
 
 
 class Progress:
-    """A progress artifact (visible on the flow run's page) advanced as work units finish."""
+    """A progress artifact (visible on the flow run's page) advanced as work units finish, and one
+    run-log line per unit with the count and the elapsed time (what ``flows.watch`` prints)."""
 
     def __init__(self, total: int, description: str) -> None:
         from prefect.artifacts import create_progress_artifact
@@ -227,13 +229,17 @@ class Progress:
         self.total = max(int(total), 1)
         self.done = 0
         self.description = description
+        self.started = time.monotonic()
         self.id = create_progress_artifact(progress=0.0, description=description)
 
     def advance(self, n: int = 1) -> None:
+        from prefect import get_run_logger
         from prefect.artifacts import update_progress_artifact
 
         self.done = min(self.total, self.done + n)
         update_progress_artifact(artifact_id=self.id, progress=100.0 * self.done / self.total, description=self.description)
+        get_run_logger().info("%s: %d/%d done, %.0f s", self.description, self.done, self.total,
+                              time.monotonic() - self.started)
 
 
 def write_json(path: str | os.PathLike, payload: Any) -> str:

@@ -12,7 +12,7 @@ from typing import Any
 
 from prefect import flow, get_run_logger, task
 
-from flows.common import SIM_RETRIES, Progress, cfg_of, flow_config, markdown_table, publish_markdown
+from flows.common import SIM_RETRIES, Progress, cfg_of, flow_config, forward_logs, markdown_table, publish_markdown
 from pipeline.suites import list_tasks, resolve_tasks
 from pipeline.workers import exit_with_parent
 
@@ -29,7 +29,8 @@ def generate_task_demos(cfg: dict[str, Any], task_index: int) -> dict[str, Any]:
     from pipeline.demos import generate_demos
 
     run_cfg = cfg_of(cfg)
-    report = generate_demos(run_cfg.suite, [task_index], run_cfg, progress=False)
+    with forward_logs():  # one run-log line per recorded demo
+        report = generate_demos(run_cfg.suite, [task_index], run_cfg, progress=False)
     return report_dict(report)
 
 

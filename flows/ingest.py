@@ -29,6 +29,7 @@ def ingest_stage(cfg: dict[str, Any], path: str, stage: int) -> dict[str, Any]:
     from pipeline.ingest import ingest_from_config
 
     report = ingest_from_config([path], cfg_of(cfg), stage=stage, progress=False)
+    get_run_logger().info("%s: %s", path, report.summary())
     return report_dict(report)
 
 

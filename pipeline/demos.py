@@ -823,6 +823,9 @@ def generate_demos(
                 states[task_index].shards[init] = _parts_dir(out_dir, suite, report.task_name) / f"init_{init}.hdf5"
                 demo_seconds[task_index].append(extra)
                 bar.update(1)
+                # One line per demo for log readers (a flow run's log, `--no-progress`), like the bar.
+                log.info("%s/%s: demo %d/%d recorded (init state %d, %.1f s)", suite, report.task_name,
+                         report.skipped + report.written, n_requested, init, extra)
             elif kind == "failed":
                 states[task_index].failed[init] = value
             else:

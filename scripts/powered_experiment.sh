@@ -38,11 +38,11 @@ for phase in $PHASES; do
     case $phase in
     demos)
         log "demos: 20 DART demos x 5 tasks ($WORKERS workers)"
-        $LL generate "${P[@]}" --workers "$WORKERS" --no-progress 2>&1 | sed '/WARNING/d' > "$LOGS/demos.log" ;;
+        $LL generate "${P[@]}" --workers "$WORKERS" --no-progress 2>&1 | sed -u '/WARNING/d' > "$LOGS/demos.log" ;;
     ingest)
         log "ingest: one arrival stage per task file"
         mapfile -t files < <(task_files)
-        $LL ingest "${P[@]}" "${files[@]}" 2>&1 | sed '/WARNING/d' > "$LOGS/ingest.log" ;;
+        $LL ingest "${P[@]}" "${files[@]}" 2>&1 | sed -u '/WARNING/d' > "$LOGS/ingest.log" ;;
     train)
         # One torch thread per seed, all seeds at once: two 1-thread trainers do ~1.5x the samples
         # per second of one 2-thread trainer on 2 cores (docs/policy.md, train_throughput).
@@ -77,19 +77,19 @@ for phase in $PHASES; do
         ckpts=(); for s in $SEEDS; do ckpts+=("$RUNS/er/seed$s/checkpoints/stage_04.pt"); done
         .venv/bin/python benchmarks/divergence_localisation.py "${P[@]}" --workers "$WORKERS" \
             --checkpoints "${ckpts[@]}" --out results/cpu_powered/libero_object/divergence_summary.json \
-            2>&1 | sed '/WARNING/d' | tee "$LOGS/localise.log" ;;
+            2>&1 | sed -u '/WARNING/d' | tee "$LOGS/localise.log" ;;
     adapt)
         log "adapt: every adaptation start on the reviews' retrieved demos (2 epochs, no rendering)"
         ckpts=(); for s in $SEEDS; do ckpts+=("$RUNS/er/seed$s/checkpoints/stage_04.pt"); done
         .venv/bin/python benchmarks/adaptation_start.py "${P[@]}" --workers "$WORKERS" --epochs 2 \
             --checkpoints "${ckpts[@]}" --out results/cpu_powered/libero_object/adaptation_start.json \
-            2>&1 | sed '/WARNING/d' | tee "$LOGS/adapt.log" ;;
+            2>&1 | sed -u '/WARNING/d' | tee "$LOGS/adapt.log" ;;
     review)
         for s in $SEEDS; do
             log "review: seed $s, sweep powered"
             $LL review "${P[@]}" --checkpoint "$RUNS/er/seed$s/checkpoints/stage_04.pt" --sweep powered --no-progress --skip-done \
                 --set seed="$s" --set review.n_workers="$WORKERS" --set train.num_threads=2 \
-                2>&1 | sed '/WARNING/d' > "$LOGS/review_seed$s.log"
+                2>&1 | sed -u '/WARNING/d' > "$LOGS/review_seed$s.log"
         done ;;
     report)
         log "report: $RUNS/report, results/cpu_powered/libero_object"

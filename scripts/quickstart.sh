@@ -3,7 +3,7 @@
 # run `lifelong/quickstart` to completion and say where the results and the UI are.
 #
 #   bash scripts/quickstart.sh                  # the tiny embedded default (minutes on a CPU)
-#   bash scripts/quickstart.sh --param protocol=smoke   # extra args go to `prefect deployment run`
+#   bash scripts/quickstart.sh --param protocol=smoke   # extra args go to `python -m flows.watch` (--param K=V, --params JSON)
 #
 # Environment: LIFELONG_PREFECT_HOME (default .prefect inside the project), LIFELONG_PREFECT_PORT
 # (4200), LIFELONG_SKIP_SETUP=1 (skip scripts/setup.sh), LIFELONG_KEEP_SERVING=1 (after the run,
@@ -76,11 +76,13 @@ for i in $(seq 1 180); do
     sleep 1
 done
 
-echo "quickstart: prefect deployment run lifelong/quickstart --watch $*"
-# In the background + wait, so that a TERM/INT reaches the trap at once (bash runs traps only
-# between foreground commands).
+echo "quickstart: running lifelong/quickstart $* (python -m flows.watch prints its phases as they log)"
+# flows.watch instead of `prefect deployment run --watch`, which prints only state changes: it
+# follows the run's and its subflows' logs (demos, ingest, epochs, review phases, with counts and
+# the elapsed time).  In the background + wait, so that a TERM/INT reaches the trap at once (bash
+# runs traps only between foreground commands).
 set +e
-"$PREFECT" deployment run lifelong/quickstart --watch "$@" &
+"$PY" -m flows.watch lifelong/quickstart "$@" &
 RUN_PID=$!
 wait "$RUN_PID"
 STATUS=$?

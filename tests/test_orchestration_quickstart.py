@@ -1,5 +1,5 @@
 """End to end: scripts/quickstart.sh starts a Prefect server, serves the deployments, runs
-``prefect deployment run lifelong/quickstart --watch`` and leaves nothing running."""
+``python -m flows.watch lifelong/quickstart`` (printing the run's phases) and leaves nothing running."""
 
 from __future__ import annotations
 
@@ -47,6 +47,10 @@ def test_quickstart_script_runs_the_deployment_and_cleans_up(tmp_path):
     tail = proc.stdout[-4000:] + proc.stderr[-2000:]
     assert proc.returncode == 0, tail
     assert "lifelong/quickstart Completed." in proc.stdout, tail
+    # the phases of the run and its subflows, as they logged, with the elapsed time
+    for phase in (r"ingest/\S+: .*demos added", r"lifelong/\S+: er stage 1/1 epoch 1/1: loss",
+                  r"review-scenarios/\S+: .*adapted policy tests", r"review-scenarios/\S+: review of 1 scenario\(s\): 1/1 done, \d+ s"):
+        assert re.search(r"^\[\+\d\d:\d\d\] " + phase, proc.stdout, re.M), phase
     run_dir = tmp_path / "runs" / "er" / "seed1"
     base = json.loads((run_dir / "base.json").read_text())
     assert Path(base["checkpoint"]).is_file()

@@ -244,6 +244,46 @@ def test_review_schedule_is_registered_through_the_client():
     assert not quick.schedules
 
 
+def test_watch_prints_the_logs_of_a_run_and_all_its_subflows_with_elapsed_time(trained):
+    import io
+
+    from prefect import flow, get_run_logger
+    from prefect.client.orchestration import get_client
+    from prefect.client.schemas.filters import FlowFilter, FlowFilterName
+    from prefect.client.schemas.sorting import FlowRunSort
+
+    from flows.watch import follow_flow_run, parse_params
+
+    @flow(name="watched-inner")
+    def inner(i: int) -> None:
+        get_run_logger().info("inner step %d", i)
+
+    @flow(name="watched-outer")
+    def outer() -> None:
+        get_run_logger().info("outer starts")
+        for i in range(2):
+            inner(i)
+
+    state = outer(return_state=True)
+    out = io.StringIO()
+    final = follow_flow_run(state.state_details.flow_run_id, poll_s=0.1, out=out, final_grace_s=3)
+    lines = out.getvalue().splitlines()
+    assert final.is_completed() and all(line.startswith("[+00:") for line in lines)
+    assert any("watched-outer/" in line and "outer starts" in line for line in lines)
+    assert sum("watched-inner/" in line and "inner step" in line for line in lines) == 2
+    # The lifelong flow of the fixture: ingest per stage, each training epoch, progress counts.
+    with get_client(sync_client=True) as client:
+        (run,) = client.read_flow_runs(flow_filter=FlowFilter(name=FlowFilterName(any_=["lifelong"])),
+                                       sort=FlowRunSort.START_TIME_ASC, limit=1)
+    out = io.StringIO()
+    follow_flow_run(run.id, poll_s=0.1, out=out, final_grace_s=0)
+    text = out.getvalue()
+    assert "ingest/" in text and "demos added" in text and "ingest into" in text and "2/2 done" in text
+    assert "lifelong/" in text and "er stage 2/2 epoch 1/1: loss" in text
+    assert parse_params(["protocol=cpu", "seeds=[1, 2]"], '{"suite": "libero_goal"}') == {
+        "suite": "libero_goal", "protocol": "cpu", "seeds": [1, 2]}
+
+
 def kill_flow_run_when(call: str, ready, timeout_s: float = 600) -> None:
     """Run ``call`` (Python source calling a flow) in a subprocess against this session's harness
     server and SIGKILL its whole process group as soon as ``ready()`` holds: a flow run killed
