@@ -255,6 +255,42 @@ def pooled_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Tabl
     return header, cells, records
 
 
+def arm_contrasts_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
+    """Paired differences between the review arms of one base policy: for every two methods with
+    results on the same scenarios (suite, task, seed) and init states, the first minus the second
+    (reverse method order) over those episodes, e.g. RWLA - RULA (the selective weights' own
+    effect) or one adaptation start against another."""
+    picked = [r for r in default_rows(rows, defaults) if r["kind"] == "adapted"]
+    by_arm: dict[tuple[str, str, str], dict[tuple, dict[str, Any]]] = {}
+    for r in picked:
+        by_arm.setdefault((r["suite"], str(r.get("base_method")), r["method"]), {})[(r["task_name"], r["seed"])] = r
+    cells, records = [], []
+    order = _method_order(m for _, _, m in by_arm)
+    # Reverse method order, so that RWLA arms come before RULA ones and a contrast reads RWLA - RULA.
+    arms = sorted(by_arm, key=lambda k: (k[0], k[1], -order.index(k[2])))
+    for i, first in enumerate(arms):
+        for second in arms[i + 1:]:
+            if first[:2] != second[:2]:
+                continue
+            a_rows, b_rows = by_arm[first], by_arm[second]
+            shared = [k for k in sorted(a_rows) if k in b_rows and a_rows[k].get("init_states") == b_rows[k].get("init_states")]
+            if not shared:
+                continue
+            a = [bool(o) for k in shared for o in a_rows[k]["outcomes"]]
+            b = [bool(o) for k in shared for o in b_rows[k]["outcomes"]]
+            d = paired_difference(a, b)
+            records.append({"suite": first[0], "base_method": first[1], "method": first[2], "minus": second[2],
+                            "scenarios": len(shared), "pairs": d["n"], "paired_diff": 100 * d["diff"],
+                            "paired_low": 100 * d["low"], "paired_high": 100 * d["high"],
+                            "discordant_first": d["b"], "discordant_second": d["c"]})  # fmt: skip
+            cells.append([first[0], f"{first[2]} - {second[2]}", f"{sum(a)}/{len(a)} vs {sum(b)}/{len(b)}",
+                          f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]",
+                          f"+{d['b']}/-{d['c']}", str(len(shared))])  # fmt: skip
+    header = ["suite", "arms (first - second)", "successes", "paired difference (points, 95%)",
+              "discordant pairs", "scenarios"]
+    return header, cells, records
+
+
 def diagnostics_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Table:
     """Per suite and review method, the measured parts of the review (which part fails when the
     tests show no gain): mean retrieval accuracy, the share of demo/failed-rollout pairs that found a
@@ -486,6 +522,8 @@ def write_report(run_dir: str | os.PathLike, defaults: ReviewConfig | None = Non
     parts.append(_write_table(out, "table2_epochs", "Table 2: RULA vs RWLA by adaptation epochs", table2_epochs(rows, defaults)))
     parts.append(_write_table(out, "pooled", "Pooled test episodes and paired differences to the base policy",
                               pooled_table(rows, defaults)))
+    parts.append(_write_table(out, "contrasts", "Paired differences between review arms (same scenarios and init states)",
+                              arm_contrasts_table(rows, defaults)))
     parts.append(_write_table(out, "diagnostics", "What the review did, measured (means over scenarios)",
                               diagnostics_table(rows, defaults)))
     parts.append(_write_table(out, "per_task", "Per-task ASR", per_task_table(rows, defaults)))

@@ -78,6 +78,12 @@ def test_report_tables_and_plots(tmp_path):
     assert pooled.loc["ER-RWLA", "paired_high"] - 25.0 == pytest.approx(100 * 1.96 * np.sqrt(4 - 16 / 16) / 16)
     assert pooled.loc["ER-RWLA-range", "paired_diff"] == pytest.approx(0.0)
     assert np.isnan(pooled.loc["ER", "paired_diff"])
+    contrasts = pd.read_csv(out / "contrasts.csv").set_index(["method", "minus"])
+    # RWLA - RULA on the same 4 scenarios: RULA solved one episode fewer in each (adapted - 0.25).
+    rwla_rula = contrasts.loc[("ER-RWLA", "ER-RULA")]
+    assert (rwla_rula["pairs"], rwla_rula["scenarios"]) == (16, 4)
+    assert rwla_rula["paired_diff"] == pytest.approx(25.0) and rwla_rula["discordant_second"] == 0
+    assert len(contrasts) == 3  # every two of the three default-setting arms of the one base policy
     t2 = pd.read_csv(out / "table2_epochs.csv")
     rwla = t2[t2.method == "ER-RWLA"].set_index("adapt_epochs")["asr_mean"]
     assert rwla.loc[15] == pytest.approx(25.0) and rwla.loc[20] == pytest.approx(68.75)
@@ -92,7 +98,7 @@ def test_report_tables_and_plots(tmp_path):
     for png in ("asr_bars.png", "edm_example.png", "weights.png"):
         assert (out / png).stat().st_size > 10_000
     assert "band of 'range'" in text and "band of 'max'" in text
-    for md in ("table1_asr.md", "pooled.md", "diagnostics.md", "table2_epochs.md", "per_task.md",
+    for md in ("table1_asr.md", "pooled.md", "contrasts.md", "diagnostics.md", "table2_epochs.md", "per_task.md",
                "retrieval_accuracy.md", "sensitivity.md"):
         assert (out / md).read_text().startswith("## ")
 
