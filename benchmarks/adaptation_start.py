@@ -62,12 +62,22 @@ def main(argv: list[str] | None = None) -> int:
     cfg.review = dataclasses.replace(cfg.review, test_base=False)
     store = MemoryStore.open(args.store or cfg.store.uri, create=False)
     tasks = args.tasks if args.tasks is not None else list(cfg.tasks or [])
+    out_path = Path(args.out)
+    # Resumable: the JSON is rewritten after every scenario, and a rerun keeps the rows it holds
+    # for the same epochs and starts instead of adapting them again.
     rows = []
+    if out_path.is_file():
+        previous = json.loads(out_path.read_text())
+        if previous.get("epochs") == args.epochs and previous.get("starts", list(args.starts)) == list(args.starts):
+            rows = previous.get("rows", [])
+    done = {(r["checkpoint"], r["task"]) for r in rows}
     print("| checkpoint | task | theta NLL | " + " | ".join(f"{s}: epoch 1 / last / worst step" for s in args.starts) + " |")
     print("|---|---|---|" + "---|" * len(args.starts), flush=True)
     carried: dict[str, dict | None] = {}
     with RolloutPool(args.workers, cache=review_episode_cache(cfg)) as pool:
         for ckpt, theta, scenario, data in collected_reviews(args.checkpoints, store, cfg, tasks, pool):
+            if (ckpt, scenario.task) in done:
+                continue
             if ckpt not in carried:
                 carried[ckpt] = run_optimizer_state(ckpt)
             weights = {d: w.weights.astype(np.float32) for d, w in compute_weights(data, cfg.review).items()}
@@ -87,19 +97,28 @@ def main(argv: list[str] | None = None) -> int:
             rows.append(row)
             print(f"| {Path(ckpt).parts[-3]} | {scenario.task} | {row['theta_nll']:.1f} | " + " | ".join(cells) + " |",
                   flush=True)  # fmt: skip
+            write_rows(out_path, args, cfg, rows)
+    summary = write_rows(out_path, args, cfg, rows)
+    print("\n| start | first-epoch NLL - theta's, median | scenarios no worse than theta |\n|---|---|---|")
+    for start, s in summary.items():
+        print(f"| {start} | {s['median_first_epoch_minus_theta']:+.2f} | {s['no_worse_than_theta']}/{s['n']} |")
+    return 0
+
+
+def write_rows(out_path: Path, args: argparse.Namespace, cfg, rows: list[dict]) -> dict:
+    """Write the rows so far and their per-start summary (atomically); returns the summary."""
     summary = {}
     for start in args.starts:
         diffs = [r["starts"][start]["nll_first_epoch"] - r["theta_nll"] for r in rows]
         summary[start] = {"median_first_epoch_minus_theta": float(np.median(diffs)),
                           "no_worse_than_theta": int(sum(d <= 0 for d in diffs)), "n": len(diffs)}  # fmt: skip
-    Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-    Path(args.out).write_text(json.dumps({"epochs": args.epochs, "weighting": cfg.review.weighting,
-                                          "edc_features": cfg.review.edc_features, "rows": rows, "summary": summary},
-                                         indent=1))  # fmt: skip
-    print("\n| start | first-epoch NLL - theta's, median | scenarios no worse than theta |\n|---|---|---|")
-    for start, s in summary.items():
-        print(f"| {start} | {s['median_first_epoch_minus_theta']:+.2f} | {s['no_worse_than_theta']}/{s['n']} |")
-    return 0
+    out_path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = out_path.with_name(out_path.name + ".tmp")
+    tmp.write_text(json.dumps({"epochs": args.epochs, "starts": list(args.starts), "weighting": cfg.review.weighting,
+                               "edc_features": cfg.review.edc_features, "rows": rows, "summary": summary},
+                              indent=1))  # fmt: skip
+    tmp.replace(out_path)
+    return summary
 
 
 if __name__ == "__main__":
