@@ -116,6 +116,52 @@ def paired_difference(adapted: Sequence[bool], base: Sequence[bool], z: float = 
     return {"n": n, "b": b, "c": c, "diff": diff, "low": max(-1.0, diff - half), "high": min(1.0, diff + half)}
 
 
+#: Two-sided 95 % quantiles of Student's t by degrees of freedom (df > 30: interpolated in 1/df
+#: between 30, 60, 120 and the normal 1.960).
+_T975 = (12.706, 4.303, 3.182, 2.776, 2.571, 2.447, 2.365, 2.306, 2.262, 2.228, 2.201, 2.179, 2.160, 2.145,
+         2.131, 2.120, 2.110, 2.101, 2.093, 2.086, 2.080, 2.074, 2.069, 2.064, 2.060, 2.056, 2.052, 2.048,
+         2.045, 2.042)
+
+
+def t_quantile_975(df: int) -> float:
+    """Student's t 97.5 % quantile (a 95 % two-sided interval) for ``df`` >= 1 degrees of freedom."""
+    if df < 1:
+        raise ValidationError(f"degrees of freedom must be >= 1; got {df}")
+    if df <= 30:
+        return _T975[df - 1]
+    knots = ((30, 2.042), (60, 2.000), (120, 1.980), (math.inf, 1.960))
+    for (d0, t0), (d1, t1) in zip(knots, knots[1:]):
+        if df <= d1:
+            x0, x1, x = 1 / d0, 0.0 if math.isinf(d1) else 1 / d1, 1 / df
+            return t0 + (t1 - t0) * (x0 - x) / (x0 - x1)
+    return 1.960
+
+
+def scenario_paired_interval(differences: Sequence[float]) -> dict[str, float]:
+    """Mean of per-scenario success-rate differences with a t interval over scenarios.
+
+    The episodes of one scenario share one adapted copy, and two adaptations that differ only in
+    their batch order can differ by several episodes of 20 (docs/review.md): the scenario, not the
+    episode, is the unit an arm difference replicates over.  Bounds are clipped to [-1, 1]; less
+    than two scenarios: nan bounds.
+    """
+    arr = np.asarray(list(differences), dtype=np.float64)
+    n = len(arr)
+    if n == 0:
+        return {"n": 0, "diff": float("nan"), "low": float("nan"), "high": float("nan")}
+    mean = float(arr.mean())
+    if n < 2:
+        return {"n": 1, "diff": mean, "low": float("nan"), "high": float("nan")}
+    half = t_quantile_975(n - 1) * float(arr.std(ddof=1)) / math.sqrt(n)
+    return {"n": n, "diff": mean, "low": max(-1.0, mean - half), "high": min(1.0, mean + half)}
+
+
+def _scenario_cell(d: dict[str, float]) -> str:
+    if d["n"] < 2:
+        return "-"
+    return f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] (S={d['n']})"
+
+
 def mean_std(values: Sequence[float]) -> tuple[float, float, int]:
     """Mean, sample standard deviation (nan for one value) and count."""
     arr = np.asarray([v for v in values if v is not None and not math.isnan(v)], dtype=np.float64)
@@ -235,23 +281,29 @@ def pooled_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Tabl
         low, high = wilson_interval(wins, n)
         record: dict[str, Any] = {"suite": suite, "method": method, "successes": wins, "episodes": n,
                                   "wilson_low": 100 * low, "wilson_high": 100 * high}  # fmt: skip
-        paired = "-"
-        adapted, base = [], []
+        paired = per_scenario = "-"
+        adapted, base, scenario_diffs = [], [], []
         for r in group:
             base_row = base_of.get((r.get("base_method"), r["suite"], r["task_name"], r["seed"])) if r["kind"] == "adapted" else None
-            if base_row is not None and base_row.get("init_states") == r.get("init_states"):
+            if base_row is not None and base_row.get("init_states") == r.get("init_states") and r["outcomes"]:
                 adapted += [bool(o) for o in r["outcomes"]]
                 base += [bool(o) for o in base_row["outcomes"]]
+                scenario_diffs.append(float(np.mean(r["outcomes"]) - np.mean(base_row["outcomes"])))
         if adapted:
             d = paired_difference(adapted, base)
             paired = f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] (+{d['b']}/-{d['c']} of {d['n']})"
             record.update({"paired_diff": 100 * d["diff"], "paired_low": 100 * d["low"], "paired_high": 100 * d["high"],
                            "discordant_gained": d["b"], "discordant_lost": d["c"], "pairs": d["n"]})  # fmt: skip
+            sd = scenario_paired_interval(scenario_diffs)
+            per_scenario = _scenario_cell(sd)
+            record.update({"scenarios": sd["n"], "scenario_diff": 100 * sd["diff"], "scenario_low": 100 * sd["low"],
+                           "scenario_high": 100 * sd["high"]})  # fmt: skip
         seeds = sorted({r["seed"] for r in group})
         cells.append([suite, method, f"{wins}/{n}" if n else "-", f"{100 * low:.0f}-{100 * high:.0f}" if n else "-",
-                      paired, ", ".join(map(str, seeds))])  # fmt: skip
+                      paired, per_scenario, ", ".join(map(str, seeds))])  # fmt: skip
         records.append(record)
-    header = ["suite", "method", "successes", "Wilson 95% (%)", "vs base, paired (points, 95%)", "seeds"]
+    header = ["suite", "method", "successes", "Wilson 95% (%)", "vs base, paired over episodes (points, 95%)",
+              "vs base, over scenarios (points, t 95%)", "seeds"]
     return header, cells, records
 
 
@@ -279,15 +331,18 @@ def arm_contrasts_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) 
             a = [bool(o) for k in shared for o in a_rows[k]["outcomes"]]
             b = [bool(o) for k in shared for o in b_rows[k]["outcomes"]]
             d = paired_difference(a, b)
+            sd = scenario_paired_interval([float(np.mean(a_rows[k]["outcomes"]) - np.mean(b_rows[k]["outcomes"]))
+                                           for k in shared if a_rows[k]["outcomes"]])
             records.append({"suite": first[0], "base_method": first[1], "method": first[2], "minus": second[2],
                             "scenarios": len(shared), "pairs": d["n"], "paired_diff": 100 * d["diff"],
                             "paired_low": 100 * d["low"], "paired_high": 100 * d["high"],
-                            "discordant_first": d["b"], "discordant_second": d["c"]})  # fmt: skip
+                            "discordant_first": d["b"], "discordant_second": d["c"],
+                            "scenario_low": 100 * sd["low"], "scenario_high": 100 * sd["high"]})  # fmt: skip
             cells.append([first[0], f"{first[2]} - {second[2]}", f"{sum(a)}/{len(a)} vs {sum(b)}/{len(b)}",
                           f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]",
-                          f"+{d['b']}/-{d['c']}", str(len(shared))])  # fmt: skip
-    header = ["suite", "arms (first - second)", "successes", "paired difference (points, 95%)",
-              "discordant pairs", "scenarios"]
+                          _scenario_cell(sd), f"+{d['b']}/-{d['c']}", str(len(shared))])  # fmt: skip
+    header = ["suite", "arms (first - second)", "successes", "paired over episodes (points, 95%)",
+              "over scenarios (points, t 95%)", "discordant pairs", "scenarios"]
     return header, cells, records
 
 

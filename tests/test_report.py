@@ -76,6 +76,10 @@ def test_report_tables_and_plots(tmp_path):
     assert pooled.loc["ER", ["successes", "episodes"]].tolist() == [7, 16]
     assert pooled.loc["ER-RWLA", "paired_diff"] == pytest.approx(25.0)
     assert pooled.loc["ER-RWLA", "paired_high"] - 25.0 == pytest.approx(100 * 1.96 * np.sqrt(4 - 16 / 16) / 16)
+    # Over the 4 scenarios: differences 0.25, 0.25, 0.5, 0 -> mean 25, t(3) = 3.182, sd 0.2041.
+    half = 100 * 3.182 * np.std([0.25, 0.25, 0.5, 0.0], ddof=1) / 2
+    assert pooled.loc["ER-RWLA", "scenarios"] == 4 and pooled.loc["ER-RWLA", "scenario_diff"] == pytest.approx(25.0)
+    assert pooled.loc["ER-RWLA", "scenario_low"] == pytest.approx(25.0 - half)
     assert pooled.loc["ER-RWLA-range", "paired_diff"] == pytest.approx(0.0)
     assert np.isnan(pooled.loc["ER", "paired_diff"])
     contrasts = pd.read_csv(out / "contrasts.csv").set_index(["method", "minus"])
@@ -121,6 +125,19 @@ def test_diagnostics_table_averages_what_the_review_measured():
     assert rec["heldout_nll_theta"] == pytest.approx(-17.0)
     assert rec["heldout_nll_adapted"] == pytest.approx((-17.0 - 21.0) / 2)  # the scenario without one left out
     assert cells[0][4] == "11/12" and cells[0][5] == "-22.0 / -21.0 / -24.0" and len(header) == len(cells[0])
+
+
+def test_scenario_interval_is_a_t_interval_over_scenarios():
+    from pipeline.report import scenario_paired_interval, t_quantile_975
+
+    assert t_quantile_975(1) == 12.706 and t_quantile_975(14) == 2.145 and t_quantile_975(30) == 2.042
+    assert 2.000 < t_quantile_975(45) < 2.042 and t_quantile_975(60) == pytest.approx(2.000)
+    assert t_quantile_975(10**6) == pytest.approx(1.96, abs=1e-3)
+    d = scenario_paired_interval([0.1, 0.3, 0.2])
+    assert d["diff"] == pytest.approx(0.2) and d["high"] - 0.2 == pytest.approx(4.303 * 0.1 / np.sqrt(3))
+    assert np.isnan(scenario_paired_interval([0.5])["low"]) and scenario_paired_interval([])["n"] == 0
+    with pytest.raises(ValidationError):
+        t_quantile_975(0)
 
 
 def test_paired_difference_matches_hand_computation():
