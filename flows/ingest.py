@@ -24,11 +24,12 @@ def generated_demo_files(cfg) -> list[str]:
 
 
 @task(name="ingest-stage", tags=["encoders", "store"])
-def ingest_stage(cfg: dict[str, Any], path: str, stage: int) -> dict[str, Any]:
-    """Encode one demo file into the store as ``stage``; returns the ingest report as a dict."""
+def ingest_stage(cfg: dict[str, Any], path: str, stage: int, n_demos: int) -> dict[str, Any]:
+    """Encode one demo file (``n_demos`` demos, validated by ``validate_files``) into the store as
+    ``stage``; returns the ingest report as a dict."""
     from pipeline.ingest import ingest_from_config
 
-    report = ingest_from_config([path], cfg_of(cfg), stage=stage, progress=False)
+    report = ingest_from_config([path], cfg_of(cfg), stage=stage, progress=False, validated={path: n_demos})
     get_run_logger().info("%s: %s", path, report.summary())
     return report_dict(report)
 
@@ -65,7 +66,8 @@ def ingest_flow(
     progress = Progress(len(files), f"ingest into {cfg.store.uri}")
     reports = []
     for stage, path in enumerate(files):
-        reports.append(ingest_stage.with_options(task_run_name=f"ingest-stage-{stage}")(cfg.to_dict(), path, stage))
+        run_stage = ingest_stage.with_options(task_run_name=f"ingest-stage-{stage}")
+        reports.append(run_stage(cfg.to_dict(), path, stage, counts[str(path)]))
         progress.advance()
     stats = memory_stats(cfg.store.uri)
     rows = [{"stage": s, "file": p, **{k: v for k, v in r.items() if isinstance(v, (int, float, str, bool))}}

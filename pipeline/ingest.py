@@ -18,7 +18,7 @@ import hashlib
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
@@ -190,6 +190,7 @@ def ingest_demo_files(
     augmenter: Augmenter | None = None,
     write_batch: int = 8,
     progress: bool = True,
+    validated: Mapping[str, int] | None = None,
 ) -> IngestReport:
     """Encode the demos of ``paths`` into ``store`` as arrival ``stage``.
 
@@ -200,7 +201,9 @@ def ingest_demo_files(
     each demo's paraphrased description (with its content hash); ``paraphraser`` is a
     ``pipeline.paraphrase`` provider name or object.  Encoders are checked against the store
     before anything is read; every demo of every file is read and validated before anything is
-    encoded or written (one bad demo anywhere in ``paths`` writes nothing).
+    encoded or written (one bad demo anywhere in ``paths`` writes nothing).  ``validated``: the
+    demo counts ``validate_demo_files`` returned for these paths, from a caller that validated them
+    already (the files are then not read an extra time here).
     """
     if not isinstance(stage, (int, np.integer)) or stage < 0:
         raise ValidationError(f"stage must be an int >= 0; got {stage!r}")
@@ -213,7 +216,8 @@ def ingest_demo_files(
     # Every demo of every file is read and validated before anything is encoded or written: a bad
     # demo anywhere in the input (truncated file, NaN actions, missing key) must write nothing,
     # not the write batches of valid demos before it.
-    total = sum(validate_demo_files(paths).values())
+    counts = validated if validated is not None else validate_demo_files(paths)
+    total = sum(counts[str(path)] for path in paths)
     present = store.content_hashes()
     bar = tqdm(total=total, desc=f"ingest stage {stage}", unit="demo", disable=not progress)
     pending: list["EncodedDemo"] = []
@@ -317,6 +321,7 @@ def ingest_from_config(
     store: "MemoryStore | None" = None,
     image_encoder: Any = None,
     language_encoder: Any = None,
+    validated: Mapping[str, int] | None = None,
 ) -> IngestReport:
     """``ingest_demo_files`` with the store, encoders and paraphraser of a RunConfig."""
     from store.memory import MemoryStore
@@ -326,7 +331,7 @@ def ingest_from_config(
     image_encoder, language_encoder = encoders_from_config(cfg, image_encoder, language_encoder)
     return ingest_demo_files(paths, store, image_encoder, language_encoder, stage=stage,
                              seed=cfg.store.description_seed, paraphraser=paraphraser_from_config(cfg),
-                             progress=progress)
+                             progress=progress, validated=validated)
 
 
 def ingest_files_as_stages(
@@ -345,22 +350,25 @@ def ingest_files_as_stages(
     ``IngestError`` naming the failing file and what was committed before it: the reports of the
     earlier files, plus any whole write batches of the failing file (a re-run skips them by content
     hash).  A store this call created and left without a committed demo is removed again.
-    The encoders (default: the config's) are built once for all files.
+    The encoders (default: the config's) and the paraphraser are built once for all files, and
+    each file is read once to validate and once to encode.
     """
     from store.memory import MemoryStore
 
     if len(paths) != len(stages):
         raise ValidationError(f"{len(paths)} file(s) but {len(stages)} stage(s)")
-    validate_demo_files(paths)
+    counts = validate_demo_files(paths)
     image_encoder, language_encoder = encoders_from_config(cfg, image_encoder, language_encoder)
+    paraphraser = paraphraser_from_config(cfg)
     uri = cfg.store.uri
     created = "://" not in uri and not Path(uri).exists()
     store = MemoryStore.from_config(cfg.store)
     reports: list[IngestReport] = []
     for path, stage in zip(paths, stages):
         try:
-            reports.append(ingest_from_config([path], cfg, stage=stage, store=store, progress=progress,
-                                              image_encoder=image_encoder, language_encoder=language_encoder))
+            reports.append(ingest_demo_files([path], store, image_encoder, language_encoder, stage=stage,
+                                             seed=cfg.store.description_seed, paraphraser=paraphraser,
+                                             progress=progress, validated=counts))
         except Exception as err:
             if created and store.stats()["demos"] == 0:
                 shutil.rmtree(uri, ignore_errors=True)

@@ -156,10 +156,15 @@ def scenario_paired_interval(differences: Sequence[float]) -> dict[str, float]:
     return {"n": n, "diff": mean, "low": max(-1.0, mean - half), "high": min(1.0, mean + half)}
 
 
+def _difference_cell(d: dict[str, float]) -> str:
+    """A rate difference with its interval, in points: ``+25.0 [+13.3, +36.7]``."""
+    return f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]"
+
+
 def _scenario_cell(d: dict[str, float]) -> str:
     if d["n"] < 2:
         return "-"
-    return f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] (S={d['n']})"
+    return f"{_difference_cell(d)} (S={d['n']})"
 
 
 def mean_std(values: Sequence[float]) -> tuple[float, float, int]:
@@ -291,7 +296,7 @@ def pooled_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) -> Tabl
                 scenario_diffs.append(float(np.mean(r["outcomes"]) - np.mean(base_row["outcomes"])))
         if adapted:
             d = paired_difference(adapted, base)
-            paired = f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] (+{d['b']}/-{d['c']} of {d['n']})"
+            paired = f"{_difference_cell(d)} (+{d['b']}/-{d['c']} of {d['n']})"
             record.update({"paired_diff": 100 * d["diff"], "paired_low": 100 * d["low"], "paired_high": 100 * d["high"],
                            "discordant_gained": d["b"], "discordant_lost": d["c"], "pairs": d["n"]})  # fmt: skip
             sd = scenario_paired_interval(scenario_diffs)
@@ -339,7 +344,7 @@ def arm_contrasts_table(rows: Sequence[dict[str, Any]], defaults: ReviewConfig) 
                             "discordant_first": d["b"], "discordant_second": d["c"],
                             "scenario_low": 100 * sd["low"], "scenario_high": 100 * sd["high"]})  # fmt: skip
             cells.append([first[0], f"{first[2]} - {second[2]}", f"{sum(a)}/{len(a)} vs {sum(b)}/{len(b)}",
-                          f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]",
+                          _difference_cell(d),
                           _scenario_cell(sd), f"+{d['b']}/-{d['c']}", str(len(shared))])  # fmt: skip
     header = ["suite", "arms (first - second)", "successes", "paired over episodes (points, 95%)",
               "over scenarios (points, t 95%)", "discordant pairs", "scenarios"]

@@ -166,7 +166,8 @@ def _run_config(tmp_path):
     return cfg
 
 
-def test_a_bad_file_anywhere_in_a_multi_file_ingest_writes_nothing_and_creates_no_store(tmp_path, encoders):
+def test_a_bad_file_anywhere_in_a_multi_file_ingest_writes_nothing_and_creates_no_store(tmp_path, encoders,
+                                                                                         monkeypatch):
     soup_file, cheese_file = _files(tmp_path)
     bad = tmp_path / "bad.hdf5"
     bad.write_bytes(b"not an hdf5 file")
@@ -175,8 +176,15 @@ def test_a_bad_file_anywhere_in_a_multi_file_ingest_writes_nothing_and_creates_n
     with pytest.raises(DemoFileError, match="bad.hdf5"):
         ingest_files_as_stages([soup_file, bad], [0, 1], cfg, **run)
     assert not (tmp_path / "memory").exists()
+    import pipeline.ingest
+
+    reads: list[str] = []
+    real_iter = pipeline.ingest._iter_demos
+    monkeypatch.setattr(pipeline.ingest, "_iter_demos", lambda path: (reads.append(path), real_iter(path))[1])
     reports = ingest_files_as_stages([soup_file, cheese_file], [0, 1], cfg, **run)
     assert [(r.stage, r.demos_added) for r in reports] == [(0, 3), (1, 3)]
+    assert sorted(reads) == sorted([str(soup_file), str(cheese_file)] * 2)  # read to validate, then to encode
+    monkeypatch.undo()
     with pytest.raises(DemoFileError, match="bad.hdf5"):
         ingest_files_as_stages([cheese_file, bad], [2, 3], cfg, **run)
     assert MemoryStore.open(cfg.store.uri, create=False).stats()["demos_per_stage"] == {0: 3, 1: 3}
