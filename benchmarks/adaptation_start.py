@@ -1,10 +1,10 @@
 """How each way of starting the local adaptation treats a converged base policy, on real reviews.
 
 For every scenario (a base checkpoint x a task of the protocol) this runs the review's own first
-steps (``pipeline.review.collect_review``: review rollouts from the review's episode cache, so
+steps (``pipeline.review.review.collect_review``: review rollouts from the review's episode cache, so
 nothing is rendered again once ``powered_experiment.sh localise`` ran; retrieval from the run's M;
 the weights of ``--weighting``), then adapts copies of theta on the retrieved demos with the real
-``pipeline.review.adapt`` under every ``ReviewConfig.adapt_start``, all from the review's seed, and
+``pipeline.review.review.adapt`` under every ``ReviewConfig.adapt_start``, all from the review's seed, and
 prints side by side: theta's eval-mode NLL on the retrieved demos, the copy's eval-mode NLL after
 epoch 1 and after the last epoch, and the worst train-mode step loss.
 
@@ -28,14 +28,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.config import ADAPT_STARTS  # noqa: E402
+from pipeline.core.config import ADAPT_STARTS  # noqa: E402
 from pipeline.protocols import add_config_arguments, config_from_args  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
     import torch
 
-    from pipeline.review import (
+    from pipeline.review.review import (
         adapt,
         collected_reviews,
         compute_weights,
@@ -43,7 +43,7 @@ def main(argv: list[str] | None = None) -> int:
         run_optimizer_state,
         scenario_seed,
     )
-    from pipeline.rollout import RolloutPool
+    from pipeline.lifelong.rollout import RolloutPool
     from store.memory import MemoryStore
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])

@@ -3,8 +3,8 @@
     .venv/bin/python benchmarks/adaptation_warmup.py runs/cpu/libero_object/er/seed21/checkpoints/stage_02.pt \
         --store data/cpu/memory --warmup 0 --warmup 50 --epochs 3
 
-A review fine-tunes a copy of the base policy theta with a fresh optimiser (``pipeline.review.adapt_policy``
--> ``pipeline.train.train_epochs``).  For every task whose demos the run's memory M holds, this script
+A review fine-tunes a copy of the base policy theta with a fresh optimiser (``pipeline.review.review.adapt_policy``
+-> ``pipeline.lifelong.train.train_epochs``).  For every task whose demos the run's memory M holds, this script
 adapts copies of theta on those demos (uniform weights, as RULA) once per ``--warmup`` value
 (``TrainConfig.warmup_steps``), all from the same seed, and prints side by side: theta's own NLL on the
 demos (eval mode), and for each setting the worst step loss after the first update and the mean loss
@@ -26,11 +26,11 @@ import torch  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
-    from pipeline.checkpoint import load_policy
-    from pipeline.config import TrainConfig
-    from pipeline.data import WindowDataset
-    from pipeline.review import run_memory_ids
-    from pipeline.train import train_epochs
+    from pipeline.lifelong.checkpoint import load_policy
+    from pipeline.core.config import TrainConfig
+    from pipeline.lifelong.data import WindowDataset
+    from pipeline.review.review import run_memory_ids
+    from pipeline.lifelong.train import train_epochs
     from store.memory import MemoryStore
 
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)

@@ -1,14 +1,14 @@
 """How well each candidate EDC finds where a rollout left a demo, against privileged sim state.
 
 For every reviewed scenario (a base checkpoint x a task of the protocol): the review rollouts and
-the retrieval exactly as ``lifelong review`` runs them (``pipeline.review.collect_review``, with the
+the retrieval exactly as ``lifelong review`` runs them (``pipeline.review.review.collect_review``, with the
 review's episode cache under ``<run_dir>/review/episodes``, so the review later reuses these
 rollouts).  For every pair of a review rollout and a retrieved demo *of the same task* (the
 metrics-only ``gt_task`` label; a foreign demo has no meaningful divergence frame):
 
-- the true divergence frame from the gripper/goal-object relations of both (``pipeline.divergence``:
+- the true divergence frame from the gripper/goal-object relations of both (``pipeline.review.divergence``:
   the first demo frame after which the rollout never again comes within ``--threshold`` metres);
-- for every candidate = EDC features (``pipeline.weighting.EDC_FEATURES``) x band reference
+- for every candidate = EDC features (``pipeline.review.weighting.EDC_FEATURES``) x band reference
   ("max" = the paper's, "range"): the smoothed EDC, its band, and whether the padded segment
   covers the true frame, and by how much the band's start misses it.
 
@@ -39,7 +39,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.divergence import (  # noqa: E402
+from pipeline.review.divergence import (  # noqa: E402
     DEFAULT_DIVERGENCE_THRESHOLD_M,
     goal_along,
     keypoints_along,
@@ -48,12 +48,12 @@ from pipeline.divergence import (  # noqa: E402
     relations,
     true_divergence_frame,
 )
-from pipeline.config import BAND_REFERENCES  # noqa: E402
-from pipeline.demos_hdf5 import open_demo_file  # noqa: E402
+from pipeline.core.config import BAND_REFERENCES  # noqa: E402
+from pipeline.demos.hdf5 import open_demo_file  # noqa: E402
 from pipeline.protocols import add_config_arguments, config_from_args  # noqa: E402
-from pipeline.retrieval import gt_task_label  # noqa: E402
-from pipeline.rollout import RolloutPool  # noqa: E402
-from pipeline.weighting import (  # noqa: E402
+from store.search import gt_task_label  # noqa: E402
+from pipeline.lifelong.rollout import RolloutPool  # noqa: E402
+from pipeline.review.weighting import (  # noqa: E402
     EDC_FEATURES,
     edc_features,
     edc_summary,
@@ -97,7 +97,7 @@ def summarise(pairs: list[dict], candidates: list[tuple[str, str]]) -> list[dict
 def score_scenario(ckpt: str, scenario, data, cfg, sources, candidates: list[tuple[str, str]], threshold: float) -> list[dict]:
     """Every (review rollout, same-task retrieved demo) pair of one scenario, scored against its
     privileged divergence frame under every candidate."""
-    from pipeline.envs import LiberoEnv
+    from pipeline.sim.envs import LiberoEnv
 
     # Every distinct episode once: base tests on the review rollouts' init states are those rollouts.
     episodes = {e.init_state_index: e for e in [*data.review_episodes, *(data.base_tests or [])]}
@@ -152,7 +152,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="JSON file of every pair and the summary")
     args = parser.parse_args(argv)
 
-    from pipeline.review import collected_reviews, review_episode_cache
+    from pipeline.review.review import collected_reviews, review_episode_cache
     from store.memory import MemoryStore
 
     cfg = config_from_args(args)

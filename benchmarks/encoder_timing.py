@@ -47,8 +47,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from models.encoders import get_image_encoder, get_language_encoder
     from models.resnet import build_resnet
-    from pipeline.paraphrase import TemplateParaphraser
-    from pipeline.suites import list_tasks
+    from pipeline.language.paraphrase import TemplateParaphraser
+    from pipeline.sim.suites import list_tasks
 
     images = np.random.default_rng(0).integers(0, 256, (args.images, args.size, args.size, 3), dtype=np.uint8)
     print(f"load average {os.getloadavg()[0]:.1f} on {os.cpu_count()} cores; batch {args.batch_size}, "

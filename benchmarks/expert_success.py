@@ -26,8 +26,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
 
-from pipeline.config import DemoConfig, EnvConfig  # noqa: E402
-from pipeline.suites import check_suite, known_suites, list_tasks  # noqa: E402
+from pipeline.core.config import DemoConfig, EnvConfig  # noqa: E402
+from pipeline.sim.suites import check_suite, known_suites, list_tasks  # noqa: E402
 
 
 @dataclass
@@ -61,13 +61,13 @@ def parse_range(text: str) -> list[int]:
 def run_task(job: tuple[str, int, list[int], int, float]) -> list[EpisodeRecord]:
     """All requested init states of one task in one bare env (no cameras).
 
-    Episodes go through ``pipeline.demos.run_rollout``, the loop demo generation runs (step cap,
+    Episodes go through ``pipeline.demos.record.run_rollout``, the loop demo generation runs (step cap,
     DART noise on the executed action), so a DART setting measured here is the one
     ``lifelong generate --dart-noise`` records with."""
     suite, task, inits, seed, dart_noise_std = job
-    from pipeline.demos import run_rollout
-    from pipeline.envs import LiberoEnv
-    from pipeline.experts import make_expert
+    from pipeline.demos.record import run_rollout
+    from pipeline.sim.envs import LiberoEnv
+    from pipeline.sim.experts import make_expert
 
     env_cfg, demo_cfg = EnvConfig(), DemoConfig()
     cap = env_cfg.step_cap(suite)

@@ -60,7 +60,7 @@ def silhouette_cosine(emb: np.ndarray, labels: np.ndarray) -> float:
 
 
 def evaluate_suite(suite: str, paraphraser, language_encoder, n: int, seed: int) -> dict[str, float]:
-    from pipeline.suites import list_tasks
+    from pipeline.sim.suites import list_tasks
 
     tasks = list_tasks(suite)
     texts, task_labels, instr_labels = [], [], []
@@ -107,8 +107,8 @@ def main(argv: list[str] | None = None) -> int:
     import torch
 
     from models.encoders import get_language_encoder
-    from pipeline.paraphrase import get_paraphraser
-    from pipeline.suites import SUITES
+    from pipeline.language.paraphrase import get_paraphraser
+    from pipeline.sim.suites import SUITES
 
     torch.set_num_threads(args.num_threads)
     kwargs = {"seed": args.seed}

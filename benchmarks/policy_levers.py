@@ -34,7 +34,7 @@ from typing import Any, Callable
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pipeline.report import markdown_table, paired_difference, wilson_interval  # noqa: E402
+from pipeline.report.report import markdown_table, paired_difference, wilson_interval  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -95,14 +95,14 @@ DEMO_SET_NOISE: dict[str, Callable[[float], bool]] = {"clean": lambda std: std =
 
 
 def demo_file(demo_dir: Path, suite: str, task: int) -> Path:
-    from pipeline.suites import get_task
+    from pipeline.sim.suites import get_task
 
     return demo_dir / suite / f"{get_task(suite, task).name}_demo.hdf5"
 
 
 def demo_noise(path: Path, demo_set: str) -> float:
     """The DART noise std ``path`` was generated with, checked against what ``demo_set`` means."""
-    from pipeline.demos_hdf5 import read_demo_file_meta
+    from pipeline.demos.hdf5 import read_demo_file_meta
 
     if not path.exists():
         raise SystemExit(f"no demos at {path}: run `lifelong generate` first")
@@ -127,7 +127,7 @@ def parse_demo_sets(items: list[str]) -> dict[str, Path]:
 def store_for(work: Path, demo_path: Path, demo_set: str, task: int, cfg, progress: bool = True) -> Any:
     """The store of one (demo set, task, ``cfg.store.n_aug``), ingested from ``demo_path`` (the
     task file ``run_one`` checked with ``demo_noise``) on first use."""
-    from pipeline.ingest import ingest_from_config
+    from pipeline.lifelong.ingest import ingest_from_config
     from store.memory import MemoryStore
 
     uri = work / "stores" / f"{demo_set}-aug{cfg.store.n_aug}" / f"task{task}"
@@ -140,10 +140,10 @@ def store_for(work: Path, demo_path: Path, demo_set: str, task: int, cfg, progre
 def run_one(args, variant_name: str, task: int, seed: int, demo_sets: dict[str, Path]) -> dict[str, Any]:
     import numpy as np
 
-    from pipeline.lifelong import run_lifelong
+    from pipeline.lifelong.loop import run_lifelong
     from pipeline.protocols import apply_overrides, get_protocol
-    from pipeline.rollout import cycled, run_episodes
-    from pipeline.suites import get_task
+    from pipeline.lifelong.rollout import cycled, run_episodes
+    from pipeline.sim.suites import get_task
 
     variant = VARIANTS[variant_name]
     cfg = apply_overrides(get_protocol("paper", args.suite), variant.overrides)
@@ -208,8 +208,8 @@ def episode_outcomes(row: dict[str, Any]) -> dict[int, bool]:
     ``cycled(EnvConfig().deploy_init_states, episodes)``, as ``run_one`` does."""
     inits = row.get("episode_inits")
     if inits is None:
-        from pipeline.config import EnvConfig
-        from pipeline.rollout import cycled
+        from pipeline.core.config import EnvConfig
+        from pipeline.lifelong.rollout import cycled
 
         inits = cycled(EnvConfig().deploy_init_states, row["episodes"])
     if len(set(inits)) != len(inits):
@@ -220,7 +220,7 @@ def episode_outcomes(row: dict[str, Any]) -> dict[int, bool]:
 
 def paired_rows(rows: list[dict[str, Any]], baseline: str, variant: str) -> list[dict[str, Any]]:
     """``variant`` against ``baseline`` on every (task, seed, epochs) both ran, paired per init
-    state (``pipeline.report.paired_difference``), plus a pooled row over all those pairs."""
+    state (``pipeline.report.report.paired_difference``), plus a pooled row over all those pairs."""
     by_key = {(r["variant"], r["task"], r["seed"], r["epochs"]): r for r in rows}
     out, pooled_v, pooled_b = [], [], []
     for _, task, seed, epochs in sorted(k for k in by_key if k[0] == variant):

@@ -44,7 +44,7 @@ def action_sequence(n: int, seed: int = 0) -> np.ndarray:
 
 
 def measure(suite: str, task: int, setting: str, actions: np.ndarray) -> dict:
-    from pipeline.envs import LiberoEnv
+    from pipeline.sim.envs import LiberoEnv
 
     t0 = time.perf_counter()
     env = LiberoEnv(suite, task, **SETTINGS[setting])

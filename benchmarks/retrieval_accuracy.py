@@ -4,14 +4,14 @@ Retrieval reads only a demo's scene key (its first frame's agentview embedding a
 settling) and its description's embedding, so no expert and no episode is needed: for every task
 of a suite the benchmark resets the env to init states, encodes the first agentview frame with the
 configured image encoder, and paraphrases the instruction per demo as ingestion does
-(``pipeline.paraphrase.demo_description``).
+(``pipeline.language.paraphrase.demo_description``).
 
 - M: ``--memory-per-task`` (8, the paper's) demos per task, drawn with ``--seed`` from the first
   ``DemoConfig.n_demos_per_task`` training init states, each with its own paraphrase;
 - queries: the first frame of every deployment init state (30-49) with the task's instruction;
 - distances: ``paper`` = ``alpha_v * L2(scene) + alpha_l * L2(language)`` with the suite's alphas,
   and ``scaled`` = the same with each term divided by its median pairwise distance in M
-  (``pipeline.retrieval.scale_aware_weights``);
+  (``store.search.scale_aware_weights``);
 - accuracy: the fraction of the k = 8 retrieved demos that belong to the query's task (the review's
   ``retrieval_accuracy``), and top-1 accuracy.
 
@@ -34,16 +34,16 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.paraphrase import demo_description  # noqa: E402
+from pipeline.language.paraphrase import demo_description  # noqa: E402
 from pipeline.protocols import add_config_arguments, config_from_args  # noqa: E402
-from pipeline.retrieval import brute_force_top_k, scale_aware_weights  # noqa: E402
-from pipeline.suites import SUITES, list_tasks  # noqa: E402
+from store.search import brute_force_top_k, scale_aware_weights  # noqa: E402
+from pipeline.sim.suites import SUITES, list_tasks  # noqa: E402
 
 
 def first_frames(suite: str, cfg, init_states: list[int], cache: Path) -> dict[int, np.ndarray]:
     """task index -> (len(init_states), D) agentview embeddings of the reset frames (cached)."""
     from models.encoders import get_image_encoder
-    from pipeline.envs import LiberoEnv
+    from pipeline.sim.envs import LiberoEnv
 
     path = cache / f"{suite}_{cfg.encoder.image_encoder}_{cfg.env.camera_size}px.npz"
     have = dict(np.load(path)) if path.is_file() else {}

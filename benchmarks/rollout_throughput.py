@@ -32,7 +32,7 @@ import torch  # noqa: E402
 
 
 def bare_steps_per_s(suite: str, task: int, inits: list[int], steps: int, cfg) -> float:
-    from pipeline.envs import LiberoEnv
+    from pipeline.sim.envs import LiberoEnv
 
     rng = np.random.default_rng(0)
     with LiberoEnv(suite, task, camera_size=cfg.env.camera_size, msaa_samples=cfg.env.render_msaa_samples,
@@ -47,7 +47,7 @@ def bare_steps_per_s(suite: str, task: int, inits: list[int], steps: int, cfg) -
 
 
 def loop_steps_per_s(source, suite: str, task: int, inits: list[int], cfg, pool, encoder_id: str) -> float:
-    from pipeline.rollout import run_episodes
+    from pipeline.lifelong.rollout import run_episodes
 
     lang = np.zeros(384, np.float32)
     kwargs = dict(progress=False, pool=pool, language_emb=lang, image_encoder_id=encoder_id)
@@ -60,9 +60,9 @@ def loop_steps_per_s(source, suite: str, task: int, inits: list[int], cfg, pool,
 def main(argv: list[str] | None = None) -> int:
     from models.encoders import get_image_encoder
     from models.policy import BCTransformerPolicy
-    from pipeline.checkpoint import save_checkpoint
-    from pipeline.config import RunConfig
-    from pipeline.rollout import PolicySource, RolloutPool
+    from pipeline.lifelong.checkpoint import save_checkpoint
+    from pipeline.core.config import RunConfig
+    from pipeline.lifelong.rollout import PolicySource, RolloutPool
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--suite", default="libero_object")

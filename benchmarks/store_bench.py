@@ -31,7 +31,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from pipeline.retrieval import brute_force_top_k, recall_at_k  # noqa: E402
+from store.search import brute_force_top_k, recall_at_k  # noqa: E402
 from store.memory import EncodedDemo, MemoryStore  # noqa: E402
 from store.schema import DEMOS_TABLE, FRAMES_TABLE, LOW_DIM_WIDTHS, demos_model, frames_model  # noqa: E402
 
@@ -98,8 +98,8 @@ def bench_bytes_and_writes(root: Path, n_demos: int, T: int) -> dict:
 def bench_real_ingest(root: Path, n_demos: int, T: int) -> dict | None:
     try:
         from models.encoders import get_image_encoder, get_language_encoder
-        from pipeline.demos_hdf5 import Demo, write_demo_file
-        from pipeline.ingest import ingest_demo_files
+        from pipeline.demos.hdf5 import Demo, write_demo_file
+        from pipeline.lifelong.ingest import ingest_demo_files
     except ImportError as err:  # reported, not hidden
         return {"error": f"real encoders unavailable: {err}"}
     rng = np.random.default_rng(1)

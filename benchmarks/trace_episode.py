@@ -7,7 +7,7 @@ Prints, every ``--every`` steps: the end-effector position, the position of the 
 predicate's subject (the object to move), their distance, the gripper label the policy emitted,
 the finger opening and the translation part of the action.  It answers "where does the policy go
 wrong" (closing too high, missing the target, stalling) before any lever is tried.  The episode
-is `pipeline.rollout.run_episode_in_process` itself (same encoder, runner, step cap, sampling
+is `pipeline.lifelong.rollout.run_episode_in_process` itself (same encoder, runner, step cap, sampling
 seed; deployment init states), observed through its ``on_step`` hook.
 """
 
@@ -36,12 +36,12 @@ def main(argv: list[str] | None = None) -> int:
 
     import torch
 
-    from pipeline.config import RunConfig
-    from pipeline.experts.goals import goal_of
-    from pipeline.rollout import (
+    from pipeline.core.config import RunConfig
+    from pipeline.sim.experts.goals import goal_of
+    from pipeline.lifelong.rollout import (
         PolicySource, assert_deploy_init_states, describe_language, episode_jobs, run_episode_in_process,
     )
-    from pipeline.suites import get_task
+    from pipeline.sim.suites import get_task
 
     torch.set_num_threads(1)
     cfg = RunConfig(suite=args.suite)

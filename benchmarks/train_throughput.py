@@ -30,9 +30,9 @@ import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
 from models.policy import BCTransformerPolicy  # noqa: E402
-from pipeline.config import PolicyConfig, TrainConfig  # noqa: E402
-from pipeline.data import WindowDataset, synthetic_frame_arrays  # noqa: E402
-from pipeline.train import PlainStep, make_optimizer  # noqa: E402
+from pipeline.core.config import PolicyConfig, TrainConfig  # noqa: E402
+from pipeline.lifelong.data import WindowDataset, synthetic_frame_arrays  # noqa: E402
+from pipeline.lifelong.train import PlainStep, make_optimizer  # noqa: E402
 
 
 def time_steps(step, n_steps: int, n_warmup: int = 1) -> tuple[float, float]:

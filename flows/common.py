@@ -16,8 +16,8 @@ import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
-from pipeline.config import RunConfig
-from pipeline.errors import LifelongError
+from pipeline.core.config import RunConfig
+from pipeline.core.errors import LifelongError
 from pipeline.protocols import resolve_config
 
 # ------------------------------------------------------------------------------------------------
@@ -213,7 +213,7 @@ def forward_logs(logger_name: str = "pipeline") -> Iterator[None]:
     every worker process."""
     from prefect import get_run_logger
 
-    from pipeline.logs import logs_to
+    from pipeline.core.logs import logs_to
 
     with logs_to(_RunLoggerHandler(get_run_logger()), logger_name):
         yield
@@ -272,7 +272,7 @@ def write_base_pointer(run_dir: str, payload: dict[str, Any]) -> str:
 
 
 def read_base_pointer(run_dir: str) -> dict[str, Any]:
-    from pipeline.errors import CheckpointError
+    from pipeline.core.errors import CheckpointError
 
     path = Path(run_dir) / BASE_POINTER
     if not path.exists():

@@ -13,8 +13,8 @@ from typing import Any
 from prefect import flow, get_run_logger, task
 
 from flows.common import SIM_RETRIES, Progress, cfg_of, flow_config, forward_logs, markdown_table, publish_markdown
-from pipeline.suites import list_tasks, resolve_tasks
-from pipeline.workers import exit_with_parent
+from pipeline.sim.suites import list_tasks, resolve_tasks
+from pipeline.core.workers import exit_with_parent
 
 
 def task_indices(cfg) -> list[int]:
@@ -26,7 +26,7 @@ def task_indices(cfg) -> list[int]:
 def generate_task_demos(cfg: dict[str, Any], task_index: int) -> dict[str, Any]:
     """Demos of one task; returns the generation report as a dict (paths and counts only)."""
     exit_with_parent()  # in a process-runner worker: do not outlive a killed flow
-    from pipeline.demos import generate_demos
+    from pipeline.demos.record import generate_demos
 
     run_cfg = cfg_of(cfg)
     with forward_logs():  # one run-log line per recorded demo

@@ -1,7 +1,7 @@
 """Flow ``ingest``: demonstration HDF5 files -> frozen encoders -> the LanceDB memory.
 
 Each file is one arrival stage (its position in the run's task list, or in ``paths``).  Ingestion
-is idempotent by content hash (``pipeline.ingest.ingest_demo_files``), so running the flow twice
+is idempotent by content hash (``pipeline.lifelong.ingest.ingest_demo_files``), so running the flow twice
 adds no rows; the flow's artifact shows what was added and what was already there.
 """
 
@@ -17,8 +17,8 @@ from flows.generate import json_safe, report_dict, task_indices
 
 def generated_demo_files(cfg) -> list[str]:
     """The demo files ``generate-demos`` writes for the run's tasks, in stage order."""
-    from pipeline.demos import demo_file_path
-    from pipeline.suites import get_task
+    from pipeline.demos.record import demo_file_path
+    from pipeline.sim.suites import get_task
 
     return [str(demo_file_path(cfg.demos.out_dir, cfg.suite, get_task(cfg.suite, i).name)) for i in task_indices(cfg)]
 
@@ -27,7 +27,7 @@ def generated_demo_files(cfg) -> list[str]:
 def ingest_stage(cfg: dict[str, Any], path: str, stage: int, n_demos: int) -> dict[str, Any]:
     """Encode one demo file (``n_demos`` demos, validated by ``validate_files``) into the store as
     ``stage``; returns the ingest report as a dict."""
-    from pipeline.ingest import ingest_from_config
+    from pipeline.lifelong.ingest import ingest_from_config
 
     report = ingest_from_config([path], cfg_of(cfg), stage=stage, progress=False, validated={path: n_demos})
     get_run_logger().info("%s: %s", path, report.summary())
@@ -37,7 +37,7 @@ def ingest_stage(cfg: dict[str, Any], path: str, stage: int, n_demos: int) -> di
 @task(name="validate-demo-files")
 def validate_files(paths: list[str]) -> dict[str, int]:
     """Read and validate every demo of every file before any is encoded: one bad file writes nothing."""
-    from pipeline.ingest import validate_demo_files
+    from pipeline.lifelong.ingest import validate_demo_files
 
     return validate_demo_files(paths)
 

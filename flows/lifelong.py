@@ -5,7 +5,7 @@ Steps (each a subflow or task that calls the plain functions):
 1. ``generate-demos`` for the protocol's tasks (resumable: a rerun records nothing new), unless
    ``demo_files`` are given,
 2. ``ingest`` into the protocol's memory (idempotent by content hash: a rerun adds no rows),
-3. per seed, ``pipeline.lifelong.run_lifelong`` in ``<run_dir>/<algorithm>/seed<seed>`` (it resumes
+3. per seed, ``pipeline.lifelong.loop.run_lifelong`` in ``<run_dir>/<algorithm>/seed<seed>`` (it resumes
    a finished or interrupted run with the same config instead of training again), recording the
    final checkpoint in ``base.json`` for ``review`` and ``monitor``,
 4. optionally (``review=True``; the quickstart does) the ``review`` flow on that checkpoint.
@@ -49,7 +49,7 @@ def train_lifelong(cfg: dict[str, Any]) -> dict[str, Any]:
     import numpy as np
     import torch
 
-    from pipeline.lifelong import run_lifelong
+    from pipeline.lifelong.loop import run_lifelong
     from store.memory import MemoryStore
 
     run_cfg = cfg_of(cfg)
@@ -57,7 +57,7 @@ def train_lifelong(cfg: dict[str, Any]) -> dict[str, Any]:
     store = MemoryStore.open(run_cfg.store.uri, dtype=run_cfg.store.dtype, create=False)
     evaluator = None
     if run_cfg.train.eval_every > 0:
-        from pipeline.rollout import make_evaluator
+        from pipeline.lifelong.rollout import make_evaluator
 
         evaluator = make_evaluator(run_cfg, n_workers=run_cfg.review.n_workers, image_encoder_id=store.image_encoder_id)
     try:

@@ -29,7 +29,7 @@ from flows.common import (
 from flows.generate import task_indices
 from flows.review import base_for_review, review_flow
 from flows.runners import make_task_runner, on_runner, run_mapped
-from pipeline.workers import exit_with_parent
+from pipeline.core.workers import exit_with_parent
 
 
 def below_threshold(success: dict[int, float], threshold: float) -> list[int]:
@@ -42,8 +42,8 @@ def evaluate_task(checkpoint: str, suite: str, task_index: int, init_states: lis
                   cfg: dict[str, Any]) -> dict[str, Any]:
     """Success of ``checkpoint`` on one task's deployment init states (episodes in this process)."""
     exit_with_parent()  # in a process-runner worker: do not outlive a killed flow
-    from pipeline.rollout import run_episodes, success_rate
-    from pipeline.suites import get_task
+    from pipeline.lifelong.rollout import run_episodes, success_rate
+    from pipeline.sim.suites import get_task
 
     run_cfg = cfg_of(cfg)
     info = get_task(suite, task_index)
@@ -92,7 +92,7 @@ def monitor_flow(
     ``n_episodes`` defaults to ``review.n_test_episodes``; episodes use the first deployment init
     states.  Writes ``<run dir>/monitor/<UTC time>.json``.
     """
-    from pipeline.rollout import cycled
+    from pipeline.lifelong.rollout import cycled
 
     logger = get_run_logger()
     cfg, seed, ckpt, run_dir = base_for_review(suite, protocol, overrides, algorithm, seed, checkpoint)

@@ -2,10 +2,10 @@
 
 Each scenario (a task of the suite, on its deployment init states) is one Prefect task, mapped
 over the chosen task runner (``flows.runners``: a local process pool by default, Dask for a
-cluster), each calling ``pipeline.review.review_run`` for its task: review rollouts, retrieval from
+cluster), each calling ``pipeline.review.review.review_run`` for its task: review rollouts, retrieval from
 M, selective weighting, local adaptation of a copy of theta, tests.  Results are written by the
 review code under ``<base run dir>/review/...``; the flow then writes the report files
-(``pipeline.report``) and publishes them as artifacts.
+(``pipeline.report.report``) and publishes them as artifacts.
 """
 
 from __future__ import annotations
@@ -32,8 +32,8 @@ from flows.common import (
 )
 from flows.generate import json_safe, task_indices
 from flows.runners import make_task_runner, on_runner, run_mapped
-from pipeline.suites import resolve_tasks
-from pipeline.workers import exit_with_parent
+from pipeline.sim.suites import resolve_tasks
+from pipeline.core.workers import exit_with_parent
 
 #: Columns of the per-scenario table artifact (ReviewResult summary fields).
 SUMMARY_COLUMNS = ("task", "task_name", "method", "base_method", "seed", "base_asr", "adapted_asr",
@@ -52,7 +52,7 @@ def review_scenario_task(checkpoint: str, cfg: dict[str, Any], task_index: int, 
     exit_with_parent()  # in a process-runner worker: do not outlive a killed flow
     import torch
 
-    from pipeline.review import review_run, scenario_results, variant_dir
+    from pipeline.review.review import review_run, scenario_results, variant_dir
     from store.memory import MemoryStore
 
     run_cfg = cfg_of(cfg)
@@ -71,7 +71,7 @@ def review_scenario_task(checkpoint: str, cfg: dict[str, Any], task_index: int, 
 
 def resolve_checkpoint(cfg, algorithm: str, seed: int, checkpoint: str | None) -> tuple[str, str]:
     """(checkpoint path, run dir): the given checkpoint, or the lifelong run's recorded one."""
-    from pipeline.errors import CheckpointError
+    from pipeline.core.errors import CheckpointError
 
     run_dir = base_run_dir(cfg, algorithm, seed)
     path = checkpoint or read_base_pointer(run_dir)["checkpoint"]
@@ -118,14 +118,14 @@ def review_flow(
     resume: bool = True,
 ) -> dict[str, Any]:
     """Review + test ``tasks`` (indices or LIBERO names; default: the protocol's) of ``suite`` with
-    a base checkpoint.  ``suite`` is any suite ``pipeline.suites.known_suites`` lists.
+    a base checkpoint.  ``suite`` is any suite ``pipeline.sim.suites.known_suites`` lists.
 
     ``resume`` (default): re-running a killed flow run with the same parameters skips the scenarios
     it finished (their results are read back) and reuses the finished episodes of the others;
     ``resume=False`` reviews every scenario again (episodes still come from the cache).
 
     ``checkpoint=None`` uses the base checkpoint the lifelong flow recorded for
-    (protocol, suite, algorithm, seed).  ``sweep``: one of ``pipeline.review.SWEEPS`` (none / rula / band / powered / start / epochs / sensitivity).
+    (protocol, suite, algorithm, seed).  ``sweep``: one of ``pipeline.review.review.SWEEPS`` (none / rula / band / powered / start / epochs / sensitivity).
     """
     logger = get_run_logger()
     cfg, seed, ckpt, run_dir = base_for_review(suite, protocol, overrides, algorithm, seed, checkpoint)
@@ -151,8 +151,8 @@ def review_flow(
 
 
 def write_report_files(run_dir: str, cfg) -> list[str]:
-    """``pipeline.report.write_report`` over the run's review results: report.md + its tables and plots."""
-    from pipeline.report import write_report
+    """``pipeline.report.report.write_report`` over the run's review results: report.md + its tables and plots."""
+    from pipeline.report.report import write_report
 
     report = write_report(run_dir, cfg.review)
     return [str(report)] + sorted(str(p) for p in report.parent.iterdir() if p != report and p.is_file())

@@ -25,7 +25,7 @@ from __future__ import annotations
 import os
 from typing import Any
 
-from pipeline.errors import UnknownNameError
+from pipeline.core.errors import UnknownNameError
 
 RUNNER_KINDS = ("process", "inline", "dask")
 

@@ -25,7 +25,7 @@ import argparse
 import os
 from typing import Any, Sequence
 
-from pipeline.suites import SUITES
+from pipeline.sim.suites import SUITES
 
 DEFAULT_REVIEW_CRON = os.environ.get("LIFELONG_REVIEW_CRON", "0 4 * * 0")
 DEFAULT_MONITOR_CRON = os.environ.get("LIFELONG_MONITOR_CRON", "0 3 * * *")

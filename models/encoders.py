@@ -13,7 +13,7 @@ Image encoders (``IMAGE_ENCODERS``, chosen by ``EncoderConfig.image_encoder``):
   inputs that are already the right size: pixels / 255, then ImageNet mean/std.
 
 Every image encoder takes uint8 images (N, H, W, 3) in the raw env orientation (the orientation of
-the demo files), turns them upright with ``pipeline.envs.to_upright`` (the one place that knows the
+the demo files), turns them upright with ``pipeline.sim.envs.to_upright`` (the one place that knows the
 orientation) and returns float32 (N, dim).  ``encoder_id`` names model, weights and preprocessing;
 the store refuses to mix vectors of different ids.
 
@@ -41,8 +41,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from pipeline.errors import CheckpointError, ValidationError
-from pipeline.registry import Registry
+from pipeline.core.errors import CheckpointError, ValidationError
+from pipeline.core.registry import Registry
 
 #: ImageNet channel statistics (RGB) used by both EfficientNet-Lite0 and R3M preprocessing.
 IMAGENET_MEAN: tuple[float, float, float] = (0.485, 0.456, 0.406)
@@ -152,7 +152,7 @@ class TorchImageEncoder:
         return (x - self._mean) / self._std
 
     def encode(self, images: np.ndarray) -> np.ndarray:
-        from pipeline.envs import to_upright
+        from pipeline.sim.envs import to_upright
 
         images = validate_images(images, self.encoder_id)
         out = np.empty((len(images), self.dim), dtype=np.float32)

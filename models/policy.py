@@ -27,10 +27,10 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
-from pipeline.config import PolicyConfig
-from pipeline.data import proprio_dim as _proprio_dim
-from pipeline.data import proprio_vector, window_offsets
-from pipeline.errors import ValidationError
+from pipeline.core.config import PolicyConfig
+from pipeline.lifelong.data import proprio_dim as _proprio_dim
+from pipeline.lifelong.data import proprio_vector, window_offsets
+from pipeline.core.errors import ValidationError
 
 TOKENIZATIONS = ("modality", "concat")
 INFERENCE_MODES = ("mode", "sample")

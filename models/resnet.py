@@ -118,7 +118,7 @@ class ResNetTrunk(nn.Module):
 
 def build_resnet(arch: str) -> ResNetTrunk:
     """``arch`` is one of ``resnet18``, ``resnet34``, ``resnet50``."""
-    from pipeline.errors import UnknownNameError
+    from pipeline.core.errors import UnknownNameError
 
     if arch not in RESNET_SPECS:
         raise UnknownNameError(f"unknown ResNet architecture {arch!r}; known: {', '.join(RESNET_SPECS)}")

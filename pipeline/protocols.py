@@ -2,7 +2,7 @@
 
 ``get_protocol(name, suite) -> RunConfig``.  A protocol only sets *counts* (tasks, demos, epochs,
 episodes, seeds) and where a run writes; every hyperparameter stays at the paper's default in
-``pipeline.config``.  Each protocol writes under its own ``data/<protocol>/<suite>`` and
+``pipeline.core.config``.  Each protocol writes under its own ``data/<protocol>/<suite>`` and
 ``runs/<protocol>/<suite>`` so that protocols never share demo files or a memory (a resumable
 generator would otherwise mix a 2-demo smoke file into a 30-demo paper run).
 
@@ -34,7 +34,7 @@ generator would otherwise mix a 2-demo smoke file into a 30-demo paper run).
 
     Total ~60-75 minutes, which leaves room for a RULA review of the same scenarios in the
     90-minute budget (RULA reuses RWLA's adaptation and tests when no demo/rollout pair has a
-    band, ``pipeline.review.adaptation_key``; with pooled EfficientNet-Lite0 features none has).
+    band, ``pipeline.review.review.adaptation_key``; with pooled EfficientNet-Lite0 features none has).
     Measured 2026-12-16 the estimate was optimistic: failed 280-step episodes took 60-100 s each
     with three or four simulations sharing the 2 cores, and one scenario's review (5 rollouts,
     10 base tests, a 20-epoch adaptation, 10 adapted tests) took 25-35 minutes that way; 5 of the
@@ -80,10 +80,10 @@ import copy
 from pathlib import Path
 from typing import Any, Callable
 
-from pipeline.config import RunConfig
-from pipeline.errors import UnknownNameError
-from pipeline.registry import Registry
-from pipeline.suites import SUITES, check_suite, resolve_tasks
+from pipeline.core.config import RunConfig
+from pipeline.core.errors import UnknownNameError
+from pipeline.core.registry import Registry
+from pipeline.sim.suites import SUITES, check_suite, resolve_tasks
 
 PROTOCOLS: Registry[Callable[[str], RunConfig]] = Registry("protocol")
 
@@ -101,7 +101,7 @@ def _base(name: str, suite: str, root: str | Path) -> RunConfig:
 
 #: Augmented embedding variants per frame under the paper protocol: the paper trains with LIBERO's
 #: translation + colour-jitter augmentation, which precomputed embeddings can only hold as variants
-#: (``pipeline.augment``; one is drawn per sample).  Costs (1 + n) encoder passes at ingest.
+#: (``pipeline.demos.augment``; one is drawn per sample).  Costs (1 + n) encoder passes at ingest.
 PAPER_N_AUG = 4
 
 

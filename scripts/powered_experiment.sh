@@ -25,9 +25,9 @@ log() { echo "[$(date -u +%H:%M:%S)] $*"; }
 
 task_files() {  # the demo file of each protocol task, in stage order
     .venv/bin/python - <<'PY'
-from pipeline.demos import demo_file_path
+from pipeline.demos.record import demo_file_path
 from pipeline.protocols import get_protocol
-from pipeline.suites import get_task
+from pipeline.sim.suites import get_task
 cfg = get_protocol("cpu_powered", "libero_object")
 for t in cfg.tasks:
     print(demo_file_path(cfg.demos.out_dir, cfg.suite, get_task(cfg.suite, t).name))

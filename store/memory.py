@@ -39,8 +39,8 @@ import numpy as np
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from pipeline.errors import EncoderMismatchError, StoreError, ValidationError
-from pipeline.retrieval import (
+from pipeline.core.errors import EncoderMismatchError, StoreError, ValidationError
+from store.search import (
     Retrieved,
     rank_by_distance,
     recall_at_k,
@@ -87,7 +87,7 @@ def _in_list(column: str, values: Iterable[str]) -> str:
 
 @dataclass
 class EncodedDemo:
-    """One demonstration with its embeddings, ready to be written (built by pipeline.ingest)."""
+    """One demonstration with its embeddings, ready to be written (built by pipeline.lifelong.ingest)."""
 
     content_hash: str
     description: str
@@ -322,7 +322,7 @@ class MemoryStore:
 
     @classmethod
     def from_config(cls, cfg, **kwargs) -> "MemoryStore":
-        """Open the store a ``pipeline.config.StoreConfig`` describes."""
+        """Open the store a ``pipeline.core.config.StoreConfig`` describes."""
         return cls.open(cfg.uri, dtype=cfg.dtype, n_aug=cfg.n_aug,
                         index_threshold=cfg.index_threshold, **kwargs)
 
@@ -860,13 +860,13 @@ class MemoryStore:
         nprobes: int = 20,
         refine_factor: int = 10,
     ) -> list[Retrieved]:
-        """The k demos of M with the smallest D_R (``pipeline.retrieval``), with their distances.
+        """The k demos of M with the smallest D_R (``store.search``), with their distances.
 
         Candidates: LanceDB top-c vector searches on ``scene_key`` and on ``language_emb``
         (prefiltered to M), united and re-ranked exactly.  With ``exact`` (the default unless an
         ANN index exists) the searches are flat and c grows until ``union_bound_is_exact`` proves
         that no demo outside the union can be in the top-k, so the result equals
-        ``pipeline.retrieval.brute_force_top_k`` over M.  With an index the searches are
+        ``store.search.brute_force_top_k`` over M.  With an index the searches are
         approximate (IVF_PQ, ``nprobes``, ``refine_factor``); measure with ``index_recall``.
         """
         if k < 1:

@@ -23,7 +23,7 @@ import pyarrow as pa
 import pydantic
 from lancedb.pydantic import LanceModel, Vector
 
-from pipeline.errors import ValidationError
+from pipeline.core.errors import ValidationError
 
 FRAMES_TABLE = "frames"
 DEMOS_TABLE = "demos"

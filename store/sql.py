@@ -28,7 +28,7 @@ import duckdb
 import pyarrow as pa
 import pyarrow.compute as pc
 
-from pipeline.errors import ReadOnlyViolation, SqlError, ValidationError, one_line
+from pipeline.core.errors import ReadOnlyViolation, SqlError, ValidationError, one_line
 from store.schema import DEMOS_TABLE, FRAMES_TABLE
 
 if TYPE_CHECKING:

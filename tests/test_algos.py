@@ -7,14 +7,14 @@ import pytest
 import torch
 
 from models.policy import BCTransformerPolicy
-from pipeline.algos import ALGORITHMS, make_algorithm
-from pipeline.algos.agem import agem_project, flat_grad
-from pipeline.algos.ewc import ewc_penalty
-from pipeline.algos.er import ExperienceReplay
-from pipeline.algos.packnet import FREE, prune_free_weights
-from pipeline.config import PolicyConfig, TrainConfig
-from pipeline.data import WindowDataset, synthetic_frame_arrays
-from pipeline.errors import UnknownNameError
+from pipeline.lifelong.algos import ALGORITHMS, make_algorithm
+from pipeline.lifelong.algos.agem import agem_project, flat_grad
+from pipeline.lifelong.algos.ewc import ewc_penalty
+from pipeline.lifelong.algos.er import ExperienceReplay
+from pipeline.lifelong.algos.packnet import FREE, prune_free_weights
+from pipeline.core.config import PolicyConfig, TrainConfig
+from pipeline.lifelong.data import WindowDataset, synthetic_frame_arrays
+from pipeline.core.errors import UnknownNameError
 
 DIM = 16
 

@@ -2,11 +2,11 @@ from __future__ import annotations
 
 import pytest
 
-from pipeline.config import RunConfig
-from pipeline.errors import InitStateOutOfRangeError, UnknownSuiteError, UnknownTaskError
-from pipeline.provenance import write_provenance
-from pipeline.registry import Registry
-from pipeline import suites
+from pipeline.core.config import RunConfig
+from pipeline.core.errors import InitStateOutOfRangeError, UnknownSuiteError, UnknownTaskError
+from pipeline.core.provenance import write_provenance
+from pipeline.core.registry import Registry
+from pipeline.sim import suites
 
 
 def test_config_round_trip_keeps_paper_defaults(tmp_path):
@@ -69,7 +69,7 @@ def test_every_installed_libero_benchmark_is_a_suite_with_tasks_by_index_or_name
 
 
 def test_suites_without_a_paper_value_follow_conventions():
-    from pipeline.config import LIBERO_EVAL_MAX_STEPS, EnvConfig, ReviewConfig
+    from pipeline.core.config import LIBERO_EVAL_MAX_STEPS, EnvConfig, ReviewConfig
 
     env, review = EnvConfig(), ReviewConfig()
     assert env.step_cap("libero_object") == 280 and env.step_cap("libero_90") == LIBERO_EVAL_MAX_STEPS == 600

@@ -20,8 +20,8 @@ import h5py
 import numpy as np
 import pytest
 
-from pipeline.config import RunConfig
-from pipeline.demos import (
+from pipeline.core.config import RunConfig
+from pipeline.demos.record import (
     Demo,
     DemoRecorder,
     Rollout,
@@ -35,8 +35,8 @@ from pipeline.demos import (
     read_demo_index,
     write_demo_file,
 )
-from pipeline.demos_hdf5 import iter_demo_file, merge_demo_files, open_demo_file
-from pipeline.errors import (
+from pipeline.demos.hdf5 import iter_demo_file, merge_demo_files, open_demo_file
+from pipeline.core.errors import (
     DemoFileError,
     InitStateOutOfRangeError,
     UnknownSuiteError,
@@ -377,7 +377,7 @@ KILL_SCRIPT = textwrap.dedent(
     import h5py, numpy as np
     sys.path.insert(0, {tests!r})
     from test_demos import make_demo
-    from pipeline.demos import write_demo_file
+    from pipeline.demos.record import write_demo_file
     path = {path!r}
     rng = np.random.default_rng(0)
     write_demo_file(path, [make_demo(rng, 4, init=0)])          # the previous, complete file
@@ -425,7 +425,7 @@ class SyntheticRecorder:
     to the demos so the test can see which init states were ever asked for."""
 
     def __init__(self, suite: str, task_index: int, cfg: RunConfig) -> None:
-        from pipeline.suites import get_task
+        from pipeline.sim.suites import get_task
 
         self.task = get_task(suite, task_index)
         self.log = Path(cfg.demos.out_dir) / f"requests_{os.getpid()}.txt"
@@ -529,7 +529,7 @@ GENERATE_SCRIPT = textwrap.dedent(
     import sys
     sys.path.insert(0, {tests!r})
     from test_demos import SyntheticRecorder, generation_cfg
-    from pipeline.demos import generate_demos
+    from pipeline.demos.record import generate_demos
     from pathlib import Path
     if __name__ == "__main__":
         generate_demos({suite!r}, [0], generation_cfg(Path({out!r}), n_demos=5), progress=False,
@@ -590,7 +590,7 @@ def test_generation_in_parallel_processes(tmp_path):
 def test_generate_command_options_reach_the_config(tmp_path):
     import argparse
 
-    from pipeline.demos import add_cli, generate_config_from_args, parse_task_list, run_generate_cli
+    from pipeline.demos.record import add_cli, generate_config_from_args, parse_task_list, run_generate_cli
 
     parser = argparse.ArgumentParser()
     add_cli(parser.add_subparsers())
@@ -632,7 +632,7 @@ def test_replayed_observations_equal_a_live_camera_run(tmp_path):
 
     libero_goal: its fixtures (cabinet, stove, rack) are placed at random into the model at every
     reset, so this also checks that the recording's layout travels with the demo."""
-    from pipeline.demos import compare_replay_to_live, model_layout, run_rollout
+    from pipeline.demos.record import compare_replay_to_live, model_layout, run_rollout
 
     cfg = RunConfig()
     suite = "libero_goal"

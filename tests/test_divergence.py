@@ -5,15 +5,15 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.config import ReviewConfig
-from pipeline.divergence import (
+from pipeline.core.config import ReviewConfig
+from pipeline.review.divergence import (
     localise,
     relation_distance_curve,
     relations,
     true_divergence_frame,
 )
-from pipeline.errors import UnknownNameError, ValidationError
-from pipeline.weighting import (
+from pipeline.core.errors import UnknownNameError, ValidationError
+from pipeline.review.weighting import (
     EDC_FEATURES,
     edc_features,
     edc_summary,
@@ -140,8 +140,8 @@ def test_edc_features_by_name():
 
 @pytest.mark.sim
 def test_goal_keypoints_of_a_real_task_follow_the_sim_state():
-    from pipeline.divergence import goal_along, goal_bodies, keypoints, keypoints_along
-    from pipeline.envs import LiberoEnv
+    from pipeline.review.divergence import goal_along, goal_bodies, keypoints, keypoints_along
+    from pipeline.sim.envs import LiberoEnv
 
     with LiberoEnv("libero_object", 0, cameras=False) as env:
         env.reset(0)

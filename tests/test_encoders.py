@@ -17,8 +17,8 @@ from models.encoders import (
     load_efficientnet_lite0,
 )
 from models.resnet import build_resnet
-from pipeline.envs import to_upright
-from pipeline.errors import CheckpointError, UnknownNameError, ValidationError
+from pipeline.sim.envs import to_upright
+from pipeline.core.errors import CheckpointError, UnknownNameError, ValidationError
 
 
 def _no_network(*args, **kwargs):

@@ -5,8 +5,8 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
-from pipeline.envs import LiberoEnv, Observation, quat_xyzw_to_axis_angle, to_upright
-from pipeline.errors import InitStateOutOfRangeError, UnknownSuiteError, UnknownTaskError, ValidationError
+from pipeline.sim.envs import LiberoEnv, Observation, quat_xyzw_to_axis_angle, to_upright
+from pipeline.core.errors import InitStateOutOfRangeError, UnknownSuiteError, UnknownTaskError, ValidationError
 
 
 def test_to_upright_flips_both_image_axes():

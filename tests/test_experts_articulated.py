@@ -11,8 +11,8 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.config import DemoConfig, EnvConfig
-from pipeline.experts.articulated import (
+from pipeline.core.config import DemoConfig, EnvConfig
+from pipeline.sim.experts.articulated import (
     TIP_BELOW_GRIP,
     beyond,
     grip_for_tip,
@@ -22,8 +22,8 @@ from pipeline.experts.articulated import (
     rotation_about_axis,
     tilted_approach,
 )
-from pipeline.experts.primitives import top_down_rotation
-from pipeline.experts.push import push_direction, rotate_xy, support_extent
+from pipeline.sim.experts.primitives import top_down_rotation
+from pipeline.sim.experts.push import push_direction, rotate_xy, support_extent
 
 # ------------------------------------------------------------------------------------------------
 # Pure geometry
@@ -104,7 +104,7 @@ def test_support_extent_and_push_direction():
 
 def run_expert_episode(env, init: int, seed: int = 0):
     """One expert episode under the suite's step cap: (expert, steps, first success step, actions)."""
-    from pipeline.experts import make_expert
+    from pipeline.sim.experts import make_expert
 
     cap = EnvConfig().step_cap(env.task.suite)
     env.reset(init)
@@ -121,7 +121,7 @@ def run_expert_episode(env, init: int, seed: int = 0):
 
 @pytest.fixture(scope="module")
 def stove_env():
-    from pipeline.envs import LiberoEnv
+    from pipeline.sim.envs import LiberoEnv
 
     env = LiberoEnv("libero_goal", "turn_on_the_stove", cameras=False)
     yield env
@@ -130,7 +130,7 @@ def stove_env():
 
 @pytest.mark.sim
 def test_stove_knob_expert_turns_the_stove_on_and_keeps_acting(stove_env):
-    from pipeline.experts.articulated import HingeExpert, articulation, joint_qpos
+    from pipeline.sim.experts.articulated import HingeExpert, articulation, joint_qpos
 
     art = articulation(stove_env, "flat_stove_1", "turnon")
     assert art.kind == "hinge" and art.sign == 1.0 and art.act_threshold == 0.5  # LIBERO's ranges
@@ -160,7 +160,7 @@ SLOW_CASES = [
 @pytest.mark.sim
 @pytest.mark.parametrize("suite,task,expert_name", SLOW_CASES)
 def test_articulated_expert_succeeds_on_init_states(suite, task, expert_name):
-    from pipeline.envs import LiberoEnv
+    from pipeline.sim.envs import LiberoEnv
 
     env = LiberoEnv(suite, task, cameras=False)
     try:
@@ -177,8 +177,8 @@ def test_articulated_expert_succeeds_on_init_states(suite, task, expert_name):
 @pytest.mark.sim
 def test_dispatch_follows_goal_predicates():
     """Composite and push goals get the composite and push experts (picked from the BDDL goal)."""
-    from pipeline.envs import LiberoEnv
-    from pipeline.experts import make_expert
+    from pipeline.sim.envs import LiberoEnv
+    from pipeline.sim.experts import make_expert
 
     for task, name in ((3, "DrawerThenPlaceExpert"), (5, "PushExpert"), (0, "DrawerExpert")):
         env = LiberoEnv("libero_goal", task, cameras=False)

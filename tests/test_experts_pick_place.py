@@ -8,11 +8,11 @@ import math
 import numpy as np
 import pytest
 
-from pipeline.config import DemoConfig
-from pipeline.errors import UnknownNameError, ValidationError
-from pipeline.experts import entry_for, make_expert
-from pipeline.experts.goals import GoalPredicate, parse_goal
-from pipeline.experts.primitives import (
+from pipeline.core.config import DemoConfig
+from pipeline.core.errors import UnknownNameError, ValidationError
+from pipeline.sim.experts import entry_for, make_expert
+from pipeline.sim.experts.goals import GoalPredicate, parse_goal
+from pipeline.sim.experts.primitives import (
     axis_angle_from_matrix,
     box_overlap,
     finger_axis,
@@ -24,7 +24,7 @@ from pipeline.experts.primitives import (
     width_along,
     yaw_of_finger_axis,
 )
-from pipeline.suites import get_task
+from pipeline.sim.suites import get_task
 
 # ----------------------------------------------------------------------------- pure maths
 
@@ -90,7 +90,7 @@ def test_parse_goal_reads_bddl_predicates():
 
 @pytest.mark.sim
 def test_dispatch_picks_pick_place_for_on_and_in_goals():
-    from pipeline.envs import LiberoEnv
+    from pipeline.sim.envs import LiberoEnv
 
     with LiberoEnv("libero_goal", 6, cameras=False) as env:  # cream cheese in the bowl: (On ...)
         assert entry_for(env, GoalPredicate("on", ("cream_cheese_1", "akita_black_bowl_1"))).name == "pick_place"
@@ -106,7 +106,7 @@ def test_dispatch_picks_pick_place_for_on_and_in_goals():
 
 
 def _run(suite: str, task: int, init: int, seed: int = 0, cfg: DemoConfig | None = None):
-    from pipeline.envs import LiberoEnv
+    from pipeline.sim.envs import LiberoEnv
 
     with LiberoEnv(suite, task, cameras=False) as env:
         env.reset(init)

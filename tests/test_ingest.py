@@ -1,5 +1,5 @@
 """Ingestion with the real encoders (EfficientNet-Lite0, MiniLM) from real HDF5 demo files
-(ours, written by pipeline.demos_hdf5, and official-LIBERO-layout files) into a real LanceDB."""
+(ours, written by pipeline.demos.hdf5, and official-LIBERO-layout files) into a real LanceDB."""
 
 from __future__ import annotations
 
@@ -8,9 +8,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.demos_hdf5 import read_demo_file, write_demo_file
-from pipeline.errors import DemoFileError, EncoderMismatchError, IngestError, ValidationError
-from pipeline.ingest import arrival_stream, demo_content_hash, ingest_demo_files, ingest_files_as_stages
+from pipeline.demos.hdf5 import read_demo_file, write_demo_file
+from pipeline.core.errors import DemoFileError, EncoderMismatchError, IngestError, ValidationError
+from pipeline.lifelong.ingest import arrival_stream, demo_content_hash, ingest_demo_files, ingest_files_as_stages
 from store.memory import MemoryStore
 from test_demos import SUITE, TASK_NAME, make_demo, write_official_libero_file
 
@@ -134,7 +134,7 @@ def test_ingest_official_libero_file(tmp_path, encoders):
 
 
 def test_augmented_variants(tmp_path, encoders):
-    """n_aug > 0: each frame also gets embeddings of pipeline.augment's translated/jittered images."""
+    """n_aug > 0: each frame also gets embeddings of pipeline.demos.augment's translated/jittered images."""
     soup_file, _ = _files(tmp_path)
     store = MemoryStore.open(tmp_path / "memory", n_aug=2)
     ingest_demo_files([soup_file], store, *encoders, stage=0, progress=False)
@@ -176,11 +176,11 @@ def test_a_bad_file_anywhere_in_a_multi_file_ingest_writes_nothing_and_creates_n
     with pytest.raises(DemoFileError, match="bad.hdf5"):
         ingest_files_as_stages([soup_file, bad], [0, 1], cfg, **run)
     assert not (tmp_path / "memory").exists()
-    import pipeline.ingest
+    import pipeline.lifelong.ingest
 
     reads: list[str] = []
-    real_iter = pipeline.ingest._iter_demos
-    monkeypatch.setattr(pipeline.ingest, "_iter_demos", lambda path: (reads.append(path), real_iter(path))[1])
+    real_iter = pipeline.lifelong.ingest._iter_demos
+    monkeypatch.setattr(pipeline.lifelong.ingest, "_iter_demos", lambda path: (reads.append(path), real_iter(path))[1])
     reports = ingest_files_as_stages([soup_file, cheese_file], [0, 1], cfg, **run)
     assert [(r.stage, r.demos_added) for r in reports] == [(0, 3), (1, 3)]
     assert sorted(reads) == sorted([str(soup_file), str(cheese_file)] * 2)  # read to validate, then to encode
@@ -209,7 +209,7 @@ def test_a_failure_after_validation_says_what_was_committed(tmp_path, encoders):
 
 
 def test_ingest_cli_refuses_a_bad_file_in_one_line_without_creating_the_store(tmp_path, capsys):
-    from pipeline.cli import main
+    from pipeline.cli.app import main
 
     soup_file, _ = _files(tmp_path)
     bad = tmp_path / "bad.hdf5"

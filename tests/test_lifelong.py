@@ -14,11 +14,11 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.checkpoint import load_checkpoint, load_policy
-from pipeline.config import PolicyConfig, RunConfig, TrainConfig
-from pipeline.data import WindowDataset, synthetic_frame_arrays
-from pipeline.errors import CheckpointError
-from pipeline.lifelong import evaluate_stage_checkpoints, run_lifelong
+from pipeline.lifelong.checkpoint import load_checkpoint, load_policy
+from pipeline.core.config import PolicyConfig, RunConfig, TrainConfig
+from pipeline.lifelong.data import WindowDataset, synthetic_frame_arrays
+from pipeline.core.errors import CheckpointError
+from pipeline.lifelong.loop import evaluate_stage_checkpoints, run_lifelong
 from store.memory import EncodedDemo, MemoryStore
 
 DIM = 16
@@ -246,7 +246,7 @@ def test_training_never_reads_the_task_labels(store_template, tmp_path):
 
 
 def test_train_cli_runs_and_resumes(store, tmp_path, capsys):
-    from pipeline.cli import main
+    from pipeline.cli.app import main
 
     cfg = tiny_config(tmp_path / "cli-run", "er")
     config_path = tmp_path / "cfg.json"
@@ -258,7 +258,7 @@ def test_train_cli_runs_and_resumes(store, tmp_path, capsys):
     out = captured.out
     assert "final checkpoint" in out and "stage_01.pt" in out
     # --no-progress: per-epoch log lines on stderr instead of bars, and the handler is removed after.
-    assert "pipeline.lifelong: agem stage 2/2 epoch 1/" in captured.err
+    assert "pipeline.lifelong.loop: agem stage 2/2 epoch 1/" in captured.err
     import logging
 
     assert not logging.getLogger("pipeline").handlers

@@ -14,11 +14,11 @@ pytestmark = [pytest.mark.slow, pytest.mark.sim, pytest.mark.ci]
 
 
 def test_two_stage_lifelong_run_on_real_embeddings_with_real_rollouts(tmp_path):
-    from pipeline.demos import generate_demos
-    from pipeline.ingest import ingest_from_config
-    from pipeline.lifelong import run_lifelong
+    from pipeline.demos.record import generate_demos
+    from pipeline.lifelong.ingest import ingest_from_config
+    from pipeline.lifelong.loop import run_lifelong
     from pipeline.protocols import get_protocol
-    from pipeline.rollout import make_evaluator
+    from pipeline.lifelong.rollout import make_evaluator
     from store.memory import MemoryStore
 
     cfg = get_protocol("smoke", "libero_object", root=tmp_path)

@@ -6,7 +6,7 @@ import json
 
 import pytest
 
-from pipeline.cli import COMMAND_MODULES, build_parser, main
+from pipeline.cli.app import COMMAND_MODULES, build_parser, main
 
 COMMANDS = {"generate", "ingest", "train", "review", "report", "memory", "protocols", "suites"}
 
@@ -39,7 +39,7 @@ def test_protocols_command_prints_the_config_the_flows_use(capsys):
     from flows.common import flow_config
 
     assert main(["protocols", "--protocol", "cpu", "--suite", "libero_goal", "--set", "train.n_epochs=3"]) == 0
-    from pipeline.config import RunConfig
+    from pipeline.core.config import RunConfig
 
     printed = RunConfig.from_dict(json.loads(capsys.readouterr().out))
     assert printed == flow_config("libero_goal", "cpu", {"train": {"n_epochs": 3}})
@@ -53,12 +53,12 @@ def test_project_errors_are_printed_without_a_traceback(tmp_path, capsys):
 
 
 def test_unexpected_errors_are_one_line_and_debug_shows_the_traceback(tmp_path, capsys, monkeypatch):
-    import store.cli
+    import pipeline.cli.memory
 
     def broken(args):
         raise RuntimeError("deep failure\n  with a second line")
 
-    monkeypatch.setattr(store.cli, "run_stats_cli", broken)
+    monkeypatch.setattr(pipeline.cli.memory, "run_stats_cli", broken)
     assert main(["memory", "stats", "--store", str(tmp_path)]) == 1
     err = capsys.readouterr().err.strip()
     assert err.count("\n") == 0 and "RuntimeError: deep failure | with a second line" in err and "--debug" in err

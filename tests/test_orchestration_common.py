@@ -7,7 +7,7 @@ import pytest
 from flows.common import artifact_key, content_cache_key, file_digest, is_transient_sim_error, markdown_table
 from flows.monitor import below_threshold
 from flows.runners import DASK_CLIENT_TIMEOUT_S, make_task_runner
-from pipeline.errors import CheckpointError, UnknownNameError
+from pipeline.core.errors import CheckpointError, UnknownNameError
 
 
 def test_cache_key_follows_file_content_not_path(tmp_path):

@@ -6,9 +6,9 @@ import argparse
 
 import pytest
 
-from pipeline.config import RunConfig
-from pipeline.errors import UnknownNameError, UnknownSuiteError
-from pipeline.suites import get_task
+from pipeline.core.config import RunConfig
+from pipeline.core.errors import UnknownNameError, UnknownSuiteError
+from pipeline.sim.suites import get_task
 from pipeline.protocols import (
     add_config_arguments,
     apply_overrides,

@@ -9,9 +9,9 @@ import re
 import numpy as np
 import pytest
 
-from pipeline.augment import _hsv_to_rgb, _rgb_to_hsv, augment_images, color_jitter, random_translate
-from pipeline.errors import CheckpointError, UnknownNameError, ValidationError
-from pipeline.paraphrase import (
+from pipeline.demos.augment import _hsv_to_rgb, _rgb_to_hsv, augment_images, color_jitter, random_translate
+from pipeline.core.errors import CheckpointError, UnknownNameError, ValidationError
+from pipeline.language.paraphrase import (
     PARAPHRASERS,
     LocalLMParaphraser,
     TemplateParaphraser,
@@ -22,7 +22,7 @@ from pipeline.paraphrase import (
     noun_phrase_forms,
     parse_instruction,
 )
-from pipeline.suites import SUITES, list_tasks
+from pipeline.sim.suites import SUITES, list_tasks
 
 ALL_INSTRUCTIONS = sorted({t.language for s in SUITES for t in list_tasks(s)})
 
@@ -130,7 +130,7 @@ def tiny_lm_dir(tmp_path_factory):
     from tokenizers import Tokenizer, decoders, models, pre_tokenizers
     from transformers import GPT2Config, GPT2LMHeadModel, PreTrainedTokenizerFast
 
-    from pipeline.paraphrase import LOCAL_LM_PROMPT
+    from pipeline.language.paraphrase import LOCAL_LM_PROMPT
 
     corpus = " ".join(ALL_INSTRUCTIONS) + " " + LOCAL_LM_PROMPT + " rephrased instruction grab set"
     words = sorted(set(re.findall(r"[a-z]+|[^\sa-z]", corpus.lower())))
@@ -193,7 +193,7 @@ def test_clean_generation():
 
 
 # --------------------------------------------------------------------------------------------
-# Augmentations (pipeline/augment.py)
+# Augmentations (pipeline/demos/augment.py)
 # --------------------------------------------------------------------------------------------
 
 

@@ -9,11 +9,11 @@ import pytest
 import torch
 
 from models.policy import NORMALIZED_INPUTS, GMM, BCTransformerPolicy, PolicyRunner, attention_mask, weighted_nll
-from pipeline.checkpoint import load_policy, save_checkpoint
-from pipeline.config import PolicyConfig, TrainConfig
-from pipeline.data import WindowDataset, concat_batches, synthetic_frame_arrays, window_offsets
-from pipeline.errors import CheckpointError, ValidationError
-from pipeline.train import train_epochs, warmup_step
+from pipeline.lifelong.checkpoint import load_policy, save_checkpoint
+from pipeline.core.config import PolicyConfig, TrainConfig
+from pipeline.lifelong.data import WindowDataset, concat_batches, synthetic_frame_arrays, window_offsets
+from pipeline.core.errors import CheckpointError, ValidationError
+from pipeline.lifelong.train import train_epochs, warmup_step
 
 DIM = 24
 
@@ -248,7 +248,7 @@ def test_checkpoint_round_trip_and_refusals(tmp_path, frames):
     other = tiny_policy(tiny_cfg(n_layers=1))
     with pytest.raises(CheckpointError, match="n_layers"):
         load_policy(path, expected_architecture=other.architecture())
-    from pipeline.checkpoint import load_checkpoint, load_policy_state
+    from pipeline.lifelong.checkpoint import load_checkpoint, load_policy_state
 
     with pytest.raises(CheckpointError, match="different architecture"):
         load_policy_state(other, load_checkpoint(path))
@@ -298,7 +298,7 @@ def test_deterministic_head_loss_is_half_the_squared_error(frames):
 
 
 def test_checkpoint_predating_a_config_field_loads_with_its_default(tmp_path):
-    from pipeline.checkpoint import architecture_diff
+    from pipeline.lifelong.checkpoint import architecture_diff
 
     policy = tiny_policy()
     old = policy.architecture()
@@ -310,7 +310,7 @@ def test_checkpoint_predating_a_config_field_loads_with_its_default(tmp_path):
 def test_checkpoint_predating_input_normalization_loads_unnormalized(tmp_path):
     """The default became "standardize" after the field existed: a checkpoint without the field
     was made without normalisation (and has no statistics), and loads as such."""
-    from pipeline.checkpoint import load_checkpoint
+    from pipeline.lifelong.checkpoint import load_checkpoint
 
     policy = tiny_policy(tiny_cfg(input_normalization="none")).eval()
     path = save_checkpoint(tmp_path / "old.pt", policy)

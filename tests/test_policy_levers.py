@@ -81,7 +81,7 @@ def test_paired_rows_pair_by_init_state_and_pool(levers):
 def test_a_demo_set_name_must_match_the_noise_its_files_were_made_with(levers, tmp_path, demo_set, noise, ok):
     import numpy as np
 
-    from pipeline.demos_hdf5 import default_meta, write_demo_file
+    from pipeline.demos.hdf5 import default_meta, write_demo_file
     from tests.test_demos import make_demo
 
     demo = make_demo(np.random.default_rng(0), 4, task_name="pick_up_the_cream_cheese_and_place_it_in_the_basket",

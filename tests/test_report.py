@@ -6,11 +6,11 @@ import numpy as np
 import pandas as pd
 import pytest
 
-from pipeline.config import ReviewConfig
-from pipeline.errors import ValidationError
-from pipeline.report import format_cell, mean_std, paired_difference, result_rows, write_report
-from pipeline.review import ReviewResult
-from pipeline.weighting import demo_weighting, embedding_distance_matrix
+from pipeline.core.config import ReviewConfig
+from pipeline.core.errors import ValidationError
+from pipeline.report.report import format_cell, mean_std, paired_difference, result_rows, write_report
+from pipeline.review.review import ReviewResult
+from pipeline.review.weighting import demo_weighting, embedding_distance_matrix
 from tests.test_weighting import _demo, _failed_rollout
 
 
@@ -108,7 +108,7 @@ def test_report_tables_and_plots(tmp_path):
 
 
 def test_diagnostics_table_averages_what_the_review_measured():
-    from pipeline.report import diagnostics_table
+    from pipeline.report.report import diagnostics_table
 
     results = []
     for seed, task, nll in ((1, 0, -20.0), (1, 1, -24.0), (21, 0, -22.0)):
@@ -128,7 +128,7 @@ def test_diagnostics_table_averages_what_the_review_measured():
 
 
 def test_scenario_interval_is_a_t_interval_over_scenarios():
-    from pipeline.report import scenario_paired_interval, t_quantile_975
+    from pipeline.report.report import scenario_paired_interval, t_quantile_975
 
     assert t_quantile_975(1) == 12.706 and t_quantile_975(14) == 2.145 and t_quantile_975(30) == 2.042
     assert 2.000 < t_quantile_975(45) < 2.042 and t_quantile_975(60) == pytest.approx(2.000)
@@ -160,7 +160,7 @@ def test_report_without_results_is_an_error(tmp_path):
 
 
 def test_band_statistics_counts_same_task_pairs():
-    from pipeline.report import band_statistics
+    from pipeline.report.report import band_statistics
 
     demo = _demo(100)
     follows = _failed_rollout(demo, 99, 100)  # the same path: EDC ~0 everywhere -> no band
@@ -175,7 +175,7 @@ def test_band_statistics_counts_same_task_pairs():
 
 
 def test_wilson_interval_matches_hand_computation():
-    from pipeline.report import wilson_interval
+    from pipeline.report.report import wilson_interval
 
     # 12/20 at 95%: centre (0.6 + 1.96^2/40) / (1 + 1.96^2/20), the textbook value 0.387-0.781.
     lo, hi = wilson_interval(12, 20)
@@ -193,7 +193,7 @@ def test_wilson_interval_matches_hand_computation():
 
 
 def test_lifelong_metrics_match_a_hand_computation():
-    from pipeline.report import lifelong_metrics
+    from pipeline.report.report import lifelong_metrics
 
     nan = np.nan
     c = np.array([[0.8, nan, nan],
@@ -216,7 +216,7 @@ def test_lifelong_metrics_match_a_hand_computation():
 def test_lifelong_report_has_the_matrix_metrics_and_reference_rows(tmp_path):
     import json
 
-    from pipeline.report import expert_task_success, final_task_success, write_lifelong_report
+    from pipeline.report.report import expert_task_success, final_task_success, write_lifelong_report
 
     run = tmp_path / "er"
     run.mkdir()
@@ -251,7 +251,7 @@ def test_lifelong_report_has_the_matrix_metrics_and_reference_rows(tmp_path):
 def test_lifelong_report_refuses_a_run_without_evaluation(tmp_path):
     import json
 
-    from pipeline.report import write_lifelong_report
+    from pipeline.report.report import write_lifelong_report
 
     with pytest.raises(ValidationError, match="no success matrix"):
         write_lifelong_report(tmp_path)

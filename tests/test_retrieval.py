@@ -7,8 +7,8 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.errors import StoreError, ValidationError
-from pipeline.retrieval import (
+from pipeline.core.errors import StoreError, ValidationError
+from store.search import (
     brute_force_top_k,
     gt_task_label,
     l2_distances,
@@ -237,7 +237,7 @@ def test_ann_index_recall(tmp_path):
 def test_retrieval_and_training_inputs_ignore_gt_task(tmp_path):
     """Two stores with identical demos but scrambled ground-truth labels give identical memory
     draws, arrival streams, training frames and retrievals; only the metric differs."""
-    from pipeline.ingest import arrival_stream
+    from pipeline.lifelong.ingest import arrival_stream
 
     rng = np.random.default_rng(0)
     labels = [f"libero_object/task_{i % 4}" for i in range(24)]
@@ -271,7 +271,7 @@ def test_retrieval_and_training_inputs_ignore_gt_task(tmp_path):
 
 
 def test_arrival_stream_shuffles_within_stage(tmp_path):
-    from pipeline.ingest import arrival_stream
+    from pipeline.lifelong.ingest import arrival_stream
 
     store = MemoryStore.open(tmp_path / "m")
     store.add_demos([make_encoded_demo(i, T=1, stage=i % 2) for i in range(30)])
@@ -283,7 +283,7 @@ def test_arrival_stream_shuffles_within_stage(tmp_path):
 
 
 def test_partial_rank_equals_full_sort():
-    from pipeline.retrieval import rank_by_distance
+    from store.search import rank_by_distance
 
     rng = np.random.default_rng(4)
     d = rng.integers(0, 5, 200).astype(float)  # heavy ties
@@ -294,7 +294,7 @@ def test_partial_rank_equals_full_sort():
 
 
 def test_scale_aware_weights_put_both_terms_in_units_of_their_spread():
-    from pipeline.retrieval import brute_force_top_k, median_pairwise_distance, scale_aware_weights
+    from store.search import brute_force_top_k, median_pairwise_distance, scale_aware_weights
 
     v = np.array([[0.0, 0.0], [3.0, 4.0], [6.0, 8.0]])
     assert median_pairwise_distance(v) == pytest.approx(5.0)  # pairs 5, 10, 5

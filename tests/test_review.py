@@ -9,8 +9,8 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.config import RunConfig
-from pipeline.review import (
+from pipeline.core.config import RunConfig
+from pipeline.review.review import (
     ReviewData,
     ReviewResult,
     adapt_and_test,
@@ -22,7 +22,7 @@ from pipeline.review import (
     param_digest,
     variant_configs,
 )
-from pipeline.retrieval import gt_task_label, retrieval_accuracy
+from store.search import gt_task_label, retrieval_accuracy
 from tests.test_rollout import tiny_cfg, tiny_policy
 
 DIM = 12
@@ -48,7 +48,7 @@ def synthetic_frames(lengths=(14, 9), dim: int = DIM, seed: int = 0):
 
 
 def test_weighted_loss_matches_hand_computation():
-    from pipeline.data import WindowDataset
+    from pipeline.lifelong.data import WindowDataset
 
     cfg = tiny_cfg()
     policy = tiny_policy(cfg, dim=DIM)
@@ -139,8 +139,8 @@ def curve_far_from_the_demo(length: int, offset: float = 10.0) -> np.ndarray:
 
 
 def test_variants_with_identical_weights_share_one_adaptation_and_its_tests(monkeypatch, tmp_path):
-    from pipeline import review
-    from pipeline.rollout import EpisodeResult
+    from pipeline.review import review
+    from pipeline.lifelong.rollout import EpisodeResult
 
     cfg = tiny_cfg()
     cfg.train.batch_size = 8
@@ -209,7 +209,7 @@ def test_retrieval_accuracy_metric():
 
 def _record_short_demos(suite, task, inits, n_steps, encoder, lang_encoder, rng):
     """Short real-sim trajectories with small random actions, encoded like ingested demos."""
-    from pipeline.envs import LiberoEnv
+    from pipeline.sim.envs import LiberoEnv
     from store.memory import EncodedDemo
 
     demos = []
@@ -247,12 +247,12 @@ def _record_short_demos(suite, task, inits, n_steps, encoder, lang_encoder, rng)
 @pytest.mark.sim
 def test_review_end_to_end_in_the_real_simulator(tmp_path):
     from models.encoders import get_image_encoder, get_language_encoder
-    from pipeline.data import WindowDataset
-    from pipeline.review import review_variants
-    from pipeline.checkpoint import save_checkpoint
-    from pipeline.lora import lora_reference
-    from pipeline.rollout import RolloutPool
-    from pipeline.train import train_epochs
+    from pipeline.lifelong.data import WindowDataset
+    from pipeline.review.review import review_variants
+    from pipeline.lifelong.checkpoint import save_checkpoint
+    from pipeline.review.lora import lora_reference
+    from pipeline.lifelong.rollout import RolloutPool
+    from pipeline.lifelong.train import train_epochs
     from store.memory import MemoryStore
 
     cfg = tiny_cfg(step_cap=20)
@@ -326,8 +326,8 @@ def test_review_end_to_end_in_the_real_simulator(tmp_path):
 
 
 def test_lora_starts_from_the_pretrained_function_and_trains_only_adapters_and_head():
-    from pipeline.data import WindowDataset
-    from pipeline.lora import LoRALinear, apply_lora, count_trainable, lora_finetune, merge_lora
+    from pipeline.lifelong.data import WindowDataset
+    from pipeline.review.lora import LoRALinear, apply_lora, count_trainable, lora_finetune, merge_lora
 
     cfg = tiny_cfg()
     cfg.train.batch_size = 8
@@ -385,7 +385,7 @@ def six_demo_store(path, gt_tasks, rng, length: int = 5):
 
 
 def test_heldout_demos_are_the_deployment_tasks_demos_outside_memory(tmp_path):
-    from pipeline.review import frames_nll, heldout_demo_ids
+    from pipeline.review.review import frames_nll, heldout_demo_ids
 
     store = six_demo_store(tmp_path / "mem", ["libero_object/t", "libero_object/u"] * 3, np.random.default_rng(1))
     ids = store.demo_ids()
@@ -398,8 +398,8 @@ def test_heldout_demos_are_the_deployment_tasks_demos_outside_memory(tmp_path):
     assert heldout_demo_ids(store, ids, "libero_object/t") == []
     assert heldout_demo_ids(store, None, "libero_object/nope") == []
     # The NLL on them is dataset_nll over their windows, None without frames.
-    from pipeline.data import WindowDataset
-    from pipeline.train import dataset_nll
+    from pipeline.lifelong.data import WindowDataset
+    from pipeline.lifelong.train import dataset_nll
 
     cfg = tiny_cfg()
     policy = tiny_policy(cfg, dim=DIM)
@@ -409,9 +409,9 @@ def test_heldout_demos_are_the_deployment_tasks_demos_outside_memory(tmp_path):
 
 
 def test_retrieval_searches_the_reviewed_runs_memory(tmp_path):
-    from pipeline.errors import StoreError
-    from pipeline.retrieval import brute_force_top_k
-    from pipeline.review import retrieve_from_memory, run_memory_ids
+    from pipeline.core.errors import StoreError
+    from store.search import brute_force_top_k
+    from pipeline.review.review import retrieve_from_memory, run_memory_ids
 
     rng = np.random.default_rng(0)
     store = six_demo_store(tmp_path / "mem", ["libero_object/t"] * 6, rng)
@@ -434,7 +434,7 @@ def test_retrieval_searches_the_reviewed_runs_memory(tmp_path):
     with pytest.raises(StoreError, match="not in the store"):
         retrieve_from_memory(store, ["demo-nope"], scene, lang, 2, 1.0, 0.5)
     # The run's M is read from the resume checkpoint next to a stage checkpoint.
-    from pipeline.checkpoint import save_checkpoint
+    from pipeline.lifelong.checkpoint import save_checkpoint
 
     cfg = tiny_cfg()
     save_checkpoint(tmp_path / "ck" / "resume.pt", tiny_policy(cfg, dim=DIM), lifelong={"memory_ids": ids[1:3]})
@@ -443,8 +443,8 @@ def test_retrieval_searches_the_reviewed_runs_memory(tmp_path):
 
 
 def test_band_note_counts_compared_pairs_and_says_uniform_when_none_were():
-    from pipeline.config import ReviewConfig
-    from pipeline.weighting import demo_weighting
+    from pipeline.core.config import ReviewConfig
+    from pipeline.review.weighting import demo_weighting
 
     rng = np.random.default_rng(0)
     demos = {f"d{i}": rng.normal(size=(30, 8)) for i in range(2)}
@@ -465,8 +465,8 @@ def test_band_note_counts_compared_pairs_and_says_uniform_when_none_were():
 
 
 def test_prewarmed_moments_leave_the_weights_and_carried_moments_keep_the_configs_rate():
-    from pipeline.data import WindowDataset
-    from pipeline.train import dataset_nll, load_optimizer_moments, make_optimizer, prewarm_moments
+    from pipeline.lifelong.data import WindowDataset
+    from pipeline.lifelong.train import dataset_nll, load_optimizer_moments, make_optimizer, prewarm_moments
 
     cfg = tiny_cfg()
     cfg.train.batch_size = 8
@@ -498,8 +498,8 @@ def test_prewarmed_moments_leave_the_weights_and_carried_moments_keep_the_config
 def test_every_adaptation_start_adapts_a_copy_and_reports_theta_and_epoch_nlls(start):
     import dataclasses
 
-    from pipeline.review import adapt, adaptation_train_config
-    from pipeline.train import make_optimizer
+    from pipeline.review.review import adapt, adaptation_train_config
+    from pipeline.lifelong.train import make_optimizer
 
     cfg = tiny_cfg()
     cfg.train.batch_size = 8
@@ -522,7 +522,7 @@ def test_every_adaptation_start_adapts_a_copy_and_reports_theta_and_epoch_nlls(s
 def test_review_modes_are_checked_when_the_config_is_built():
     import dataclasses
 
-    from pipeline.config import ReviewConfig
+    from pipeline.core.config import ReviewConfig
 
     for field, bad in (("adapt_start", "hot"), ("edc_features", None), ("weight_norm", "l2"), ("band_reference", "min"),
                        ("rollout_inference", "greedy"), ("adapt_prewarm_steps", 0), ("adapt_low_lr", 0.0)):  # fmt: skip
@@ -535,7 +535,7 @@ def test_review_modes_are_checked_when_the_config_is_built():
 def test_powered_and_start_sweeps_and_their_names_and_directories(tmp_path):
     import dataclasses
 
-    from pipeline.review import PAPER_EDC_FEATURES, method_names, variant_dir
+    from pipeline.review.review import PAPER_EDC_FEATURES, method_names, variant_dir
 
     cfg = RunConfig()
     cfg.review = dataclasses.replace(cfg.review, edc_features="eye_in_hand")
@@ -566,8 +566,8 @@ def test_powered_and_start_sweeps_and_their_names_and_directories(tmp_path):
 def test_l1_weights_sum_to_one_per_demo():
     import dataclasses
 
-    from pipeline.config import ReviewConfig
-    from pipeline.weighting import selective_weights
+    from pipeline.core.config import ReviewConfig
+    from pipeline.review.weighting import selective_weights
 
     cfg = dataclasses.replace(ReviewConfig(), weight_norm="l1", band_reference="range")
     demo = curve_far_from_the_demo(60)
@@ -578,9 +578,9 @@ def test_l1_weights_sum_to_one_per_demo():
 
 
 def test_collected_reviews_walk_every_checkpoint_and_task_with_feature_stats(monkeypatch, tmp_path):
-    from pipeline import review
-    from pipeline.checkpoint import save_checkpoint
-    from pipeline.rollout import RolloutPool
+    from pipeline.review import review
+    from pipeline.lifelong.checkpoint import save_checkpoint
+    from pipeline.lifelong.rollout import RolloutPool
 
     cfg = tiny_cfg()
     cfg.run_dir = str(tmp_path / "run")
@@ -603,9 +603,9 @@ def test_collected_reviews_walk_every_checkpoint_and_task_with_feature_stats(mon
 def test_retrieval_alphas_scale_each_term_over_the_runs_memory(tmp_path):
     import dataclasses
 
-    from pipeline.config import ReviewConfig
-    from pipeline.retrieval import scale_aware_weights
-    from pipeline.review import memory_keys, retrieval_alphas
+    from pipeline.core.config import ReviewConfig
+    from store.search import scale_aware_weights
+    from pipeline.review.review import memory_keys, retrieval_alphas
     from store.memory import EncodedDemo, MemoryStore
 
     rng = np.random.default_rng(1)
@@ -639,8 +639,8 @@ def test_the_default_adaptation_start_refines_theta_instead_of_restarting():
     no weight by more than that on its first step, the paper's ``fresh`` by ten times more."""
     import dataclasses
 
-    from pipeline.config import ReviewConfig
-    from pipeline.review import adapt
+    from pipeline.core.config import ReviewConfig
+    from pipeline.review.review import adapt
 
     assert ReviewConfig().adapt_start == "low_lr"
     cfg = tiny_cfg()
@@ -662,7 +662,7 @@ def test_the_default_adaptation_start_refines_theta_instead_of_restarting():
 def test_finished_results_find_every_variants_json_from_the_same_weights_and_settings(tmp_path):
     import dataclasses
 
-    from pipeline.review import finished_results, method_names, variant_dir
+    from pipeline.review.review import finished_results, method_names, variant_dir
 
     cfg = RunConfig(seed=21)
     scenario = make_scenario("libero_object", 0, cfg)

@@ -6,9 +6,9 @@ import numpy as np
 import pytest
 import torch
 
-from pipeline.config import RunConfig
-from pipeline.errors import EncoderMismatchError, ValidationError
-from pipeline.rollout import (
+from pipeline.core.config import RunConfig
+from pipeline.core.errors import EncoderMismatchError, ValidationError
+from pipeline.lifelong.rollout import (
     EpisodeResult,
     PolicySource,
     assert_deploy_init_states,
@@ -107,14 +107,14 @@ def test_rollout_smoke_real_env_encoder_policy(tmp_path):
     assert r.agentview_emb.shape == (3, encoder.dim) and r.agentview_emb.dtype == np.float32
     assert np.isfinite(r.agentview_emb).all()
     # The same encoder the memory would have used: the first frame equals encoding the reset image.
-    from pipeline.rollout import _state
+    from pipeline.lifelong.rollout import _state
 
     env = _state().env  # the in-process worker's env, kept alive across episodes
     assert env is not None and env.task.index == 0
     first = encoder.encode(env.reset(30).agentview_rgb[None])[0]
     np.testing.assert_allclose(r.agentview_emb[0], first, rtol=1e-4, atol=1e-4)
     # The lifelong evaluator: success per task, from an in-memory policy.
-    from pipeline.rollout import make_evaluator
+    from pipeline.lifelong.rollout import make_evaluator
 
     evaluator = make_evaluator(cfg, n_workers=1, n_episodes=1)
     try:
@@ -128,7 +128,7 @@ def test_rollout_smoke_real_env_encoder_policy(tmp_path):
             image_encoder_id="some-other-encoder", language_emb=lang,
         )  # fmt: skip
     # The on_step hook sees every step of the very same episode (what trace_episode.py prints).
-    from pipeline.rollout import episode_jobs, run_episode_in_process
+    from pipeline.lifelong.rollout import episode_jobs, run_episode_in_process
 
     seen: list[tuple[int, np.ndarray, np.ndarray]] = []
     (job,) = episode_jobs(source, "libero_object", 0, [30], lang, cfg, encoder.encoder_id)
@@ -159,7 +159,7 @@ def test_two_worker_processes_match_in_process(tmp_path):
 
 
 def test_worker_meta_keeps_encoder_ids_and_algorithm_only():
-    from pipeline.rollout import worker_meta
+    from pipeline.lifelong.rollout import worker_meta
 
     meta = {"image_encoder_id": "e", "language_encoder_id": "l", "algorithm": "ewc", "fisher": np.ones(3)}
     assert worker_meta(meta) == {"image_encoder_id": "e", "language_encoder_id": "l", "algorithm": "ewc"}
@@ -167,10 +167,10 @@ def test_worker_meta_keeps_encoder_ids_and_algorithm_only():
 
 
 def test_episode_cache_runs_each_episode_once_and_reuses_deterministic_ones(monkeypatch, tmp_path):
-    from pipeline import rollout
-    from pipeline.rollout import EpisodeCache, EpisodeResult, PolicySource, RolloutPool, episode_jobs
+    from pipeline.lifelong import rollout
+    from pipeline.lifelong.rollout import EpisodeCache, EpisodeResult, PolicySource, RolloutPool, episode_jobs
 
-    from pipeline.checkpoint import save_checkpoint
+    from pipeline.lifelong.checkpoint import save_checkpoint
 
     cfg = tiny_cfg()
     ckpt = save_checkpoint(tmp_path / "policy.pt", tiny_policy(cfg, dim=5, seed=0))

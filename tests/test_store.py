@@ -12,7 +12,7 @@ import hashlib
 import numpy as np
 import pytest
 
-from pipeline.errors import EncoderMismatchError, StoreError, ValidationError
+from pipeline.core.errors import EncoderMismatchError, StoreError, ValidationError
 from store.memory import EncodedDemo, MemoryStore
 from store.schema import LOW_DIM_WIDTHS
 

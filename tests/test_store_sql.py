@@ -9,9 +9,9 @@ import pandas as pd
 import pyarrow.parquet as pq
 import pytest
 
-from pipeline.cli import main as lifelong
-from pipeline.errors import ReadOnlyViolation, SqlError, ValidationError
-from store.cli import main as store_cli
+from pipeline.cli.app import main as lifelong
+from pipeline.core.errors import ReadOnlyViolation, SqlError, ValidationError
+from pipeline.cli.memory import main as store_cli
 from store.memory import MemoryStore
 from store.sql import check_read_only
 from test_store import DV, make_encoded_demo

@@ -7,9 +7,9 @@ import dataclasses
 import numpy as np
 import pytest
 
-from pipeline.config import ReviewConfig
-from pipeline.errors import UnknownNameError, ValidationError
-from pipeline.weighting import (
+from pipeline.core.config import ReviewConfig
+from pipeline.core.errors import UnknownNameError, ValidationError
+from pipeline.review.weighting import (
     demo_weighting,
     embedding_distance_curve,
     embedding_distance_matrix,

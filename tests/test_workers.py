@@ -1,4 +1,4 @@
-"""``pipeline.workers.exit_with_parent``: a pool worker ends soon after its parent is SIGKILLed,
+"""``pipeline.core.workers.exit_with_parent``: a pool worker ends soon after its parent is SIGKILLed,
 and without it the same worker would live on (the control)."""
 
 from __future__ import annotations
@@ -13,7 +13,7 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.workers import PARENT_POLL_S, exit_with_parent
+from pipeline.core.workers import PARENT_POLL_S, exit_with_parent
 
 REPO = Path(__file__).resolve().parents[1]
 
@@ -21,7 +21,7 @@ REPO = Path(__file__).resolve().parents[1]
 PARENT = textwrap.dedent("""
     import multiprocessing as mp, os, sys, time
     sys.path.insert(0, {repo!r})
-    from pipeline.workers import exit_with_parent
+    from pipeline.core.workers import exit_with_parent
 
     def sleeper(path):
         with open(path, "w") as fh:

@@ -46,8 +46,8 @@ def smoke_overrides(root: Path, **extra) -> dict:
 
 def synthetic_demo_files(root: Path) -> list[str]:
     """Two demos per task, with the tasks' real init states and instructions, 64x64 noise images."""
-    from pipeline.demos_hdf5 import Demo, write_demo_file
-    from pipeline.suites import get_task, load_init_states
+    from pipeline.demos.hdf5 import Demo, write_demo_file
+    from pipeline.sim.suites import get_task, load_init_states
 
     paths = []
     for task in TASKS:
@@ -133,7 +133,7 @@ def test_lifelong_flow_ends_with_base_checkpoint_and_memory(trained):
     assert (Path(run["run_dir"]) / "loss_curve.png").is_file()
     assert artifacts_with_key_prefix("lifelong-libero-object-smoke-er-seed1%")
     assert artifacts_with_key_prefix("ingest-libero-object-smoke%")
-    # Each epoch of each stage reaches the run log (pipeline.lifelong's logger, forwarded).
+    # Each epoch of each stage reaches the run log (pipeline.lifelong.loop's logger, forwarded).
     messages = run_log_messages()
     assert any(m.startswith("er stage 2/2 epoch 1/1: loss") for m in messages)
 
@@ -162,7 +162,7 @@ def test_review_flow_writes_results_and_report(trained):
     report = Path(result["report_files"][0])
     assert report.name == "report.md" and "ER-RWLA" in report.read_text()
     assert artifacts_with_key_prefix("review-libero-object-smoke-seed1-report%")
-    # The scenario's phases reach the run log (pipeline.review's logger, forwarded by the task).
+    # The scenario's phases reach the run log (pipeline.review.review's logger, forwarded by the task).
     messages = run_log_messages()
     name = row["task_name"]
     for phase in ("review rollouts", "retrieved", "pairs without a band", "adapted 1 epochs", "adapted policy tests"):
@@ -307,7 +307,7 @@ def kill_flow_run_when(call: str, ready, timeout_s: float = 600) -> None:
 
 @pytest.mark.sim
 def test_a_killed_review_flow_run_resumes_without_reviewing_finished_scenarios_again(trained):
-    from pipeline.suites import get_task
+    from pipeline.sim.suites import get_task
 
     root, files, overrides, out = trained
     run_dir = Path(out["runs"][0]["run_dir"])
@@ -374,7 +374,7 @@ def test_monitor_flow_on_a_dask_local_cluster_of_two_workers(trained):
 @pytest.mark.ci
 def test_generate_demos_flow_records_real_demos_once(tmp_path):
     from flows.generate import generate_demos_flow
-    from pipeline.demos_hdf5 import read_demo_index
+    from pipeline.demos.hdf5 import read_demo_index
 
     overrides = {"tasks": [0], "demos": {"out_dir": str(tmp_path / "demos"), "n_demos_per_task": 1}}
     first = generate_demos_flow(suite=SUITE, protocol="smoke", overrides=overrides)
@@ -412,8 +412,8 @@ def test_a_libero_90_task_by_name_from_demos_to_review_through_the_cli_and_the_f
     through generation (flow, then the CLI, which finds the flow's demo), ingest, training and a
     review from the CLI and through the review flow."""
     from flows.generate import generate_demos_flow
-    from pipeline.cli import main
-    from pipeline.suites import get_task
+    from pipeline.cli.app import main
+    from pipeline.sim.suites import get_task
 
     suite, name = "libero_90", "KITCHEN_SCENE3_turn_on_the_stove"
     info = get_task(suite, name)

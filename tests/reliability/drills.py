@@ -20,8 +20,8 @@ from pathlib import Path
 
 import numpy as np
 
-from pipeline.config import PolicyConfig, RunConfig, TrainConfig
-from pipeline.demos_hdf5 import Demo, write_demo_file
+from pipeline.core.config import PolicyConfig, RunConfig, TrainConfig
+from pipeline.demos.hdf5 import Demo, write_demo_file
 
 REPO = Path(__file__).resolve().parents[2]
 SUITE = "libero_object"

@@ -1,7 +1,7 @@
 """A warm ingest worker for the crash drills: loads the real encoders once, then forks one child
 per ingest request, so that a test can kill -9 the child at a random point of a real ingest.
 
-Each forked child runs ``pipeline.ingest.ingest_demo_files`` (EfficientNet-Lite0 + MiniLM) into a
+Each forked child runs ``pipeline.lifelong.ingest.ingest_demo_files`` (EfficientNet-Lite0 + MiniLM) into a
 LanceDB store it opens itself, then exits.  Forking from a warm process makes a kill cost
 milliseconds instead of a fresh interpreter's imports and weight loading.  The parent never opens
 a store, so no LanceDB runtime thread exists at fork time.
@@ -9,7 +9,7 @@ a store, so no LanceDB runtime thread exists at fork time.
 Protocol: one JSON object per line on stdin, one JSON reply per line on stdout.
   {"cmd": "spawn", "uri": ..., "files": [...], "stage": 0, "write_batch": 2} -> {"pid": child}
   {"cmd": "spawn", "task": "train", "uri": ..., "config": RunConfig dict} -> {"pid": child}
-      (``pipeline.lifelong.run_lifelong`` on the store, resuming from the run dir's resume.pt)
+      (``pipeline.lifelong.loop.run_lifelong`` on the store, resuming from the run dir's resume.pt)
   {"cmd": "reap", "pid": child} -> {"pid": child, "exit": code or null, "signal": sig or null}
   {"cmd": "quit"}
 A child writes ``<uri>.pid<pid>.json`` with its IngestReport figures when it finishes, or
@@ -34,8 +34,8 @@ import torch  # noqa: E402
 torch.set_num_threads(1)
 
 from models.encoders import get_image_encoder, get_language_encoder  # noqa: E402
-from pipeline.ingest import ingest_demo_files  # noqa: E402
-import pipeline.lifelong  # noqa: E402,F401  (imported before forking, like the encoders)
+from pipeline.lifelong.ingest import ingest_demo_files  # noqa: E402
+import pipeline.lifelong.loop  # noqa: E402,F401  (imported before forking, like the encoders)
 
 IMAGE = get_image_encoder("efficientnet-lite0", num_threads=1, batch_size=32)
 LANGUAGE = get_language_encoder(num_threads=1, batch_size=32)
@@ -49,8 +49,8 @@ def child(request: dict) -> None:
 
     store = MemoryStore.open(request["uri"])
     if request.get("task") == "train":
-        from pipeline.config import RunConfig
-        from pipeline.lifelong import run_lifelong
+        from pipeline.core.config import RunConfig
+        from pipeline.lifelong.loop import run_lifelong
 
         run_lifelong(RunConfig.from_dict(request["config"]), store, progress=False)
         return

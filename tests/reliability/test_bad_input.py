@@ -1,4 +1,4 @@
-"""Drill: bad input of every kind is refused with a clear error (the class of pipeline.errors and a
+"""Drill: bad input of every kind is refused with a clear error (the class of pipeline.core.errors and a
 message naming the offending thing) and writes NOTHING: row counts and table versions of the store
 (and the files of run / output directories) are the same before and after."""
 
@@ -14,10 +14,10 @@ import numpy as np
 import pytest
 
 from drills import SUITE, TASKS, demo_counts, make_demo, report, write_demo_files
-from pipeline.demos_hdf5 import write_demo_file
-from pipeline.errors import (CheckpointError, DemoFileError, EncoderMismatchError, LifelongError, StoreError,
+from pipeline.demos.hdf5 import write_demo_file
+from pipeline.core.errors import (CheckpointError, DemoFileError, EncoderMismatchError, LifelongError, StoreError,
                              UnknownNameError, UnknownSuiteError, UnknownTaskError, ValidationError)
-from pipeline.ingest import ingest_demo_files
+from pipeline.lifelong.ingest import ingest_demo_files
 from store.memory import EncodedDemo, MemoryStore
 
 

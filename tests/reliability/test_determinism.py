@@ -11,9 +11,9 @@ import pytest
 import torch
 
 from drills import report, snapshot, snapshot_differences, tiny_config, write_demo_files
-from pipeline.checkpoint import load_checkpoint
-from pipeline.ingest import arrival_stream
-from pipeline.lifelong import run_lifelong
+from pipeline.lifelong.checkpoint import load_checkpoint
+from pipeline.lifelong.ingest import arrival_stream
+from pipeline.lifelong.loop import run_lifelong
 from store.memory import MemoryStore
 
 

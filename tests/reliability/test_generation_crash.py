@@ -16,9 +16,9 @@ import numpy as np
 import pytest
 
 from drills import REPO, SUITE, report
-from pipeline.config import RunConfig
-from pipeline.demos import demo_file_path, generate_demos, read_demo_file
-from pipeline.suites import get_task
+from pipeline.core.config import RunConfig
+from pipeline.demos.record import demo_file_path, generate_demos, read_demo_file
+from pipeline.sim.suites import get_task
 
 ARRAYS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", "ee_pos", "ee_ori", "actions",
           "states", "executed_actions")
@@ -26,8 +26,8 @@ ARRAYS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", 
 GENERATE = textwrap.dedent("""
     import sys
     sys.path.insert(0, {repo!r})
-    from pipeline.config import RunConfig
-    from pipeline.demos import generate_demos
+    from pipeline.core.config import RunConfig
+    from pipeline.demos.record import generate_demos
     if __name__ == "__main__":
         generate_demos({suite!r}, [0], RunConfig.from_json({cfg!r}), progress=False)
 """)

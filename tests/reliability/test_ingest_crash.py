@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from drills import demo_counts, report, snapshot, snapshot_differences, write_demo_files
-from pipeline.demos_hdf5 import read_demo_file
-from pipeline.ingest import demo_content_hash
+from pipeline.demos.hdf5 import read_demo_file
+from pipeline.lifelong.ingest import demo_content_hash
 from store.memory import MemoryStore, demo_id_from_hash
 
 

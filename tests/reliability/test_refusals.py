@@ -10,8 +10,8 @@ import numpy as np
 import pytest
 
 from drills import SUITE, DIM, report, synthetic_store, tiny_config
-from pipeline.checkpoint import load_policy, save_checkpoint
-from pipeline.errors import (CheckpointError, LifelongError, StoreError, UnknownNameError, UnknownSuiteError,
+from pipeline.lifelong.checkpoint import load_policy, save_checkpoint
+from pipeline.core.errors import (CheckpointError, LifelongError, StoreError, UnknownNameError, UnknownSuiteError,
                              UnknownTaskError)
 from store.memory import MemoryStore
 
@@ -26,12 +26,12 @@ def store_state(store: MemoryStore) -> tuple:
 
 def refusal_drill(tmp_path: Path, monkeypatch) -> dict:
     from models.policy import BCTransformerPolicy
-    from pipeline.algos import ALGORITHMS
-    from pipeline.demos import generate_demos
-    from pipeline.lifelong import run_lifelong
+    from pipeline.lifelong.algos import ALGORITHMS
+    from pipeline.demos.record import generate_demos
+    from pipeline.lifelong.loop import run_lifelong
     from pipeline.protocols import get_protocol
-    from pipeline.review import make_scenario, review_scenario
-    from pipeline.suites import get_task
+    from pipeline.review.review import make_scenario, review_scenario
+    from pipeline.sim.suites import get_task
     from models.encoders import get_image_encoder
 
     start = time.perf_counter()
@@ -105,7 +105,7 @@ def refusal_drill(tmp_path: Path, monkeypatch) -> dict:
         rollouts.append(args)
         raise AssertionError("review started rollouts although the memory M is empty")
 
-    monkeypatch.setattr("pipeline.review.run_episodes", no_rollouts)
+    monkeypatch.setattr("pipeline.review.review.run_episodes", no_rollouts)
     review_cfg = tiny_config(tmp_path / "run")
     scenario = make_scenario(SUITE, 0, review_cfg)
     store.clear_memory()

@@ -11,7 +11,7 @@ import time
 import pytest
 
 from drills import report, synthetic_store
-from pipeline.errors import LifelongError, ReadOnlyViolation, ValidationError
+from pipeline.core.errors import LifelongError, ReadOnlyViolation, ValidationError
 
 
 def attacks(leak_dir) -> list[str]:

@@ -11,8 +11,8 @@ import pytest
 import torch
 
 from drills import report, synthetic_store, tiny_config
-from pipeline.checkpoint import load_checkpoint
-from pipeline.lifelong import run_lifelong
+from pipeline.lifelong.checkpoint import load_checkpoint
+from pipeline.lifelong.loop import run_lifelong
 from store.memory import MemoryStore
 
 N_EPOCHS = 40

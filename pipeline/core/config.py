@@ -1,0 +1,385 @@
+"""One configuration object per run.
+
+Every hyperparameter of the RWLA paper is a named field whose default is the paper's value
+(Yang et al., Tables 3 and 5 and the appendix).  Sections are plain dataclasses so that a config
+round-trips through JSON (``RunConfig.to_dict`` / ``RunConfig.from_dict``) and is recorded next to
+every result a run writes (see ``pipeline.core.provenance``).
+
+Protocols (``paper`` / ``cpu`` / ``smoke``) are functions in ``pipeline.protocols`` that return a
+``RunConfig`` with the reduced counts filled in; they never change a default here.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+# --------------------------------------------------------------------------------------------
+# Simulation
+# --------------------------------------------------------------------------------------------
+
+#: Episode step caps per suite (LeRobot's LIBERO caps; different_scenes has long-horizon tasks).
+DEFAULT_STEP_CAPS: dict[str, int] = {
+    "libero_spatial": 280,
+    "libero_object": 280,
+    "libero_goal": 300,
+    "libero_different_scenes": 400,
+}
+
+#: The cap of every other suite: LIBERO's own evaluation convention (``eval.max_steps: 600`` in
+#: its lifelong configs, one value for all of its suites).
+LIBERO_EVAL_MAX_STEPS = 600
+
+
+@dataclass
+class EnvConfig:
+    camera_size: int = 128
+    #: Multisample anti-aliasing samples of the offscreen renderer.  0 renders ~25% faster on the
+    #: CPU (benchmarks/render_settings.py); images stay faithful at 128x128.
+    render_msaa_samples: int = 0
+    #: Zero-action steps after ``set_init_state``: LIBERO's init states are off equilibrium and
+    #: objects settle within ~4 steps.  Used identically for demos and rollouts.
+    settle_steps: int = 10
+    step_caps: dict[str, int] = field(default_factory=lambda: dict(DEFAULT_STEP_CAPS))
+    #: Init-state indices (of the package's 50 per task) reserved for deployment scenarios.  Demos
+    #: for training never use them; review rollouts and test episodes only use them.
+    deploy_init_states: list[int] = field(default_factory=lambda: list(range(30, 50)))
+
+    def step_cap(self, suite: str) -> int:
+        """``step_caps[suite]``, else LIBERO's own cap for every suite (``LIBERO_EVAL_MAX_STEPS``)."""
+        return int(self.step_caps.get(suite, LIBERO_EVAL_MAX_STEPS))
+
+    def train_init_states(self, n_init_states: int = 50) -> list[int]:
+        reserved = set(self.deploy_init_states)
+        return [i for i in range(n_init_states) if i not in reserved]
+
+
+# --------------------------------------------------------------------------------------------
+# Demonstrations
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class DemoConfig:
+    n_demos_per_task: int = 30
+    #: Expert steps recorded after the goal predicate first holds (release, retreat, hold).
+    post_success_steps: int = 15
+    #: DART-style noise: std of Gaussian noise added to the executed action (the recorded label is
+    #: the expert's clean action, so the data shows corrections).  0 disables.  0.1 by default: on
+    #: clean demos the single-task policy missed grasps by ~1 cm on some training seeds and had no
+    #: data to recover from; DART demos fixed every such case measured (docs/policy.md).
+    dart_noise_std: float = 0.1
+    #: Randomisation of the expert's timing and waypoints per demo (fraction of nominal values).
+    timing_jitter: float = 0.15
+    waypoint_jitter_m: float = 0.005
+    #: Worker processes for generation; 0 means one per core.
+    n_workers: int = 0
+    out_dir: str = "data/demos"
+
+
+# --------------------------------------------------------------------------------------------
+# Encoders and the embedding memory
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class EncoderConfig:
+    image_encoder: str = "efficientnet-lite0"
+    #: Only for the r3m-* encoders: path to R3M's model.pt.
+    image_checkpoint: str | None = None
+    language_encoder: str = "all-MiniLM-L6-v2"
+    batch_size: int = 64
+    num_threads: int = 2
+
+
+@dataclass
+class StoreConfig:
+    #: LanceDB URI: a local directory or an object-store URI (s3://..., gs://...).
+    uri: str = "data/memory"
+    dtype: str = "float32"  # or "float16"
+    #: Extra augmented embedding variants per frame (translation, colour jitter); 0 = none.  The
+    #: paper trains with augmentation: the ``paper`` protocol stores 4 variants (``pipeline.demos.augment``).
+    n_aug: int = 0
+    #: Demos added to the memory M per arrival stage (the paper: 8 per task).
+    n_memory_per_stage: int = 8
+    #: Memory size (demos) above which retrieval builds an ANN index instead of brute force.
+    index_threshold: int = 100_000
+    #: Each demo's own description is a paraphrase of its instruction (the paper used an LLM):
+    #: ``pipeline.language.paraphrase`` provider name, its model directory (``local-lm`` only) and the seed
+    #: that fixes every demo's paraphrase.  A data seed, not the training seed: one store serves
+    #: all training seeds.
+    paraphraser: str = "template"
+    paraphraser_model_dir: str | None = None
+    description_seed: int = 0
+
+
+# --------------------------------------------------------------------------------------------
+# Policy and lifelong training (paper Table 3 / Table 5)
+# --------------------------------------------------------------------------------------------
+
+
+#: The default ``PolicyConfig.proprio_keys`` (and ``WindowDataset``'s).
+DEFAULT_PROPRIO_KEYS: tuple[str, ...] = ("joint_states", "gripper_states", "ee_pos")
+
+
+@dataclass
+class PolicyConfig:
+    image_embed_dim: int = 64
+    language_embed_dim: int = 64
+    proprio_embed_dim: int = 64
+    #: Hidden width of the per-modality input MLPs (image, language, proprio -> *_embed_dim).
+    input_mlp_hidden: int = 256
+    #: FrameArrays fields concatenated into the proprio input.  Default: joint 7 + gripper 2 (the
+    #: paper's 9-d proprio) + the hand position 3.  With the position, libero_object task 2 went
+    #: from 0/20 to 11/20 single-task and the multitask reference reached 195/200 (docs/policy.md).
+    #: No "ee_ori": its axis-angle wraps at +-pi (a discontinuity, std 3.1 in our demos).
+    proprio_keys: list[str] = field(default_factory=lambda: list(DEFAULT_PROPRIO_KEYS))
+    #: "modality" = one token per modality per step (LIBERO); "concat" = one token per step.
+    tokenization: str = "modality"
+    #: "none" feeds the embeddings and proprio as stored; "standardize" subtracts the per-dimension
+    #: mean and divides by the std of the first stage's frames (kept in the policy's state, so
+    #: checkpoints, rollouts and reviews apply the same affine map).  Unscaled, 1 cm of hand
+    #: height or the gripper opening (std 0.008) is nearly invisible next to joint angles (~1 rad).
+    #: Default "standardize": single-task success on libero_object task 1 went from 0/20 to 17/20
+    #: with it (docs/policy.md, the lever table).
+    input_normalization: str = "standardize"
+    history: int = 10
+    n_layers: int = 4
+    n_heads: int = 6
+    head_dim: int = 64
+    mlp_dim: int = 256
+    dropout: float = 0.1
+    gmm_hidden: int = 1024
+    gmm_layers: int = 2
+    gmm_modes: int = 5
+    gmm_min_std: float = 1e-4
+    #: "gmm" (the paper's) or "deterministic": one tanh mean with a fixed unit std, so the NLL is
+    #: half the squared error plus a constant (an MSE head for comparison).
+    head: str = "gmm"
+    action_dim: int = 7
+    #: Inference: "mode" takes the mean of the most likely component, "sample" samples.
+    inference: str = "mode"
+
+
+@dataclass
+class TrainConfig:
+    algorithm: str = "er"
+    batch_size: int = 32
+    lr: float = 1e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    weight_decay: float = 1e-4
+    grad_clip: float = 100.0
+    #: Cosine schedule per stage (LIBERO: T_max = epochs of the stage, eta_min 1e-5).
+    lr_min: float = 1e-5
+    #: Linear learning-rate warmup over the first steps of every ``train_epochs`` call (0 = none,
+    #: the paper's and LIBERO's).  A fresh AdamW moves every weight by ~lr on its first step; from
+    #: a converged GMM policy that throws the NLL from -25 to +1342 on step 1 of a review's local
+    #: adaptation (docs/review.md), so the adaptation first re-learns what theta already knew.
+    warmup_steps: int = 0
+    n_epochs: int = 50
+    #: Epochs between success evaluations during a stage (0 disables evaluation).
+    eval_every: int = 10
+    eval_episodes: int = 20
+    #: Memory batch size for ER/AGEM (LIBERO concatenates a batch of the same size).
+    replay_batch_size: int = 32
+    ewc_lambda: float = 5e4
+    ewc_gamma: float = 0.9
+    packnet_prune_ratio: float = 0.75
+    #: Post-prune fine-tuning epochs of PackNet; None = the stage's ``n_epochs`` (LIBERO's PackNet
+    #: fine-tunes as long as it trained: 50 under the paper's protocol).
+    packnet_post_prune_epochs: int | None = None
+    num_threads: int = 2
+
+
+# --------------------------------------------------------------------------------------------
+# Review (RWLA) and testing
+# --------------------------------------------------------------------------------------------
+
+#: Retrieval weights (alpha_v, alpha_l) per suite, from the paper.
+DEFAULT_RETRIEVAL_WEIGHTS: dict[str, tuple[float, float]] = {
+    "libero_spatial": (1.0, 0.5),
+    "libero_object": (1.0, 0.5),
+    "libero_goal": (0.5, 1.0),
+    "libero_different_scenes": (1.0, 0.1),
+    # Not the paper's: libero_different_scenes is 20 of libero_90's tasks, so libero_90 takes its value.
+    "libero_90": (1.0, 0.1),
+}
+
+#: (alpha_v, alpha_l) of a suite that neither has its own entry nor derives from one that has
+#: (below): both terms alike, which under the default "scaled" distance means each term counts by
+#: its spread over M.
+FALLBACK_RETRIEVAL_WEIGHTS: tuple[float, float] = (1.0, 1.0)
+
+
+#: Modes of ``ReviewConfig`` (checked when a config is built).
+WEIGHTING_MODES = ("rwla", "rula")
+BAND_REFERENCES = ("max", "range")
+WEIGHT_NORMS = ("mean", "l1")
+ADAPT_STARTS = ("fresh", "warmup", "low_lr", "prewarmed", "carried")
+RETRIEVAL_DISTANCES = ("paper", "scaled")
+
+
+@dataclass
+class ReviewConfig:
+    weighting: str = "rwla"  # "rwla" (selective) or "rula" (uniform)
+    n_review_rollouts: int = 10
+    k: int = 8
+    retrieval_weights: dict[str, tuple[float, float]] = field(
+        default_factory=lambda: dict(DEFAULT_RETRIEVAL_WEIGHTS)
+    )
+    #: How D_R weighs its two terms (``RETRIEVAL_DISTANCES``): "paper" = ``alpha_v * L2(scene) +
+    #: alpha_l * L2(language)``; "scaled" = each term divided by its median pairwise distance over
+    #: the memory M first (``store.search.scale_aware_weights``).  Default "scaled": with pooled
+    #: EfficientNet-Lite0 scene keys (distances ~10-15) the language gap (~0.5) barely counts, and
+    #: offline retrieval accuracy on libero_goal was 0.20 with "paper" against 0.86 (docs/review.md).
+    retrieval_distance: str = "scaled"
+    max_failed_rollouts: int = 5
+    smooth_window: int = 5
+    low_frac: float = 1 / 8
+    high_frac: float = 1 / 3
+    pad: int = 15
+    #: What the band fractions are of: "max" = the smoothed EDC's maximum (the paper), "range" =
+    #: min + frac * (max - min), for encoders whose EDC never approaches 0 (docs/review.md).
+    band_reference: str = "max"
+    #: What the EDM compares (``pipeline.review.weighting.EDC_FEATURES``).  The default differs from the
+    #: paper's reading ("agentview" = raw pooled agentview embeddings; the paper names no camera):
+    #: "agentview_rel" (each frame minus its episode's first frame) removes the render-to-render
+    #: offset that keeps the raw curve's floor above the band; on 329 real failed pairs its band
+    #: covered the true divergence frame 176 times against 39 by chance, the raw one 0 times
+    #: (docs/review.md, "divergence localisation").
+    edc_features: str = "agentview_rel"
+    seg_bonus: float = 0.3
+    clip_max: float = 2.0
+    #: How a demo's clipped weights are normalised: "mean" = mean 1 per demo (every demo keeps the
+    #: weight of its frame count, as with uniform weights), "l1" = sum 1 per demo (the paper's
+    #: wording; with the batch-normalised loss every demo then counts equally whatever its length).
+    weight_norm: str = "mean"
+    adapt_epochs: int = 20
+    #: How the local adaptation's optimiser starts (``ADAPT_STARTS``): "fresh" = a new AdamW at
+    #: ``TrainConfig.lr`` (the paper), "warmup" = the same with a linear warmup over
+    #: ``adapt_warmup_steps``, "low_lr" = a new AdamW at ``adapt_low_lr``, "prewarmed" = Adam's
+    #: moments first filled over ``adapt_prewarm_steps`` batches of the retrieved demos at lr 0,
+    #: "carried" = the lifelong run's last optimiser state (its ``resume.pt``), at ``TrainConfig.lr``.
+    #: The default differs from the paper: on real reviews only "low_lr" kept the first epoch's NLL
+    #: on the retrieved demos no worse than theta's (docs/review.md, "adaptation starts").
+    adapt_start: str = "low_lr"
+    adapt_warmup_steps: int = 50
+    adapt_low_lr: float = 1e-5
+    adapt_prewarm_steps: int = 50
+    #: Inference of review rollouts and tests: None = the policy's (``PolicyConfig.inference``),
+    #: "sample" draws actions (episodes then differ per episode index, not only per init state).
+    rollout_inference: str | None = None
+    n_test_episodes: int = 20
+    #: Also test the unadapted base policy on the same init states.
+    test_base: bool = True
+    #: Rollout worker processes for review and test episodes (0 = one per core).
+    n_workers: int = 0
+    #: Adaptation-epochs sweep (the paper's Table 2).
+    sweep_adapt_epochs: list[int] = field(default_factory=lambda: [15, 20, 25])
+    #: Selective-weighting sensitivity sweep (the appendix figure): each list is varied on its own
+    #: around the defaults above (one-at-a-time, not a full grid).
+    sweep_low_fracs: list[float] = field(default_factory=lambda: [1 / 16, 1 / 8, 1 / 4])
+    sweep_high_fracs: list[float] = field(default_factory=lambda: [1 / 4, 1 / 3, 1 / 2])
+    sweep_pads: list[int] = field(default_factory=lambda: [5, 15, 25])
+    #: LoRA-FT reference (appendix): adapter rank and scale (scale = alpha / rank), epochs on all of
+    #: the target task's demos after multitask pre-training.
+    lora_rank: int = 8
+    lora_alpha: float = 16.0
+    lora_epochs: int = 20
+
+    def __post_init__(self) -> None:
+        for name, allowed in (("weighting", WEIGHTING_MODES), ("band_reference", BAND_REFERENCES),
+                              ("weight_norm", WEIGHT_NORMS), ("adapt_start", ADAPT_STARTS),
+                              ("retrieval_distance", RETRIEVAL_DISTANCES)):  # fmt: skip
+            if getattr(self, name) not in allowed:
+                raise ValueError(f"review.{name} must be one of {', '.join(allowed)}; got {getattr(self, name)!r}")
+        if self.rollout_inference not in (None, "mode", "sample"):
+            raise ValueError(f"review.rollout_inference must be null, 'mode' or 'sample'; got {self.rollout_inference!r}")
+        for name in ("adapt_warmup_steps", "adapt_prewarm_steps"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"review.{name} must be >= 1; got {getattr(self, name)}")
+        if not self.adapt_low_lr > 0:
+            raise ValueError(f"review.adapt_low_lr must be > 0; got {self.adapt_low_lr}")
+
+    def alphas(self, suite: str) -> tuple[float, float]:
+        """``retrieval_weights[suite]``; a LIBERO-PRO perturbation suite (``libero_object_swap``, ...)
+        keeps the task structure of the suite its name extends and takes that suite's weights (the
+        longest such prefix); any other suite ``FALLBACK_RETRIEVAL_WEIGHTS``."""
+        if suite in self.retrieval_weights:
+            a_v, a_l = self.retrieval_weights[suite]
+        else:
+            bases = [name for name in self.retrieval_weights if suite.startswith(name + "_")]
+            a_v, a_l = self.retrieval_weights[max(bases, key=len)] if bases else FALLBACK_RETRIEVAL_WEIGHTS
+        return float(a_v), float(a_l)
+
+
+# --------------------------------------------------------------------------------------------
+# The run
+# --------------------------------------------------------------------------------------------
+
+
+@dataclass
+class RunConfig:
+    suite: str = "libero_object"
+    #: Task indices of the suite to use (None = all); stage order follows this list.  Overrides may
+    #: name tasks by their LIBERO name; ``pipeline.protocols.resolve_config`` turns them into indices.
+    tasks: list[int] | None = None
+    seed: int = 1
+    seeds: list[int] = field(default_factory=lambda: [1, 21, 42])
+    protocol: str = "paper"
+    run_dir: str = "runs/default"
+    env: EnvConfig = field(default_factory=EnvConfig)
+    demos: DemoConfig = field(default_factory=DemoConfig)
+    encoder: EncoderConfig = field(default_factory=EncoderConfig)
+    store: StoreConfig = field(default_factory=StoreConfig)
+    policy: PolicyConfig = field(default_factory=PolicyConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    review: ReviewConfig = field(default_factory=ReviewConfig)
+
+    def to_dict(self) -> dict[str, Any]:
+        return dataclasses.asdict(self)
+
+    def to_json(self) -> str:
+        return json.dumps(self.to_dict(), indent=2, sort_keys=True)
+
+    @classmethod
+    def from_dict(cls, data: dict[str, Any]) -> "RunConfig":
+        return _from_dict(cls, data)
+
+    @classmethod
+    def from_json(cls, path: str | Path) -> "RunConfig":
+        return cls.from_dict(json.loads(Path(path).read_text()))
+
+
+def _from_dict(cls: type, data: dict[str, Any]) -> Any:
+    """Build a (nested) dataclass from a dict, refusing unknown keys so typos fail loudly."""
+    known = {f.name: f for f in dataclasses.fields(cls)}
+    unknown = set(data) - set(known)
+    if unknown:
+        raise ValueError(f"unknown {cls.__name__} field(s): {sorted(unknown)}")
+    kwargs: dict[str, Any] = {}
+    for name, value in data.items():
+        section = _SECTION_TYPES.get(name) if cls is RunConfig else None
+        if section is not None and isinstance(value, dict):
+            kwargs[name] = _from_dict(section, value)
+        elif name == "betas":
+            kwargs[name] = tuple(value)
+        elif name == "retrieval_weights":
+            kwargs[name] = {suite: tuple(w) for suite, w in value.items()}
+        else:
+            kwargs[name] = value
+    return cls(**kwargs)
+
+
+_SECTION_TYPES: dict[str, type] = {
+    "env": EnvConfig,
+    "demos": DemoConfig,
+    "encoder": EncoderConfig,
+    "store": StoreConfig,
+    "policy": PolicyConfig,
+    "train": TrainConfig,
+    "review": ReviewConfig,
+}

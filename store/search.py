@@ -1,0 +1,189 @@
+"""Retrieval distance of the RWLA paper and its exact brute-force top-k (pure numpy).
+
+D_R(query, demo) = alpha_v * ||scene_q - scene_key||_2 + alpha_l * ||lang_q - lang_emb||_2
+
+where ``scene_key`` is the agentview embedding of a demo's first frame and ``lang_emb`` the
+embedding of its own demo description.  ``brute_force_top_k`` is the reference that the LanceDB
+path in ``store.memory.MemoryStore.retrieve`` must equal exactly: same distances (this module's
+``retrieval_distance`` computes them on both paths) and the same order, ties broken by demo id.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from pipeline.core.errors import ValidationError
+
+
+@dataclass(frozen=True)
+class Retrieved:
+    """One retrieved demonstration of the memory M."""
+
+    demo_id: str
+    distance: float  #: D_R
+    scene_distance: float  #: L2 between the query scene and the demo's scene key
+    language_distance: float  #: L2 between the query and the demo description embeddings
+
+
+_BLOCK_ROWS = 2048
+
+
+def l2_distances(vectors: np.ndarray, query: np.ndarray) -> np.ndarray:
+    """Euclidean distance of each row of ``vectors`` (N, D) to ``query`` (D,), in float64.
+
+    Row results do not depend on which other rows are in ``vectors`` (the sum runs along each
+    row), so a distance computed over a candidate subset equals the one over the whole memory.
+    """
+    vectors = np.asarray(vectors)
+    query = np.asarray(query)
+    if vectors.ndim != 2 or query.ndim != 1 or vectors.shape[1] != query.shape[0]:
+        raise ValidationError(
+            f"l2_distances needs vectors (N, D) and a query (D,); got {vectors.shape} and {query.shape}"
+        )
+    q64 = query.astype(np.float64)
+    out = np.empty(len(vectors), np.float64)
+    # Blocks of rows keep the float64 copy in cache; each row's arithmetic is unchanged.
+    for start in range(0, len(vectors), _BLOCK_ROWS):
+        diff = vectors[start:start + _BLOCK_ROWS].astype(np.float64) - q64
+        out[start:start + _BLOCK_ROWS] = np.einsum("ij,ij->i", diff, diff)
+    return np.sqrt(out)
+
+
+def retrieval_distance(
+    scene_keys: np.ndarray,
+    lang_embs: np.ndarray,
+    scene_q: np.ndarray,
+    lang_q: np.ndarray,
+    alpha_v: float,
+    alpha_l: float,
+) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """D_R for every demo: returns (d_r, scene_distance, language_distance), each (N,) float64.
+
+    Queries are rounded to float32 first, the precision of the stored vectors, so a float64 query
+    and its float32 copy rank the memory identically (the vector search runs in float32).
+    """
+    if len(scene_keys) != len(lang_embs):
+        raise ValidationError(
+            f"retrieval_distance: {len(scene_keys)} scene keys but {len(lang_embs)} language embeddings"
+        )
+    if alpha_v < 0 or alpha_l < 0 or not np.isfinite([alpha_v, alpha_l]).all():
+        raise ValidationError(f"retrieval weights must be finite and >= 0; got ({alpha_v}, {alpha_l})")
+    d_v = l2_distances(scene_keys, np.asarray(scene_q, dtype=np.float32))
+    d_l = l2_distances(lang_embs, np.asarray(lang_q, dtype=np.float32))
+    return float(alpha_v) * d_v + float(alpha_l) * d_l, d_v, d_l
+
+
+def median_pairwise_distance(vectors: np.ndarray) -> float:
+    """The median L2 distance over all pairs of distinct rows of ``vectors`` (N >= 2)."""
+    v = np.asarray(vectors, dtype=np.float64)
+    if v.ndim != 2 or len(v) < 2:
+        raise ValidationError(f"need at least 2 vectors for a pairwise distance; got shape {v.shape}")
+    sq = (v**2).sum(1)
+    d2 = np.maximum(sq[:, None] + sq[None, :] - 2.0 * v @ v.T, 0.0)
+    i, j = np.triu_indices(len(v), k=1)
+    return float(np.median(np.sqrt(d2[i, j])))
+
+
+def scale_aware_weights(scene_keys: np.ndarray, lang_embs: np.ndarray, alpha_v: float, alpha_l: float) -> tuple[float, float]:
+    """``(alpha_v / m_v, alpha_l / m_l)`` with m the median pairwise distance of each term over M.
+
+    D_R with these weights is the scale-aware distance ``alpha_v * d_v / m_v + alpha_l * d_l / m_l``:
+    each term counts in units of its own typical spread in M, so a 1280-d visual distance of ~10 no
+    longer drowns a language gap of ~0.5.  Being D_R with other weights, the store's search and
+    ``brute_force_top_k`` serve it unchanged.
+    """
+    m_v, m_l = median_pairwise_distance(scene_keys), median_pairwise_distance(lang_embs)
+    if m_v <= 0 or m_l <= 0:
+        raise ValidationError(f"median pairwise distances must be > 0 to scale by them; got {m_v}, {m_l}")
+    return float(alpha_v) / m_v, float(alpha_l) / m_l
+
+
+def rank_by_distance(distances: np.ndarray, demo_ids: Sequence[str], k: int | None = None) -> np.ndarray:
+    """Indices sorting by (distance, demo_id), the deterministic order both paths use; with ``k``
+    only the first k (same result as the full sort cut at k, without sorting everything)."""
+    distances = np.asarray(distances)
+    ids = np.asarray(demo_ids)
+    if len(ids) != len(distances):
+        raise ValidationError(f"rank_by_distance: {len(distances)} distances but {len(ids)} demo ids")
+    candidates = np.arange(len(distances))
+    if k is not None and k < len(distances):
+        # Everything at or below the k-th smallest distance, ties at the boundary included.
+        kth = np.partition(distances, k - 1)[k - 1]
+        candidates = np.flatnonzero(distances <= kth)
+    # lexsort sorts by the last key first; ids as str give a total order for ties.
+    order = candidates[np.lexsort((ids[candidates].astype(str), distances[candidates]))]
+    return order if k is None else order[:k]
+
+
+def brute_force_top_k(
+    demo_ids: Sequence[str],
+    scene_keys: np.ndarray,
+    lang_embs: np.ndarray,
+    scene_q: np.ndarray,
+    lang_q: np.ndarray,
+    k: int,
+    alpha_v: float,
+    alpha_l: float,
+) -> list[Retrieved]:
+    """The exact k nearest demos by D_R, ties broken by demo id (the reference implementation)."""
+    if k < 1:
+        raise ValidationError(f"k must be >= 1; got {k}")
+    d_r, d_v, d_l = retrieval_distance(scene_keys, lang_embs, scene_q, lang_q, alpha_v, alpha_l)
+    order = rank_by_distance(d_r, demo_ids, k)
+    return [
+        Retrieved(str(demo_ids[i]), float(d_r[i]), float(d_v[i]), float(d_l[i])) for i in order
+    ]
+
+
+def union_bound_is_exact(
+    kth_candidate_distance: float,
+    column_thresholds: Sequence[tuple[float, float]],
+    rel_tol: float = 1e-4,
+) -> bool:
+    """Whether the top-k over a union of per-column top-c candidates is provably the global top-k.
+
+    Every demo outside the candidate set is outside each column's top-c, so its distance in
+    column j is at least that column's c-th smallest distance t_j, hence D_R >= sum_j alpha_j t_j.
+    If the k-th best candidate is strictly below that bound, no outside demo can enter (or tie
+    into) the top-k.  ``column_thresholds`` holds (alpha_j, t_j) for each searched column; t_j
+    comes from the vector search engine's float32 arithmetic, so it is lowered by ``rel_tol``
+    before comparing.  A column with no threshold (its search returned every row of M) is
+    passed as t_j = inf: then the candidate set is all of M and the result is exact.
+    """
+    bound = 0.0
+    for alpha, threshold in column_thresholds:
+        if np.isinf(threshold):
+            return True
+        bound += alpha * threshold * (1.0 - rel_tol)
+    return kth_candidate_distance < bound
+
+
+def recall_at_k(approx_ids: Sequence[str], exact_ids: Sequence[str]) -> float:
+    """|approx ∩ exact| / |exact| (1.0 when both are empty)."""
+    exact = set(exact_ids)
+    if not exact:
+        return 1.0
+    return len(exact & set(approx_ids)) / len(exact)
+
+
+def gt_task_label(suite: str, task_name: str) -> str:
+    """The ground-truth label stored in the ``gt_task`` column (metrics only)."""
+    return f"{suite}/{task_name}"
+
+
+def retrieval_accuracy(retrieved_gt_tasks: Sequence[str], deployment_task: str) -> float:
+    """METRIC ONLY: fraction of retrieved demos whose ground-truth task is the deployment task.
+
+    ``deployment_task`` is a ``gt_task`` label ("suite/task_name") or a bare task name, which
+    then matches the task part of each label.
+    """
+    if not retrieved_gt_tasks:
+        raise ValidationError("retrieval_accuracy of an empty retrieval is undefined")
+    if "/" in deployment_task:
+        hits = [label == deployment_task for label in retrieved_gt_tasks]
+    else:
+        hits = [label.split("/", 1)[-1] == deployment_task for label in retrieved_gt_tasks]
+    return float(np.mean(hits))
