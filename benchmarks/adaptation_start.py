@@ -40,9 +40,9 @@ def main(argv: list[str] | None = None) -> int:
         collected_reviews,
         compute_weights,
         review_episode_cache,
-        run_optimizer_state,
         scenario_seed,
     )
+    from pipeline.review.memory import run_optimizer_state
     from pipeline.lifelong.rollout import RolloutPool
     from store.memory import MemoryStore
 

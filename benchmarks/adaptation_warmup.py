@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.lifelong.checkpoint import load_policy
     from pipeline.core.config import TrainConfig
     from pipeline.lifelong.data import WindowDataset
-    from pipeline.review.review import run_memory_ids
+    from pipeline.review.memory import run_memory_ids
     from pipeline.lifelong.train import train_epochs
     from store.memory import MemoryStore
 

@@ -304,7 +304,7 @@ def test_review_end_to_end_in_the_real_simulator(tmp_path):
         for demo_id, w in res.weights.items():
             assert w.mean() == pytest.approx(1.0, rel=1e-5) and w.max() <= cfg.review.clip_max + 1e-6
         assert res.wall_s["adaptation"] > 0
-    assert (rwla.method, rula.method) == ("ER-RWLA-low_lr", "ER-RULA-low_lr")
+    assert (rwla.method, rula.method) == ("ER-RWLA-agentview_rel-low_lr", "ER-RULA-low_lr")
     for w in rula.weights.values():
         np.testing.assert_array_equal(w, 1.0)
     # Same rollouts and retrieval shared by the variants; the base tests too.
@@ -385,7 +385,8 @@ def six_demo_store(path, gt_tasks, rng, length: int = 5):
 
 
 def test_heldout_demos_are_the_deployment_tasks_demos_outside_memory(tmp_path):
-    from pipeline.review.review import frames_nll, heldout_demo_ids
+    from pipeline.review.memory import heldout_demo_ids
+    from pipeline.review.review import frames_nll
 
     store = six_demo_store(tmp_path / "mem", ["libero_object/t", "libero_object/u"] * 3, np.random.default_rng(1))
     ids = store.demo_ids()
@@ -411,7 +412,7 @@ def test_heldout_demos_are_the_deployment_tasks_demos_outside_memory(tmp_path):
 def test_retrieval_searches_the_reviewed_runs_memory(tmp_path):
     from pipeline.core.errors import StoreError
     from store.search import brute_force_top_k
-    from pipeline.review.review import retrieve_from_memory, run_memory_ids
+    from pipeline.review.memory import retrieve_from_memory, run_memory_ids
 
     rng = np.random.default_rng(0)
     store = six_demo_store(tmp_path / "mem", ["libero_object/t"] * 6, rng)
@@ -605,7 +606,7 @@ def test_retrieval_alphas_scale_each_term_over_the_runs_memory(tmp_path):
 
     from pipeline.core.config import ReviewConfig
     from store.search import scale_aware_weights
-    from pipeline.review.review import memory_keys, retrieval_alphas
+    from pipeline.review.memory import memory_keys, retrieval_alphas
     from store.memory import EncodedDemo, MemoryStore
 
     rng = np.random.default_rng(1)
