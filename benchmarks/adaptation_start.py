@@ -1,10 +1,10 @@
 """How each way of starting the local adaptation treats a converged base policy, on real reviews.
 
 For every scenario (a base checkpoint x a task of the protocol) this runs the review's own first
-steps (``pipeline.review.review.collect_review``: review rollouts from the review's episode cache, so
+steps (``pipeline.review.run.collect_review``: review rollouts from the review's episode cache, so
 nothing is rendered again once ``powered_experiment.sh localise`` ran; retrieval from the run's M;
 the weights of ``--weighting``), then adapts copies of theta on the retrieved demos with the real
-``pipeline.review.review.adapt`` under every ``ReviewConfig.adapt_start``, all from the review's seed, and
+``pipeline.review.adapt.adapt`` under every ``ReviewConfig.adapt_start``, all from the review's seed, and
 prints side by side: theta's eval-mode NLL on the retrieved demos, the copy's eval-mode NLL after
 epoch 1 and after the last epoch, and the worst train-mode step loss.
 
@@ -35,13 +35,8 @@ from pipeline.protocols import add_config_arguments, config_from_args  # noqa: E
 def main(argv: list[str] | None = None) -> int:
     import torch
 
-    from pipeline.review.review import (
-        adapt,
-        collected_reviews,
-        compute_weights,
-        review_episode_cache,
-        scenario_seed,
-    )
+    from pipeline.review.adapt import adapt, compute_weights, scenario_seed
+    from pipeline.review.run import collected_reviews, review_episode_cache
     from pipeline.review.memory import run_optimizer_state
     from pipeline.lifelong.rollout import RolloutPool
     from store.memory import MemoryStore
@@ -60,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     cfg = config_from_args(args)
     cfg.review = dataclasses.replace(cfg.review, test_base=False)
-    store = MemoryStore.open(args.store or cfg.store.uri, create=False)
+    store = MemoryStore.open(args.store or cfg.store.uri, index_threshold=cfg.store.index_threshold, create=False)
     tasks = args.tasks if args.tasks is not None else list(cfg.tasks or [])
     out_path = Path(args.out)
     # Resumable: the JSON is rewritten after every scenario, and a rerun keeps the rows it holds

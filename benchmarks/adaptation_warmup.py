@@ -3,7 +3,7 @@
     .venv/bin/python benchmarks/adaptation_warmup.py runs/cpu/libero_object/er/seed21/checkpoints/stage_02.pt \
         --store data/cpu/memory --warmup 0 --warmup 50 --epochs 3
 
-A review fine-tunes a copy of the base policy theta with a fresh optimiser (``pipeline.review.review.adapt_policy``
+A review fine-tunes a copy of the base policy theta with a fresh optimiser (``pipeline.review.adapt.adapt_policy``
 -> ``pipeline.lifelong.train.train_epochs``).  For every task whose demos the run's memory M holds, this script
 adapts copies of theta on those demos (uniform weights, as RULA) once per ``--warmup`` value
 (``TrainConfig.warmup_steps``), all from the same seed, and prints side by side: theta's own NLL on the
@@ -29,7 +29,7 @@ def main(argv: list[str] | None = None) -> int:
     from pipeline.lifelong.checkpoint import load_policy
     from pipeline.core.config import TrainConfig
     from pipeline.lifelong.data import WindowDataset
-    from pipeline.review.memory import run_memory_ids
+    from pipeline.review.memory import require_memory_ids, run_memory_ids
     from pipeline.lifelong.train import train_epochs
     from store.memory import MemoryStore
 
@@ -46,7 +46,7 @@ def main(argv: list[str] | None = None) -> int:
 
     theta, _ = load_policy(args.checkpoint)
     store = MemoryStore.open(args.store, create=False)
-    memory = run_memory_ids(args.checkpoint) or store.demo_ids(in_memory=True)
+    memory = require_memory_ids(run_memory_ids(args.checkpoint), args.checkpoint)
     labels = store.gt_tasks_for_metrics(memory)  # metrics only: groups M's demos by task for the table
     by_task: dict[str, list[str]] = {}
     for demo_id, label in zip(memory, labels):

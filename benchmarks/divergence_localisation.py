@@ -1,7 +1,7 @@
 """How well each candidate EDC finds where a rollout left a demo, against privileged sim state.
 
 For every reviewed scenario (a base checkpoint x a task of the protocol): the review rollouts and
-the retrieval exactly as ``lifelong review`` runs them (``pipeline.review.review.collect_review``, with the
+the retrieval exactly as ``lifelong review`` runs them (``pipeline.review.run.collect_review``, with the
 review's episode cache under ``<run_dir>/review/episodes``, so the review later reuses these
 rollouts).  For every pair of a review rollout and a retrieved demo *of the same task* (the
 metrics-only ``gt_task`` label; a foreign demo has no meaningful divergence frame):
@@ -152,14 +152,14 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--out", required=True, help="JSON file of every pair and the summary")
     args = parser.parse_args(argv)
 
-    from pipeline.review.review import collected_reviews, review_episode_cache
+    from pipeline.review.run import collected_reviews, review_episode_cache
     from store.memory import MemoryStore
 
     cfg = config_from_args(args)
     # The review rollouts and retrieval; with --with-base-tests also the base policy's test
     # episodes (the review's own, from the cache once it ran): more failed rollouts to score.
     cfg.review = dataclasses.replace(cfg.review, test_base=args.with_base_tests)
-    store = MemoryStore.open(args.store or cfg.store.uri, create=False)
+    store = MemoryStore.open(args.store or cfg.store.uri, index_threshold=cfg.store.index_threshold, create=False)
     sources = store.demos_frame(columns=["demo_id", "source_file", "source_demo"]).set_index("demo_id")
     tasks = args.tasks if args.tasks is not None else list(cfg.tasks or [])
     candidates = candidate_names()

@@ -5,8 +5,11 @@
 
 Per task: success rate, mean and max episode length (steps including the post-success phase)
 against the suite's step cap (``EnvConfig.step_cap``).  An episode succeeds when the expert
-reports success and the env's own goal check holds at its last step.  ``--json`` also writes the
-per-episode records.  At most 2 worker processes (one env per task per process).
+reports success and the env's own goal check holds at its last step.  Episodes run through the
+demo generator's loop with DART noise of ``--dart-noise`` on the executed actions (default:
+``DemoConfig.dart_noise_std``, what generation records with; ``--dart-noise 0``: the clean
+expert).  ``--json`` also writes the per-episode records.  At most 2 worker processes (one env
+per task per process).
 """
 
 from __future__ import annotations
@@ -25,9 +28,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
+from tqdm import tqdm  # noqa: E402
 
 from pipeline.core.config import DemoConfig, EnvConfig  # noqa: E402
+from pipeline.demos.record import run_rollout  # noqa: E402
+from pipeline.sim.envs import LiberoEnv  # noqa: E402
+from pipeline.sim.experts import make_expert  # noqa: E402
 from pipeline.sim.suites import check_suite, known_suites, list_tasks  # noqa: E402
+
+#: ``dart_noise_std`` of records written before records carried it: those runs were all clean.
+LEGACY_RECORD_DART_NOISE_STD = 0.0
 
 
 @dataclass
@@ -42,7 +52,7 @@ class EpisodeRecord:
     seconds: float
     expert: str
     #: std of the DART noise on the executed actions (0: the clean expert)
-    dart_noise_std: float = 0.0
+    dart_noise_std: float
 
 
 def parse_range(text: str) -> list[int]:
@@ -65,10 +75,6 @@ def run_task(job: tuple[str, int, list[int], int, float]) -> list[EpisodeRecord]
     DART noise on the executed action), so a DART setting measured here is the one
     ``lifelong generate --dart-noise`` records with."""
     suite, task, inits, seed, dart_noise_std = job
-    from pipeline.demos.record import run_rollout
-    from pipeline.sim.envs import LiberoEnv
-    from pipeline.sim.experts import make_expert
-
     env_cfg, demo_cfg = EnvConfig(), DemoConfig()
     cap = env_cfg.step_cap(suite)
     env = LiberoEnv(suite, task, cameras=False, settle_steps=env_cfg.settle_steps)
@@ -90,6 +96,17 @@ def run_task(job: tuple[str, int, list[int], int, float]) -> list[EpisodeRecord]
                           type(expert).__name__, dart_noise_std)
         )
     env.close()
+    return records
+
+
+def read_records(path: Path) -> list[EpisodeRecord]:
+    """The episode records of a JSON-lines file (records without ``dart_noise_std`` were clean runs)."""
+    records = []
+    for line in path.read_text().splitlines():
+        if line.strip():
+            fields = json.loads(line)
+            fields.setdefault("dart_noise_std", LEGACY_RECORD_DART_NOISE_STD)
+            records.append(EpisodeRecord(**fields))
     return records
 
 
@@ -148,7 +165,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--dart-noise", type=float, default=DemoConfig().dart_noise_std,
                     help="std of DART noise on the executed actions (as `lifelong generate --dart-noise`; "
-                    "default: DemoConfig's, what generation uses; 0: the clean expert)")
+                    f"default: DemoConfig.dart_noise_std = {DemoConfig().dart_noise_std}, what generation "
+                    "uses; 0: the clean expert)")
     ap.add_argument("--out", default=None, help="write the markdown table here")
     ap.add_argument("--json", default=None, help="write per-episode records here")
     ap.add_argument(
@@ -169,7 +187,7 @@ def main(argv: list[str] | None = None) -> int:
         selected += [(suite, t) for t in (parse_range(args.tasks) if args.tasks else range(n)) if t < n]
     records: list[EpisodeRecord] = []
     if args.records and Path(args.records).exists():
-        records = [EpisodeRecord(**json.loads(line)) for line in Path(args.records).read_text().splitlines() if line.strip()]
+        records = read_records(Path(args.records))
     # Records of another noise setting are neither done nor tabulated: one records file can hold both.
     records = [r for r in records if r.dart_noise_std == args.dart_noise]
     done = {(r.suite, r.task, r.init_state) for r in records}
@@ -178,7 +196,6 @@ def main(argv: list[str] | None = None) -> int:
     jobs = [] if args.tabulate_only else [
         (suite, t, todo, args.seed, args.dart_noise) for suite, t in selected if (todo := [i for i in inits if (suite, t, i) not in done])
     ]
-    from tqdm import tqdm
 
     def keep(res: list[EpisodeRecord]) -> None:
         records.extend(res)

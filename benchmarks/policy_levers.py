@@ -34,7 +34,8 @@ from typing import Any, Callable
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-from pipeline.report.report import markdown_table, paired_difference, wilson_interval  # noqa: E402
+from pipeline.report.stats import paired_difference, wilson_interval  # noqa: E402
+from pipeline.report.tables import markdown_table  # noqa: E402
 
 
 @dataclass(frozen=True)
@@ -131,7 +132,7 @@ def store_for(work: Path, demo_path: Path, demo_set: str, task: int, cfg, progre
     from store.memory import MemoryStore
 
     uri = work / "stores" / f"{demo_set}-aug{cfg.store.n_aug}" / f"task{task}"
-    store = MemoryStore.open(uri, n_aug=cfg.store.n_aug)
+    store = MemoryStore.open(uri, n_aug=cfg.store.n_aug, index_threshold=cfg.store.index_threshold)
     if not store.demo_ids():
         ingest_from_config([demo_path], cfg, stage=0, store=store, progress=progress)
     return store
@@ -220,7 +221,7 @@ def episode_outcomes(row: dict[str, Any]) -> dict[int, bool]:
 
 def paired_rows(rows: list[dict[str, Any]], baseline: str, variant: str) -> list[dict[str, Any]]:
     """``variant`` against ``baseline`` on every (task, seed, epochs) both ran, paired per init
-    state (``pipeline.report.report.paired_difference``), plus a pooled row over all those pairs."""
+    state (``pipeline.report.stats.paired_difference``), plus a pooled row over all those pairs."""
     by_key = {(r["variant"], r["task"], r["seed"], r["epochs"]): r for r in rows}
     out, pooled_v, pooled_b = [], [], []
     for _, task, seed, epochs in sorted(k for k in by_key if k[0] == variant):

@@ -30,10 +30,16 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from models.encoders import get_image_encoder  # noqa: E402
+from models.policy import BCTransformerPolicy  # noqa: E402
+from pipeline.core.config import RunConfig  # noqa: E402
+from pipeline.lifelong.checkpoint import save_checkpoint  # noqa: E402
+from pipeline.lifelong.episode import PolicySource  # noqa: E402
+from pipeline.lifelong.rollout import RolloutPool, run_episodes  # noqa: E402
+from pipeline.sim.envs import LiberoEnv  # noqa: E402
+
 
 def bare_steps_per_s(suite: str, task: int, inits: list[int], steps: int, cfg) -> float:
-    from pipeline.sim.envs import LiberoEnv
-
     rng = np.random.default_rng(0)
     with LiberoEnv(suite, task, camera_size=cfg.env.camera_size, msaa_samples=cfg.env.render_msaa_samples,
                    settle_steps=cfg.env.settle_steps) as env:  # fmt: skip
@@ -47,8 +53,6 @@ def bare_steps_per_s(suite: str, task: int, inits: list[int], steps: int, cfg) -
 
 
 def loop_steps_per_s(source, suite: str, task: int, inits: list[int], cfg, pool, encoder_id: str) -> float:
-    from pipeline.lifelong.rollout import run_episodes
-
     lang = np.zeros(384, np.float32)
     kwargs = dict(progress=False, pool=pool, language_emb=lang, image_encoder_id=encoder_id)
     run_episodes(source, suite, task, inits[: max(1, pool.n_workers)], "x", cfg, **kwargs)  # warm the workers
@@ -58,12 +62,6 @@ def loop_steps_per_s(source, suite: str, task: int, inits: list[int], cfg, pool,
 
 
 def main(argv: list[str] | None = None) -> int:
-    from models.encoders import get_image_encoder
-    from models.policy import BCTransformerPolicy
-    from pipeline.lifelong.checkpoint import save_checkpoint
-    from pipeline.core.config import RunConfig
-    from pipeline.lifelong.rollout import PolicySource, RolloutPool
-
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--suite", default="libero_object")
     parser.add_argument("--task", type=int, default=0)

@@ -19,6 +19,7 @@ Retrieval searches the ``demos`` table (one scene key + one description embeddin
 from __future__ import annotations
 
 import argparse
+import hashlib
 import json
 import os
 import shutil
@@ -27,13 +28,18 @@ import tempfile
 import time
 from pathlib import Path
 
+import lancedb
 import numpy as np
+import pyarrow as pa
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
+from pipeline.demos.hdf5 import write_demo_file  # noqa: E402
+from pipeline.demos.types import Demo  # noqa: E402
 from store.search import brute_force_top_k, recall_at_k  # noqa: E402
-from store.memory import EncodedDemo, MemoryStore  # noqa: E402
+from store.memory import MemoryStore  # noqa: E402
 from store.schema import DEMOS_TABLE, FRAMES_TABLE, LOW_DIM_WIDTHS, demos_model, frames_model  # noqa: E402
+from store.types import EncodedDemo  # noqa: E402
 
 IMAGE_DIM, LANGUAGE_DIM = 1280, 384
 RAW_IMAGE_BYTES = 2 * 128 * 128 * 3
@@ -46,8 +52,6 @@ def _du(path: Path) -> int:
 
 
 def synthetic_demo(i: int, T: int, rng: np.random.Generator) -> EncodedDemo:
-    import hashlib
-
     return EncodedDemo(
         content_hash=hashlib.sha256(f"bench {i}".encode()).hexdigest(),
         description=f"synthetic demo {i}",
@@ -97,8 +101,9 @@ def bench_bytes_and_writes(root: Path, n_demos: int, T: int) -> dict:
 
 def bench_real_ingest(root: Path, n_demos: int, T: int) -> dict | None:
     try:
+        # optional and heavy: the real encoders (torch, downloaded weights); their absence is reported
         from models.encoders import get_image_encoder, get_language_encoder
-        from pipeline.demos.hdf5 import Demo, write_demo_file
+        # optional and heavy: ingest imports the encoders
         from pipeline.lifelong.ingest import ingest_demo_files
     except ImportError as err:  # reported, not hidden
         return {"error": f"real encoders unavailable: {err}"}
@@ -153,10 +158,8 @@ def clustered_vectors(n: int, rng: np.random.Generator, n_clusters: int = 100) -
 
 
 def write_memory(uri: Path, keys: np.ndarray, langs: np.ndarray) -> MemoryStore:
-    """A store whose demos table holds ``len(keys)`` demos, all in M (frames table empty)."""
-    import lancedb
-    import pyarrow as pa
-
+    """A store whose demos table holds ``len(keys)`` demos (frames table empty); retrieval searches
+    among all of them."""
     n = len(keys)
     db = lancedb.connect(str(uri))
     db.create_table(FRAMES_TABLE, schema=frames_model(IMAGE_DIM, IMAGE_DIM).to_arrow_schema())
@@ -172,7 +175,7 @@ def write_memory(uri: Path, keys: np.ndarray, langs: np.ndarray) -> MemoryStore:
             "language_emb": pa.FixedSizeListArray.from_arrays(pa.array(langs[s:e].ravel()), LANGUAGE_DIM),
             "scene_key": pa.FixedSizeListArray.from_arrays(pa.array(keys[s:e].ravel()), IMAGE_DIM),
             "length": [0] * m, "stage": [0] * m, "source_file": ["bench"] * m, "source_demo": ids,
-            "suite": ["libero_object"] * m, "gt_task": ["libero_object/bench"] * m, "in_memory": [True] * m,
+            "suite": ["libero_object"] * m, "gt_task": ["libero_object/bench"] * m,
             "image_encoder_id": ["bench-image"] * m, "language_encoder_id": ["bench-lang"] * m,
             "n_aug": [0] * m, "ingested_at": [0.0] * m,
         }
@@ -204,14 +207,14 @@ def bench_retrieval(root: Path, n: int, n_queries: int, k: int, alphas: tuple[fl
                  "alphas": alphas, "queries": n_queries}
 
     brute, lance_exact, truth, brute_cpu, lance_cpu = [], [], [], [], []
-    store.retrieve(scene_q[0], lang_q[0], k, a_v, a_l, exact=True)  # warm-up (opens files)
+    store.retrieve(scene_q[0], lang_q[0], k, a_v, a_l, among=ids, exact=True)  # warm-up (opens files)
     for q in range(n_queries):
         t, c = time.perf_counter(), time.process_time()
         ref = brute_force_top_k(ids, keys, langs, scene_q[q], lang_q[q], k, a_v, a_l)
         brute.append(time.perf_counter() - t)
         brute_cpu.append(time.process_time() - c)
         t, c = time.perf_counter(), time.process_time()
-        got = store.retrieve(scene_q[q], lang_q[q], k, a_v, a_l, exact=True)
+        got = store.retrieve(scene_q[q], lang_q[q], k, a_v, a_l, among=ids, exact=True)
         lance_exact.append(time.perf_counter() - t)
         lance_cpu.append(time.process_time() - c)
         if got != ref:
@@ -225,10 +228,11 @@ def bench_retrieval(root: Path, n: int, n_queries: int, k: int, alphas: tuple[fl
         out["index_build_s"] = time.perf_counter() - t
         for nprobes, refine in ((20, 10), (50, 20)):
             lat, recalls, cpu = [], [], []
-            store.retrieve(scene_q[0], lang_q[0], k, a_v, a_l, exact=False, nprobes=nprobes, refine_factor=refine)
+            store.retrieve(scene_q[0], lang_q[0], k, a_v, a_l, among=ids, exact=False, nprobes=nprobes,
+                           refine_factor=refine)
             for q in range(n_queries):
                 t, c = time.perf_counter(), time.process_time()
-                got = store.retrieve(scene_q[q], lang_q[q], k, a_v, a_l, exact=False,
+                got = store.retrieve(scene_q[q], lang_q[q], k, a_v, a_l, among=ids, exact=False,
                                      nprobes=nprobes, refine_factor=refine)
                 lat.append(time.perf_counter() - t)
                 cpu.append(time.process_time() - c)

@@ -7,7 +7,7 @@ Prints, every ``--every`` steps: the end-effector position, the position of the 
 predicate's subject (the object to move), their distance, the gripper label the policy emitted,
 the finger opening and the translation part of the action.  It answers "where does the policy go
 wrong" (closing too high, missing the target, stalling) before any lever is tried.  The episode
-is `pipeline.lifelong.rollout.run_episode_in_process` itself (same encoder, runner, step cap, sampling
+is `pipeline.lifelong.episode.run_episode_in_process` itself (same encoder, runner, step cap, sampling
 seed; deployment init states), observed through its ``on_step`` hook.
 """
 
@@ -38,9 +38,8 @@ def main(argv: list[str] | None = None) -> int:
 
     from pipeline.core.config import RunConfig
     from pipeline.sim.experts.goals import goal_of
-    from pipeline.lifelong.rollout import (
-        PolicySource, assert_deploy_init_states, describe_language, episode_jobs, run_episode_in_process,
-    )
+    from pipeline.lifelong.episode import PolicySource, run_episode_in_process
+    from pipeline.lifelong.rollout import assert_deploy_init_states, describe_language, episode_jobs
     from pipeline.sim.suites import get_task
 
     torch.set_num_threads(1)

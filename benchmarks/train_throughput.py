@@ -29,6 +29,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 import numpy as np  # noqa: E402
 import torch  # noqa: E402
 
+from models.encoders import get_image_encoder  # noqa: E402
 from models.policy import BCTransformerPolicy  # noqa: E402
 from pipeline.core.config import PolicyConfig, TrainConfig  # noqa: E402
 from pipeline.lifelong.data import WindowDataset, synthetic_frame_arrays  # noqa: E402
@@ -55,8 +56,6 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--image-steps", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
     args = parser.parse_args(argv)
-
-    from models.encoders import get_image_encoder
 
     torch.set_num_threads(args.threads)
     torch.manual_seed(args.seed)

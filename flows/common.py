@@ -12,12 +12,23 @@ import hashlib
 import json
 import logging
 import os
+import socket
 import time
 from pathlib import Path
 from typing import Any, Callable, Iterable, Iterator, Sequence
 
+from prefect import get_run_logger
+from prefect.artifacts import (
+    create_image_artifact,
+    create_markdown_artifact,
+    create_progress_artifact,
+    create_table_artifact,
+    update_progress_artifact,
+)
+
 from pipeline.core.config import RunConfig
-from pipeline.core.errors import LifelongError
+from pipeline.core.errors import CheckpointError, LifelongError
+from pipeline.core.logs import logs_to
 from pipeline.protocols import resolve_config
 
 # ------------------------------------------------------------------------------------------------
@@ -136,8 +147,6 @@ SIM_RETRIES: dict[str, Any] = {"retries": 2, "retry_delay_seconds": 5, "retry_co
 
 def worker_name() -> str:
     """``host:pid`` of the process running a task (shows where a mapped task ran)."""
-    import socket
-
     return f"{socket.gethostname()}:{os.getpid()}"
 
 
@@ -164,21 +173,15 @@ def artifact_key(*parts: str) -> str:
 
 
 def publish_markdown(key: str, markdown: str, description: str | None = None) -> None:
-    from prefect.artifacts import create_markdown_artifact
-
     create_markdown_artifact(markdown=markdown, key=artifact_key(key), description=description)
 
 
 def publish_table(key: str, rows: Sequence[dict[str, Any]], description: str | None = None) -> None:
-    from prefect.artifacts import create_table_artifact
-
     create_table_artifact(table=[dict(r) for r in rows], key=artifact_key(key), description=description)
 
 
 def publish_image(key: str, png_path: str | os.PathLike, description: str | None = None) -> None:
     """An image artifact of a local PNG (embedded as a data URL: the UI cannot read local files)."""
-    from prefect.artifacts import create_image_artifact
-
     data = base64.b64encode(Path(png_path).read_bytes()).decode()
     create_image_artifact(image_url=f"data:image/png;base64,{data}", key=artifact_key(key), description=description)
 
@@ -211,10 +214,6 @@ def forward_logs(logger_name: str = "pipeline") -> Iterator[None]:
     run's Prefect log, so the UI shows a long task's phases.  Explicit rather than through
     ``PREFECT_LOGGING_EXTRA_LOGGERS``, which only takes effect if set before Prefect is imported in
     every worker process."""
-    from prefect import get_run_logger
-
-    from pipeline.core.logs import logs_to
-
     with logs_to(_RunLoggerHandler(get_run_logger()), logger_name):
         yield
 
@@ -224,8 +223,6 @@ class Progress:
     run-log line per unit with the count and the elapsed time (what ``flows.watch`` prints)."""
 
     def __init__(self, total: int, description: str) -> None:
-        from prefect.artifacts import create_progress_artifact
-
         self.total = max(int(total), 1)
         self.done = 0
         self.description = description
@@ -233,8 +230,6 @@ class Progress:
         self.id = create_progress_artifact(progress=0.0, description=description)
 
     def advance(self, n: int = 1) -> None:
-        from prefect import get_run_logger
-        from prefect.artifacts import update_progress_artifact
 
         self.done = min(self.total, self.done + n)
         update_progress_artifact(artifact_id=self.id, progress=100.0 * self.done / self.total, description=self.description)
@@ -272,8 +267,6 @@ def write_base_pointer(run_dir: str, payload: dict[str, Any]) -> str:
 
 
 def read_base_pointer(run_dir: str) -> dict[str, Any]:
-    from pipeline.core.errors import CheckpointError
-
     path = Path(run_dir) / BASE_POINTER
     if not path.exists():
         raise CheckpointError(

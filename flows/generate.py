@@ -8,13 +8,16 @@ records nothing twice (``generate_demos`` is resumable).
 
 from __future__ import annotations
 
+import dataclasses
+import os
 from typing import Any
 
 from prefect import flow, get_run_logger, task
 
 from flows.common import SIM_RETRIES, Progress, cfg_of, flow_config, forward_logs, markdown_table, publish_markdown
-from pipeline.sim.suites import list_tasks, resolve_tasks
 from pipeline.core.workers import exit_with_parent
+from pipeline.demos.generate import generate_demos
+from pipeline.sim.suites import list_tasks, resolve_tasks
 
 
 def task_indices(cfg) -> list[int]:
@@ -26,7 +29,6 @@ def task_indices(cfg) -> list[int]:
 def generate_task_demos(cfg: dict[str, Any], task_index: int) -> dict[str, Any]:
     """Demos of one task; returns the generation report as a dict (paths and counts only)."""
     exit_with_parent()  # in a process-runner worker: do not outlive a killed flow
-    from pipeline.demos.record import generate_demos
 
     run_cfg = cfg_of(cfg)
     with forward_logs():  # one run-log line per recorded demo
@@ -36,16 +38,12 @@ def generate_task_demos(cfg: dict[str, Any], task_index: int) -> dict[str, Any]:
 
 def report_dict(report: Any) -> dict[str, Any]:
     """A GenerationReport as plain data (its dataclass fields)."""
-    import dataclasses
-
     if dataclasses.is_dataclass(report):
         return json_safe(dataclasses.asdict(report))
     return json_safe(dict(report))
 
 
 def json_safe(value: Any) -> Any:
-    import os
-
     if isinstance(value, dict):
         return {(k if isinstance(k, (str, int)) else str(k)): json_safe(v) for k, v in value.items()}
     if isinstance(value, (list, tuple, set)):

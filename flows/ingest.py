@@ -13,12 +13,14 @@ from prefect import flow, get_run_logger, task
 
 from flows.common import Progress, cfg_of, flow_config, markdown_table, publish_markdown
 from flows.generate import json_safe, report_dict, task_indices
+from pipeline.demos.outdir import demo_file_path
+from pipeline.lifelong.ingest import ingest_from_config, validate_demo_files
+from pipeline.sim.suites import get_task
+from store.memory import MemoryStore
 
 
 def generated_demo_files(cfg) -> list[str]:
     """The demo files ``generate-demos`` writes for the run's tasks, in stage order."""
-    from pipeline.demos.record import demo_file_path
-    from pipeline.sim.suites import get_task
 
     return [str(demo_file_path(cfg.demos.out_dir, cfg.suite, get_task(cfg.suite, i).name)) for i in task_indices(cfg)]
 
@@ -27,8 +29,6 @@ def generated_demo_files(cfg) -> list[str]:
 def ingest_stage(cfg: dict[str, Any], path: str, stage: int, n_demos: int) -> dict[str, Any]:
     """Encode one demo file (``n_demos`` demos, validated by ``validate_files``) into the store as
     ``stage``; returns the ingest report as a dict."""
-    from pipeline.lifelong.ingest import ingest_from_config
-
     report = ingest_from_config([path], cfg_of(cfg), stage=stage, progress=False, validated={path: n_demos})
     get_run_logger().info("%s: %s", path, report.summary())
     return report_dict(report)
@@ -37,15 +37,11 @@ def ingest_stage(cfg: dict[str, Any], path: str, stage: int, n_demos: int) -> di
 @task(name="validate-demo-files")
 def validate_files(paths: list[str]) -> dict[str, int]:
     """Read and validate every demo of every file before any is encoded: one bad file writes nothing."""
-    from pipeline.lifelong.ingest import validate_demo_files
-
     return validate_demo_files(paths)
 
 
 @task(name="memory-stats", tags=["store"])
 def memory_stats(store_uri: str) -> dict[str, Any]:
-    from store.memory import MemoryStore
-
     return json_safe(MemoryStore.open(store_uri, create=False).stats())
 
 

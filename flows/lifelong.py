@@ -16,6 +16,8 @@ from __future__ import annotations
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+import torch
 from prefect import flow, get_run_logger, task
 
 from flows.common import (
@@ -32,7 +34,10 @@ from flows.common import (
 from flows.generate import generate_demos_flow
 from flows.ingest import ingest_flow
 from flows.review import review_flow
+from pipeline.lifelong.loop import run_lifelong
+from pipeline.lifelong.rollout import make_evaluator
 from pipeline.protocols import apply_overrides
+from store.memory import MemoryStore
 
 
 def with_algorithm(overrides: dict[str, Any] | None, algorithm: str) -> dict[str, Any]:
@@ -46,19 +51,13 @@ def with_algorithm(overrides: dict[str, Any] | None, algorithm: str) -> dict[str
 @task(name="train-lifelong", tags=["train"])
 def train_lifelong(cfg: dict[str, Any]) -> dict[str, Any]:
     """``run_lifelong`` for one seed; returns paths and the small numbers (never weights)."""
-    import numpy as np
-    import torch
-
-    from pipeline.lifelong.loop import run_lifelong
-    from store.memory import MemoryStore
 
     run_cfg = cfg_of(cfg)
     torch.set_num_threads(run_cfg.train.num_threads)
-    store = MemoryStore.open(run_cfg.store.uri, dtype=run_cfg.store.dtype, create=False)
+    store = MemoryStore.open(run_cfg.store.uri, dtype=run_cfg.store.dtype,
+                             index_threshold=run_cfg.store.index_threshold, create=False)
     evaluator = None
     if run_cfg.train.eval_every > 0:
-        from pipeline.lifelong.rollout import make_evaluator
-
         evaluator = make_evaluator(run_cfg, n_workers=run_cfg.review.n_workers, image_encoder_id=store.image_encoder_id)
     try:
         with forward_logs():  # no progress bars in a flow: one log line per epoch instead
@@ -90,10 +89,11 @@ def loss_plot(loss_curve: list[dict[str, Any]], path: Path, title: str) -> Path 
     """A PNG of the loss per epoch, one line per stage (None when there is no curve)."""
     if not loss_curve:
         return None
+    # local: matplotlib costs ~1 s to import and only this artifact needs it; Agg before pyplot
     import matplotlib
 
     matplotlib.use("Agg")
-    import matplotlib.pyplot as plt
+    import matplotlib.pyplot as plt  # noqa: E402 (after the backend is chosen)
 
     fig, ax = plt.subplots(figsize=(6, 3))
     for stage in sorted({e["stage"] for e in loss_curve}):

@@ -15,6 +15,7 @@ from pathlib import Path
 from typing import Any
 
 from prefect import flow, get_run_logger, task
+from prefect.deployments import run_deployment
 
 from flows.common import (
     SIM_RETRIES,
@@ -30,6 +31,8 @@ from flows.generate import task_indices
 from flows.review import base_for_review, review_flow
 from flows.runners import make_task_runner, on_runner, run_mapped
 from pipeline.core.workers import exit_with_parent
+from pipeline.lifelong.rollout import cycled, run_episodes, success_rate
+from pipeline.sim.suites import get_task
 
 
 def below_threshold(success: dict[int, float], threshold: float) -> list[int]:
@@ -42,8 +45,6 @@ def evaluate_task(checkpoint: str, suite: str, task_index: int, init_states: lis
                   cfg: dict[str, Any]) -> dict[str, Any]:
     """Success of ``checkpoint`` on one task's deployment init states (episodes in this process)."""
     exit_with_parent()  # in a process-runner worker: do not outlive a killed flow
-    from pipeline.lifelong.rollout import run_episodes, success_rate
-    from pipeline.sim.suites import get_task
 
     run_cfg = cfg_of(cfg)
     info = get_task(suite, task_index)
@@ -92,8 +93,6 @@ def monitor_flow(
     ``n_episodes`` defaults to ``review.n_test_episodes``; episodes use the first deployment init
     states.  Writes ``<run dir>/monitor/<UTC time>.json``.
     """
-    from pipeline.lifelong.rollout import cycled
-
     logger = get_run_logger()
     cfg, seed, ckpt, run_dir = base_for_review(suite, protocol, overrides, algorithm, seed, checkpoint)
     watched = list(tasks) if tasks is not None else task_indices(cfg)
@@ -112,8 +111,6 @@ def monitor_flow(
                          "checkpoint": ckpt, "algorithm": algorithm, "seed": seed, "task_runner": task_runner,
                          "max_workers": max_workers, "dask_address": dask_address}
         if review_deployment:
-            from prefect.deployments import run_deployment
-
             run = run_deployment(review_deployment, parameters=review_params, timeout=0, as_subflow=False)
             triggered = {"deployment": review_deployment, "flow_run_id": str(run.id)}
         else:

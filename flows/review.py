@@ -2,10 +2,10 @@
 
 Each scenario (a task of the suite, on its deployment init states) is one Prefect task, mapped
 over the chosen task runner (``flows.runners``: a local process pool by default, Dask for a
-cluster), each calling ``pipeline.review.review.review_run`` for its task: review rollouts, retrieval from
+cluster), each calling ``pipeline.review.run.review_run`` for its task: review rollouts, retrieval from
 M, selective weighting, local adaptation of a copy of theta, tests.  Results are written by the
 review code under ``<base run dir>/review/...``; the flow then writes the report files
-(``pipeline.report.report``) and publishes them as artifacts.
+(``pipeline.report.write``) and publishes them as artifacts.
 """
 
 from __future__ import annotations
@@ -14,6 +14,7 @@ import re
 from pathlib import Path
 from typing import Any
 
+import torch
 from prefect import flow, get_run_logger, task
 
 from flows.common import (
@@ -32,8 +33,14 @@ from flows.common import (
 )
 from flows.generate import json_safe, task_indices
 from flows.runners import make_task_runner, on_runner, run_mapped
-from pipeline.sim.suites import resolve_tasks
+from pipeline.core.errors import CheckpointError
 from pipeline.core.workers import exit_with_parent
+from pipeline.report.write import write_report
+from pipeline.review.memory import memory_ids_of_run, run_memory_ids
+from pipeline.review.run import review_run
+from pipeline.review.variants import scenario_results, variant_dir
+from pipeline.sim.suites import resolve_tasks
+from store.memory import MemoryStore
 
 #: Columns of the per-scenario table artifact (ReviewResult summary fields).
 SUMMARY_COLUMNS = ("task", "task_name", "method", "base_method", "seed", "base_asr", "adapted_asr",
@@ -50,17 +57,17 @@ def review_scenario_task(checkpoint: str, cfg: dict[str, Any], task_index: int, 
     (``"resumed": True``).  Episodes of an unfinished scenario come from the episode cache.
     """
     exit_with_parent()  # in a process-runner worker: do not outlive a killed flow
-    import torch
-
-    from pipeline.review.review import review_run, scenario_results, variant_dir
-    from store.memory import MemoryStore
 
     run_cfg = cfg_of(cfg)
     torch.set_num_threads(run_cfg.train.num_threads)
-    store = MemoryStore.open(run_cfg.store.uri, create=False)
+    store = MemoryStore.open(run_cfg.store.uri, index_threshold=run_cfg.store.index_threshold, create=False)
     with forward_logs():  # no progress bars in a worker: one log line per review phase instead
+        # A deployed copy of a checkpoint has no run beside it: its M is the base run's.
+        memory_ids = run_memory_ids(checkpoint)
+        if memory_ids is None:
+            memory_ids = memory_ids_of_run(run_cfg.run_dir)
         results = review_run(checkpoint, store, run_cfg, tasks=[task_index], sweep=sweep, progress=False,
-                             skip_done=resume)
+                             skip_done=resume, memory_ids=memory_ids)
     rows = [{**r.summary(), "result_dir": str(variant_dir(run_cfg.run_dir, r, sweep)), "resumed": False}
             for r in results]
     if not results:  # skipped by review_run: every variant was finished before this run
@@ -71,8 +78,6 @@ def review_scenario_task(checkpoint: str, cfg: dict[str, Any], task_index: int, 
 
 def resolve_checkpoint(cfg, algorithm: str, seed: int, checkpoint: str | None) -> tuple[str, str]:
     """(checkpoint path, run dir): the given checkpoint, or the lifelong run's recorded one."""
-    from pipeline.core.errors import CheckpointError
-
     run_dir = base_run_dir(cfg, algorithm, seed)
     path = checkpoint or read_base_pointer(run_dir)["checkpoint"]
     if not Path(path).is_file():
@@ -125,7 +130,7 @@ def review_flow(
     ``resume=False`` reviews every scenario again (episodes still come from the cache).
 
     ``checkpoint=None`` uses the base checkpoint the lifelong flow recorded for
-    (protocol, suite, algorithm, seed).  ``sweep``: one of ``pipeline.review.review.SWEEPS`` (none / rula / band / powered / start / epochs / sensitivity).
+    (protocol, suite, algorithm, seed).  ``sweep``: one of ``pipeline.review.variants.SWEEPS`` (none / rula / band / powered / start / epochs / sensitivity).
     """
     logger = get_run_logger()
     cfg, seed, ckpt, run_dir = base_for_review(suite, protocol, overrides, algorithm, seed, checkpoint)
@@ -151,9 +156,7 @@ def review_flow(
 
 
 def write_report_files(run_dir: str, cfg) -> list[str]:
-    """``pipeline.report.report.write_report`` over the run's review results: report.md + its tables and plots."""
-    from pipeline.report.report import write_report
-
+    """``pipeline.report.write.write_report`` over the run's review results: report.md + its tables and plots."""
     report = write_report(run_dir, cfg.review)
     return [str(report)] + sorted(str(p) for p in report.parent.iterdir() if p != report and p.is_file())
 

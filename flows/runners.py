@@ -25,6 +25,9 @@ from __future__ import annotations
 import os
 from typing import Any
 
+from prefect.futures import as_completed
+from prefect.task_runners import ProcessPoolTaskRunner
+
 from pipeline.core.errors import UnknownNameError
 
 RUNNER_KINDS = ("process", "inline", "dask")
@@ -46,11 +49,10 @@ def make_task_runner(kind: str = "process", *, max_workers: int | None = None, a
         raise UnknownNameError(f"unknown task runner {kind!r}; known: {', '.join(RUNNER_KINDS)}")
     workers = max_workers or os.cpu_count() or 1
     if kind == "process":
-        from prefect.task_runners import ProcessPoolTaskRunner
-
         return ProcessPoolTaskRunner(max_workers=workers)
     if kind == "inline":
         return None
+    # local: dask and distributed cost seconds to import, and only task_runner="dask" uses them
     from prefect_dask import DaskTaskRunner
 
     address = address or os.environ.get(DASK_ADDRESS_ENV) or None
@@ -74,8 +76,6 @@ def run_mapped(task: Any, calls: list[tuple], inline: bool, progress: Any = None
     """Run ``task`` once per argument tuple: submitted to the current flow's task runner, or (inline)
     called one after the other in this thread.  Results come back in call order; ``progress``
     (a ``flows.common.Progress``) advances as each finishes."""
-    from prefect.futures import as_completed
-
     named = [task.with_options(task_run_name=n) for n in names] if names else [task] * len(calls)
     if inline:
         results = []

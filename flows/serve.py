@@ -25,6 +25,12 @@ import argparse
 import os
 from typing import Any, Sequence
 
+from prefect import serve
+from prefect.schedules import Cron
+
+from flows.lifelong import lifelong_flow
+from flows.monitor import monitor_flow
+from flows.review import review_flow
 from pipeline.sim.suites import SUITES
 
 DEFAULT_REVIEW_CRON = os.environ.get("LIFELONG_REVIEW_CRON", "0 4 * * 0")
@@ -42,11 +48,6 @@ def build_deployments(
     suites: Sequence[str] = SUITES,
 ) -> list[Any]:
     """The RunnerDeployments ``serve`` publishes (also used by tests, without serving)."""
-    from prefect.schedules import Cron
-
-    from flows.lifelong import lifelong_flow
-    from flows.monitor import monitor_flow
-    from flows.review import review_flow
 
     runner_params: dict[str, Any] = {"task_runner": task_runner, "dask_address": dask_address}
     deployments = []
@@ -93,7 +94,6 @@ def main(argv: Sequence[str] | None = None) -> None:
     parser.add_argument("--dask-address", default=None, help="Dask scheduler (tcp://host:8786) for --task-runner dask")
     parser.add_argument("--limit", type=int, default=1, help="flow runs executed at the same time (default 1: 2 cores)")
     args = parser.parse_args(argv)
-    from prefect import serve
 
     serve(*build_deployments(protocol=args.protocol, review_cron=args.review_cron, monitor_cron=args.monitor_cron,
                              schedules_active=args.schedules_active, task_runner=args.task_runner,

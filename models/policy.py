@@ -27,15 +27,17 @@ import torch
 import torch.nn.functional as F
 from torch import Tensor, nn
 
+from models.inputs import proprio_dim as _proprio_dim
+from models.inputs import proprio_vector, window_offsets
 from pipeline.core.config import PolicyConfig
-from pipeline.lifelong.data import proprio_dim as _proprio_dim
-from pipeline.lifelong.data import proprio_vector, window_offsets
 from pipeline.core.errors import ValidationError
+from pipeline.core.modes import Head, Inference, InputNormalization, Tokenization, parse_mode, plain
 
-TOKENIZATIONS = ("modality", "concat")
-INFERENCE_MODES = ("mode", "sample")
-HEADS = ("gmm", "deterministic")
-INPUT_NORMALIZATIONS = ("none", "standardize")
+#: The allowed values of ``PolicyConfig``'s modes (checked when the config is built).
+TOKENIZATIONS = Tokenization.values()
+INFERENCE_MODES = Inference.values()
+HEADS = Head.values()
+INPUT_NORMALIZATIONS = InputNormalization.values()
 #: The per-step inputs that ``input_normalization="standardize"`` rescales (the language embedding
 #: is one unit-norm vector per demo and stays as it is).
 NORMALIZED_INPUTS = ("agentview", "eye_in_hand", "proprio")
@@ -144,8 +146,6 @@ class GMMHead(nn.Module):
 
     def __init__(self, in_dim: int, cfg: PolicyConfig) -> None:
         super().__init__()
-        if cfg.head not in HEADS:
-            raise ValidationError(f"unknown policy head {cfg.head!r}; known: {HEADS}")
         self.deterministic = cfg.head == "deterministic"
         layers: list[nn.Module] = []
         width = in_dim
@@ -191,16 +191,11 @@ class BCTransformerPolicy(nn.Module):
         proprio_dim: int | None = None,
     ) -> None:
         super().__init__()
-        if cfg.tokenization not in TOKENIZATIONS:
-            raise ValidationError(f"unknown tokenization {cfg.tokenization!r}; known: {TOKENIZATIONS}")
+        # The modes (tokenization, head, input_normalization) were checked when ``cfg`` was built.
         expected_proprio = _proprio_dim(cfg.proprio_keys)
         if proprio_dim is not None and proprio_dim != expected_proprio:
             raise ValidationError(
                 f"proprio_dim {proprio_dim} does not match proprio_keys {cfg.proprio_keys} ({expected_proprio})"
-            )
-        if cfg.input_normalization not in INPUT_NORMALIZATIONS:
-            raise ValidationError(
-                f"unknown input_normalization {cfg.input_normalization!r}; known: {INPUT_NORMALIZATIONS}"
             )
         self.cfg = cfg
         self.dims = {
@@ -255,8 +250,8 @@ class BCTransformerPolicy(nn.Module):
         return (x - getattr(self, f"{name}_mean")) / getattr(self, f"{name}_std")
 
     def architecture(self) -> dict[str, Any]:
-        """What a checkpoint must match to load into this policy."""
-        return {"class": type(self).__name__, "policy": dict(vars(self.cfg)), **self.dims}
+        """What a checkpoint must match to load into this policy (plain data: modes as strings)."""
+        return {"class": type(self).__name__, "policy": plain(dict(vars(self.cfg))), **self.dims}
 
     def forward(self, batch: dict[str, Tensor]) -> GMM:
         av, wr, pr = (self._input(batch, name) for name in NORMALIZED_INPUTS)
@@ -298,9 +293,7 @@ class PolicyRunner:
     ) -> None:
         self.policy = policy
         self.history = int(history or policy.cfg.history)
-        self.inference = inference or policy.cfg.inference
-        if self.inference not in INFERENCE_MODES:
-            raise ValidationError(f"unknown inference {self.inference!r}; known: {INFERENCE_MODES}")
+        self.inference = parse_mode(Inference, inference or policy.cfg.inference, "inference")
         language = np.asarray(language_emb, dtype=np.float32).reshape(-1)
         if language.shape[0] != policy.dims["language_dim"]:
             raise ValidationError(

@@ -15,6 +15,8 @@ from dataclasses import dataclass
 import torch
 from torch import Tensor, nn
 
+from pipeline.core.errors import UnknownNameError
+
 
 class BasicBlock(nn.Module):
     expansion = 1
@@ -118,8 +120,6 @@ class ResNetTrunk(nn.Module):
 
 def build_resnet(arch: str) -> ResNetTrunk:
     """``arch`` is one of ``resnet18``, ``resnet34``, ``resnet50``."""
-    from pipeline.core.errors import UnknownNameError
-
     if arch not in RESNET_SPECS:
         raise UnknownNameError(f"unknown ResNet architecture {arch!r}; known: {', '.join(RESNET_SPECS)}")
     return ResNetTrunk(RESNET_SPECS[arch])

@@ -1,85 +1,40 @@
-"""Named run protocols: the paper's counts, a reduced CPU protocol, a smoke protocol, a quickstart.
+"""Named run protocols: functions ``(suite, root) -> RunConfig`` that set counts and paths only.
 
-``get_protocol(name, suite) -> RunConfig``.  A protocol only sets *counts* (tasks, demos, epochs,
-episodes, seeds) and where a run writes; every hyperparameter stays at the paper's default in
-``pipeline.core.config``.  Each protocol writes under its own ``data/<protocol>/<suite>`` and
-``runs/<protocol>/<suite>`` so that protocols never share demo files or a memory (a resumable
-generator would otherwise mix a 2-demo smoke file into a 30-demo paper run).
+``get_protocol(name, suite, root=...)`` builds a protocol's config; ``resolve_config`` is the one
+way the CLI and the flows build a run's config (a protocol or a config file, then ``--set``
+overrides, task names resolved to indices).  Contract of every protocol: it sets only *counts*
+(tasks, demos, epochs, episodes, seeds, workers, a smaller policy for the tiny ones) and where a
+run writes (``data/<protocol>/...`` and ``runs/<protocol>/<suite>``, so protocols never share demo
+files or a memory); every other field keeps its default in ``pipeline.core.config``.
 
 ``paper``
-    ``RunConfig()`` with ``PAPER_N_AUG`` augmented embedding variants per frame: every task of the suite, 30 scripted demos per task (recorded with
-    DART noise 0.1 on the executed actions and the expert's clean action as the label, as every
-    protocol records them: ``DemoConfig.dart_noise_std``), 50 epochs per
-    stage with a success evaluation every 10 epochs (20 episodes), 8 demos per stage kept in M,
-    10 review rollouts, k = 8, 20 adaptation epochs, 20 test episodes, seeds 1, 21, 42.  Runs as-is
-    on a GPU machine (``MUJOCO_GL=egl`` renders on the GPU there).
+    The paper's counts on every task of the suite (plus ``PAPER_N_AUG`` augmented embeddings per
+    frame); runs as-is on a GPU machine.
+``cpu``
+    A reduced protocol for a 2-core machine: 3 tasks, 10 demos each, 25 epochs, no evaluation
+    during training, 5 review rollouts and 10 + 10 paired test episodes, seeds 1 and 21.
+``cpu_powered``
+    The powered review experiment: 5 tasks, 20 demos each, 3 epochs, 3 seeds, 5 review rollouts
+    and 20 paired test episodes per arm.
+``smoke``
+    Every code path in minutes (CI, flow tests): 1 task, 2 demos, 1 epoch of a 1-layer policy,
+    1 episode each, 64x64 cameras.  Its numbers mean nothing.
+``quickstart``
+    The whole pipeline end to end in minutes: 2 tasks, 3 demos, 3 epochs, a review of both.
 
-``cpu``  (this 2-core box, about 90 minutes for one suite, ER then its RWLA review)
-    Rendering is ~90 % of a rendered step (80-190 ms per step with both 128x128 cameras; a failed
-    280-step episode costs 31-34 s, see /work/shared/notes/libero-on-this-machine.md), so the budget
-    is counted in *episodes*, not epochs.  Training on frozen embeddings is cheap by comparison
-    (a few seconds per epoch), so epochs are only halved.  Counts and the arithmetic behind them
-    (libero_object, 2 rollout processes at ~1.7x the throughput of one):
-
-    ===================================  =============================  ======================
-    step                                 count                          estimate
-    ===================================  =============================  ======================
-    demos (expert + rendering)           3 tasks x 10 demos             30 x ~13 s / 1.7 = 4 min
-    encoding                             ~3,600 frames x 2 cameras      ~50 s
-    lifelong ER, per seed                3 stages x 25 epochs, no eval  ~5 min
-    review per scenario (task), per seed 5 review rollouts              } 25 episodes x ~30 s
-                                         10 base + 10 adapted tests     } / 1.7 = ~7.5 min
-    two seeds (1, 21), 3 scenarios                                      2 x (5 + 22) = ~55 min
-    ===================================  =============================  ======================
-
-    Total ~60-75 minutes, which leaves room for a RULA review of the same scenarios in the
-    90-minute budget (RULA reuses RWLA's adaptation and tests when no demo/rollout pair has a
-    band, ``pipeline.review.review.adaptation_key``; with pooled EfficientNet-Lite0 features none has).
-    Measured 2026-12-16 the estimate was optimistic: failed 280-step episodes took 60-100 s each
-    with three or four simulations sharing the 2 cores, and one scenario's review (5 rollouts,
-    10 base tests, a 20-epoch adaptation, 10 adapted tests) took 25-35 minutes that way; 5 of the
-    6 (task, seed) scenarios ran as three processes in ~85 minutes of wall time, after ~60 minutes
-    of demos, ingestion and training, and the sixth alone (2 workers) in ~11.5 minutes
-    (docs/review.md).  Budget ~2.5 hours on 2 cores.  Why this still measures ER vs ER-RWLA: the base (ER) and the adapted
-    (ER-RWLA) policy are tested on the *same* init states (``review.test_base``), so the
-    comparison is paired (per episode), 3 scenarios x 10 episodes x 2 seeds = 60 paired episodes
-    per arm.  With 60 paired Bernoulli outcomes the 95 % interval of a success-rate difference is
-    about +-0.12 to +-0.18 (depends on the discordant pairs), so a difference of the paper's size
-    (56.5 -> 62.3 on libero_object, +5.8 points) is *not* resolvable, but a difference of
-    +15 points or more is; say so when reporting.  Fewer tasks (3 of 10) keeps the per-scenario
-    episode count up, which is what narrows the interval.  Step caps stay at the paper's values:
-    shorter caps would turn late successes into failures and bias both arms.
-
-``cpu_powered``  (the powered review experiment of issue 17, several hours on 2 cores)
-    libero_object tasks 0-4 (five stages), 20 DART demos per task (init states 0-19), ER with 8
-    demos per stage in M, 3 epochs per stage (15 left ER at ~90-96 % and 5 at 60-92 % by seed:
-    little room for a review; docs/review.md), seeds 1, 21, 42; reviews with 5 review rollouts and
-    20 test episodes per arm on the deployment init states 30-49 (paired).  5 tasks x 3 seeds x 20
-    = 300 paired test episodes per arm, which bounds the 95 % half-width of the pooled paired
-    difference at <= 7 points for up to ~38 % discordant pairs (the power calculation and the
-    measured costs are in docs/review.md).  ``bash scripts/powered_experiment.sh`` runs every phase,
-    each resumable.
-
-``smoke``  (seconds to a few minutes, for CI and the flow tests)
-    One task, 2 demos, 1 epoch of a 1-layer policy, 1 review rollout, 1 test episode, 1 seed, and
-    64x64 cameras (rendering cost scales with pixels; the encoders resize).  Step caps stay at the
-    paper's values because the scripted experts need them (demo generation stops an expert at the
-    cap); tests that only roll out pass a shorter ``env.step_caps`` override.  Numbers from it mean
-    nothing; it exercises every code path.
-
-``quickstart``  (the ``lifelong/quickstart`` deployment: minutes on a laptop CPU)
-    Two libero_object tasks, 3 demos each, 3 epochs per stage, then a review of both scenarios with
-    2 review rollouts and 2 + 2 test episodes each (12 episodes of up to 280 steps, two at a time:
-    ~3-4 minutes on an idle 2-core box).  Shows the whole pipeline end to end.
+Budgets, measured costs and what each protocol's counts can resolve statistically are in
+docs/orchestration.md ("Protocols").
 """
 
 from __future__ import annotations
 
 import argparse
 import copy
+import json
 from pathlib import Path
 from typing import Any, Callable
 
+from pipeline.core.algorithm_config import upgrade_layout
 from pipeline.core.config import RunConfig
 from pipeline.core.errors import UnknownNameError
 from pipeline.core.registry import Registry
@@ -213,11 +168,12 @@ def protocol_names() -> list[str]:
 def apply_overrides(cfg: RunConfig, overrides: dict[str, Any] | None) -> RunConfig:
     """A copy of ``cfg`` with a nested dict of field values merged in (unknown keys raise).
 
-    ``{"train": {"n_epochs": 3}, "tasks": [0, 1]}`` changes exactly those two fields.
+    ``{"train": {"n_epochs": 3}, "tasks": [0, 1]}`` changes exactly those two fields.  Overrides
+    may use the flat layout's names too (``train.ewc_lambda``: ``RunConfig.from_dict``).
     """
     if not overrides:
         return copy.deepcopy(cfg)
-    merged = _deep_merge(cfg.to_dict(), overrides, path="")
+    merged = _deep_merge(cfg.to_dict(), upgrade_layout(overrides), path="")
     return RunConfig.from_dict(merged)
 
 
@@ -225,6 +181,10 @@ def _deep_merge(base: dict[str, Any], extra: dict[str, Any], path: str) -> dict[
     out = dict(base)
     for key, value in extra.items():
         where = f"{path}{key}"
+        if key not in base and path == "algorithms.":
+            # A section of an algorithm not registered in this process: checked when it is built.
+            out[key] = value
+            continue
         if key not in base:
             known = ", ".join(sorted(base))
             raise ValueError(f"unknown config field {where!r}; known at this level: {known}")
@@ -300,8 +260,6 @@ def parse_overrides(items: list[str]) -> dict[str, Any]:
 
     Values are JSON; a value that is not JSON is taken as a string (``--set run_dir=runs/x``).
     """
-    import json
-
     out: dict[str, Any] = {}
     for item in items:
         if "=" not in item:

@@ -25,7 +25,7 @@ log() { echo "[$(date -u +%H:%M:%S)] $*"; }
 
 task_files() {  # the demo file of each protocol task, in stage order
     .venv/bin/python - <<'PY'
-from pipeline.demos.record import demo_file_path
+from pipeline.demos.outdir import demo_file_path
 from pipeline.protocols import get_protocol
 from pipeline.sim.suites import get_task
 cfg = get_protocol("cpu_powered", "libero_object")

@@ -1,6 +1,7 @@
-"""The embedding memory: LanceDB tables of precomputed demo embeddings (see ``store.memory``)."""
+"""The embedding memory: LanceDB tables of precomputed demo embeddings (``store.memory.MemoryStore``)."""
 
-from store.memory import EncodedDemo, FrameArrays, MemoryStore, demo_id_from_hash
+from store.memory import MemoryStore
 from store.search import Retrieved
+from store.types import EncodedDemo, FrameArrays, demo_id_from_hash
 
 __all__ = ["EncodedDemo", "FrameArrays", "MemoryStore", "Retrieved", "demo_id_from_hash"]

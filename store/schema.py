@@ -3,7 +3,7 @@
 ``frames``: one row per demonstration frame (precomputed camera embeddings + low-dim state and the
 action label).  ``demos``: one row per demonstration; it is also the commit marker of a demo: a
 frame is visible to readers only if a ``demos`` row with the same ``demo_id`` and ``write_id``
-exists (see ``store.memory``).
+exists (see ``store.memory``).  The tables record no memory M: the lifelong run that draws M owns it.
 
 Vector widths come from the encoders, so the models are built per store by
 ``frames_model(...)`` / ``demos_model(...)``.  ``StoreConfig.dtype`` ("float32" or "float16")
@@ -39,6 +39,10 @@ LOW_DIM_WIDTHS: dict[str, int] = {
 
 #: The metrics-only ground-truth column.  Anything that trains, selects or retrieves must not read it.
 GT_TASK_COLUMN = "gt_task"
+
+#: A ``demos`` column of stores written before the run owned its memory M (it flagged M's
+#: members).  Nothing reads it; new stores do not have it; new rows of an old store get False.
+LEGACY_MEMORY_COLUMN = "in_memory"
 
 VECTOR_DTYPES: dict[str, pa.DataType] = {"float32": pa.float32(), "float16": pa.float16()}
 
@@ -100,7 +104,6 @@ def demos_model(agentview_dim: int, language_dim: int) -> type[LanceModel]:
         "source_demo": (str, ...),  # the demo's key inside its file, e.g. "demo_3"
         "suite": (str, ...),
         GT_TASK_COLUMN: (str, ...),  # METRICS ONLY: ground-truth "suite/task_name"
-        "in_memory": (bool, ...),  # member of the memory M
         "image_encoder_id": (str, ...),
         "language_encoder_id": (str, ...),
         "n_aug": (int, ...),

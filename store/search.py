@@ -4,8 +4,9 @@ D_R(query, demo) = alpha_v * ||scene_q - scene_key||_2 + alpha_l * ||lang_q - la
 
 where ``scene_key`` is the agentview embedding of a demo's first frame and ``lang_emb`` the
 embedding of its own demo description.  ``brute_force_top_k`` is the reference that the LanceDB
-path in ``store.memory.MemoryStore.retrieve`` must equal exactly: same distances (this module's
-``retrieval_distance`` computes them on both paths) and the same order, ties broken by demo id.
+path in ``store.vector_search.retrieve`` (``MemoryStore.retrieve``) must equal exactly: same
+distances (this module's ``retrieval_distance`` computes them on both paths) and the same order,
+ties broken by demo id.
 """
 
 from __future__ import annotations

@@ -13,26 +13,25 @@ Three independent layers keep a query read-only:
 3. The DuckDB connection runs with ``enable_external_access = false`` and a locked
    configuration, so even a construct the checks above missed cannot touch the file system.
 
-The tables are handed to DuckDB as Arrow tables of committed rows only (frames that a demos row
-names), read as one consistent snapshot (``committed_snapshot``), projected to the columns the
-query uses when it has no ``*``.
+The tables (a store's ``store.tables.StoreTables``, ``MemoryStore.tables``) are handed to DuckDB
+as Arrow tables of committed rows only (frames that a demos row names), read as one consistent
+snapshot (``committed_snapshot``), projected to the columns the query uses when it has no ``*``.
 """
 
 from __future__ import annotations
 
 import json
 from collections.abc import Iterator
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import duckdb
 import pyarrow as pa
 import pyarrow.compute as pc
+import pyarrow.parquet as pq
 
 from pipeline.core.errors import ReadOnlyViolation, SqlError, ValidationError, one_line
 from store.schema import DEMOS_TABLE, FRAMES_TABLE
-
-if TYPE_CHECKING:
-    from store.memory import MemoryStore
+from store.tables import StoreTables
 
 TABLES = (DEMOS_TABLE, FRAMES_TABLE)
 
@@ -143,53 +142,53 @@ def _connection() -> duckdb.DuckDBPyConnection:
     return duckdb.connect(config={"enable_external_access": False, "lock_configuration": True})
 
 
-def run_sql_arrow(store: "MemoryStore", query: str) -> pa.Table:
-    """Run a read-only query over the store's tables; the result as an Arrow table."""
+def run_sql_arrow(tables: StoreTables, query: str) -> pa.Table:
+    """Run a read-only query over a store's tables (``MemoryStore.tables``); the result as Arrow."""
     refs = check_read_only(query)
     try:
         try:
-            return _execute(store, query, refs["tables"], refs["columns"])
+            return _execute(tables, query, refs["tables"], refs["columns"])
         except duckdb.BinderException:
             if refs["columns"] is None:
                 raise
             # The column projection missed a reference the syntax tree spells differently: run on
             # whole tables (slower, same result).
-            return _execute(store, query, refs["tables"], None)
+            return _execute(tables, query, refs["tables"], None)
     except duckdb.Error as err:  # binds or runs badly: unknown column, failed cast, division by zero
         raise SqlError(f"SQL error: {one_line(err)}") from None
 
 
-def committed_snapshot(store: "MemoryStore", wanted: dict[str, list[str] | None]) -> dict[str, pa.Table]:
+def committed_snapshot(tables: StoreTables, wanted: dict[str, list[str] | None]) -> dict[str, pa.Table]:
     """The tables named in ``wanted`` (name -> columns, None = all) as of one moment.
 
     The demos rows are read once, first; frames are read after them and kept only where those
     rows name their write id.  A frame is written before its demos row, so every demo of the
     snapshot has all its frames and no frame lacks its demo, even while an ingest appends.
     """
-    demo_columns = wanted.get(DEMOS_TABLE) or store._table(DEMOS_TABLE).schema.names
-    demos = store._table(DEMOS_TABLE).search().select(sorted({*demo_columns, "write_id"})).limit(None).to_arrow()
+    demo_columns = wanted.get(DEMOS_TABLE) or tables.table(DEMOS_TABLE).schema.names
+    demos = tables.table(DEMOS_TABLE).search().select(sorted({*demo_columns, "write_id"})).limit(None).to_arrow()
     out = {}
     if DEMOS_TABLE in wanted:
         out[DEMOS_TABLE] = demos.select(list(demo_columns))
     if FRAMES_TABLE in wanted:
-        frame_columns = wanted[FRAMES_TABLE] or store._table(FRAMES_TABLE).schema.names
-        frames = (store._table(FRAMES_TABLE).search().select(sorted({*frame_columns, "write_id"}))
+        frame_columns = wanted[FRAMES_TABLE] or tables.table(FRAMES_TABLE).schema.names
+        frames = (tables.table(FRAMES_TABLE).search().select(sorted({*frame_columns, "write_id"}))
                   .limit(None).to_arrow())
         committed = pc.is_in(frames["write_id"], value_set=demos["write_id"].combine_chunks())
         out[FRAMES_TABLE] = frames.filter(committed).select(list(frame_columns))
     return out
 
 
-def _execute(store: "MemoryStore", query: str, tables: set[str], columns: set[str] | None) -> pa.Table:
+def _execute(tables: StoreTables, query: str, names: set[str], columns: set[str] | None) -> pa.Table:
     con = _connection()
     try:
         wanted: dict[str, list[str] | None] = {}
-        for name in sorted(tables):
-            schema_names = store._table(name).schema.names
+        for name in sorted(names):
+            schema_names = tables.table(name).schema.names
             wanted[name] = None
             if columns is not None:
                 wanted[name] = [c for c in schema_names if c in columns] or schema_names[:1]
-        for name, table in committed_snapshot(store, wanted).items():
+        for name, table in committed_snapshot(tables, wanted).items():
             con.register(name, table)
         relation = con.sql(query)
         return relation.to_arrow_table() if hasattr(relation, "to_arrow_table") else relation.arrow()
@@ -199,9 +198,9 @@ def _execute(store: "MemoryStore", query: str, tables: set[str], columns: set[st
         con.close()
 
 
-def run_sql(store: "MemoryStore", query: str):
+def run_sql(tables: StoreTables, query: str):
     """Run a read-only query; the result as a pandas DataFrame."""
-    return run_sql_arrow(store, query).to_pandas()
+    return run_sql_arrow(tables, query).to_pandas()
 
 
 def format_result(table: pa.Table, max_rows: int = 50, max_vector: int = 4) -> str:
@@ -223,8 +222,6 @@ def format_result(table: pa.Table, max_rows: int = 50, max_vector: int = 4) -> s
 def write_result(table: pa.Table, *, csv: str | None = None, parquet: str | None = None) -> None:
     """Write a result table to CSV and/or Parquet (by this process, not by DuckDB)."""
     if parquet:
-        import pyarrow.parquet as pq
-
         pq.write_table(table, parquet)
     if csv:
         frame = table.to_pandas()

@@ -1,25 +1,23 @@
 """The ``lifelong`` console script: the flows' actions without a Prefect server.
 
-Each command is defined next to the code it runs: a module with a command exposes
-``add_cli(subparsers)``, which adds its parser(s) and sets ``func`` (called with the parsed
-namespace; its return value is the exit status, ``None`` meaning 0).  This module only collects
-them, so the CLI and the flows call the same plain functions (no second implementation).
+Each command lives in its own module of this package (``pipeline/cli/<command>.py``), which
+exposes ``add_cli(subparsers)``: it adds its parser(s) and sets ``func`` (called with the parsed
+namespace; its return value is the exit status, ``None`` meaning 0).  A command module only parses
+arguments and calls the plain functions of the science modules, which the flows call too (no second
+implementation); this module collects the commands.
 
-Commands and the modules that define them:
-
-=================  ======================  ==============================================
-command            module                  runs
-=================  ======================  ==============================================
-``generate``       ``pipeline.demos.record``      scripted-expert demonstrations (resumable)
-``ingest``         ``pipeline.lifelong.ingest``     demo HDF5 files -> encoders -> the LanceDB memory
-``train``          ``pipeline.lifelong.loop``   the lifelong phase for one suite / algorithm / seed
-``review``         ``pipeline.review.review``     review + test of deployment scenarios
-``report``         ``pipeline.report.report``     tables and plots from a run's results
-``memory sql``     ``pipeline.cli.memory``           read-only SQL over the memory's tables
-``memory stats``   ``pipeline.cli.memory``           counts per stage, encoder ids, sizes
-``protocols``      ``pipeline.cli.app``        print a protocol's RunConfig as JSON
-``suites``         ``pipeline.cli.app``        the suites (paper + installed LIBERO) or a suite's tasks
-=================  ======================  ==============================================
+========================  ==========================  ==========================================
+command                   module                      runs (science module)
+========================  ==========================  ==========================================
+``generate``              ``pipeline.cli.generate``   scripted-expert demos (``pipeline.demos.generate``)
+``ingest``                ``pipeline.cli.ingest``     demo files -> encoders -> memory (``pipeline.lifelong.ingest``)
+``train``                 ``pipeline.cli.train``      the lifelong phase (``pipeline.lifelong.loop``)
+``review``                ``pipeline.cli.review``     review + tests of scenarios (``pipeline.review.run``)
+``report``                ``pipeline.cli.report``     tables and plots (``pipeline.report``)
+``memory sql``, ``stats``  ``pipeline.cli.memory``     read-only SQL, counts (``store``)
+``protocols``             ``pipeline.cli.app``        a protocol's RunConfig as JSON
+``suites``                ``pipeline.cli.app``        the suites or a suite's tasks
+========================  ==========================  ==========================================
 
 Shared options for building a run's config (``--protocol``, ``--suite``, ``--config``,
 ``--set FIELD=JSON``) come from ``pipeline.protocols.add_config_arguments``.
@@ -37,6 +35,7 @@ from typing import Sequence
 from pipeline.core.config import EnvConfig
 from pipeline.core.errors import LifelongError, UnknownSuiteError, one_line
 from pipeline.core.logs import logs_to
+from pipeline.protocols import add_config_arguments, config_from_args
 from pipeline.sim.suites import SUITES, known_suites, list_tasks
 
 #: Modules that contribute commands, in the order ``--help`` lists them.
@@ -51,8 +50,6 @@ COMMAND_MODULES: tuple[str, ...] = (
 
 
 def _add_protocols_command(subparsers: argparse._SubParsersAction) -> None:
-    from pipeline.protocols import add_config_arguments, config_from_args
-
     parser = subparsers.add_parser(
         "protocols",
         help="print the RunConfig a protocol gives (JSON)",

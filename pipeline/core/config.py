@@ -3,7 +3,10 @@
 Every hyperparameter of the RWLA paper is a named field whose default is the paper's value
 (Yang et al., Tables 3 and 5 and the appendix).  Sections are plain dataclasses so that a config
 round-trips through JSON (``RunConfig.to_dict`` / ``RunConfig.from_dict``) and is recorded next to
-every result a run writes (see ``pipeline.core.provenance``).
+every result a run writes (see ``pipeline.core.provenance``).  Mode fields are ``Mode`` enums
+(``pipeline.core.modes``), checked whenever they are set; a lifelong algorithm's own parameters
+are its section of ``RunConfig.algorithms``, defined next to the algorithm
+(``pipeline.core.algorithm_config``).
 
 Protocols (``paper`` / ``cpu`` / ``smoke``) are functions in ``pipeline.protocols`` that return a
 ``RunConfig`` with the reduced counts filled in; they never change a default here.
@@ -16,6 +19,23 @@ import json
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from pipeline.core.algorithm_config import resolve_sections, upgrade_layout
+from pipeline.core.errors import ValidationError
+from pipeline.core.modes import (
+    AdaptStart,
+    BandReference,
+    EdcFeatures,
+    Head,
+    Inference,
+    InputNormalization,
+    ModeFields,
+    RetrievalDistance,
+    Tokenization,
+    WeightNorm,
+    Weighting,
+    plain,
+)
 
 # --------------------------------------------------------------------------------------------
 # Simulation
@@ -126,7 +146,9 @@ DEFAULT_PROPRIO_KEYS: tuple[str, ...] = ("joint_states", "gripper_states", "ee_p
 
 
 @dataclass
-class PolicyConfig:
+class PolicyConfig(ModeFields):
+    section = "policy"
+
     image_embed_dim: int = 64
     language_embed_dim: int = 64
     proprio_embed_dim: int = 64
@@ -138,14 +160,14 @@ class PolicyConfig:
     #: No "ee_ori": its axis-angle wraps at +-pi (a discontinuity, std 3.1 in our demos).
     proprio_keys: list[str] = field(default_factory=lambda: list(DEFAULT_PROPRIO_KEYS))
     #: "modality" = one token per modality per step (LIBERO); "concat" = one token per step.
-    tokenization: str = "modality"
+    tokenization: Tokenization = Tokenization.MODALITY
     #: "none" feeds the embeddings and proprio as stored; "standardize" subtracts the per-dimension
     #: mean and divides by the std of the first stage's frames (kept in the policy's state, so
     #: checkpoints, rollouts and reviews apply the same affine map).  Unscaled, 1 cm of hand
     #: height or the gripper opening (std 0.008) is nearly invisible next to joint angles (~1 rad).
     #: Default "standardize": single-task success on libero_object task 1 went from 0/20 to 17/20
     #: with it (docs/policy.md, the lever table).
-    input_normalization: str = "standardize"
+    input_normalization: InputNormalization = InputNormalization.STANDARDIZE
     history: int = 10
     n_layers: int = 4
     n_heads: int = 6
@@ -158,10 +180,10 @@ class PolicyConfig:
     gmm_min_std: float = 1e-4
     #: "gmm" (the paper's) or "deterministic": one tanh mean with a fixed unit std, so the NLL is
     #: half the squared error plus a constant (an MSE head for comparison).
-    head: str = "gmm"
+    head: Head = Head.GMM
     action_dim: int = 7
     #: Inference: "mode" takes the mean of the most likely component, "sample" samples.
-    inference: str = "mode"
+    inference: Inference = Inference.MODE
 
 
 @dataclass
@@ -185,12 +207,6 @@ class TrainConfig:
     eval_episodes: int = 20
     #: Memory batch size for ER/AGEM (LIBERO concatenates a batch of the same size).
     replay_batch_size: int = 32
-    ewc_lambda: float = 5e4
-    ewc_gamma: float = 0.9
-    packnet_prune_ratio: float = 0.75
-    #: Post-prune fine-tuning epochs of PackNet; None = the stage's ``n_epochs`` (LIBERO's PackNet
-    #: fine-tunes as long as it trained: 50 under the paper's protocol).
-    packnet_post_prune_epochs: int | None = None
     num_threads: int = 2
 
 
@@ -214,17 +230,19 @@ DEFAULT_RETRIEVAL_WEIGHTS: dict[str, tuple[float, float]] = {
 FALLBACK_RETRIEVAL_WEIGHTS: tuple[float, float] = (1.0, 1.0)
 
 
-#: Modes of ``ReviewConfig`` (checked when a config is built).
-WEIGHTING_MODES = ("rwla", "rula")
-BAND_REFERENCES = ("max", "range")
-WEIGHT_NORMS = ("mean", "l1")
-ADAPT_STARTS = ("fresh", "warmup", "low_lr", "prewarmed", "carried")
-RETRIEVAL_DISTANCES = ("paper", "scaled")
+#: The values of ``ReviewConfig``'s modes, as plain strings in declaration order.
+WEIGHTING_MODES = Weighting.values()
+BAND_REFERENCES = BandReference.values()
+WEIGHT_NORMS = WeightNorm.values()
+ADAPT_STARTS = AdaptStart.values()
+RETRIEVAL_DISTANCES = RetrievalDistance.values()
 
 
 @dataclass
-class ReviewConfig:
-    weighting: str = "rwla"  # "rwla" (selective) or "rula" (uniform)
+class ReviewConfig(ModeFields):
+    section = "review"
+
+    weighting: Weighting = Weighting.RWLA  # "rwla" (selective) or "rula" (uniform)
     n_review_rollouts: int = 10
     k: int = 8
     retrieval_weights: dict[str, tuple[float, float]] = field(
@@ -235,7 +253,7 @@ class ReviewConfig:
     #: the memory M first (``store.search.scale_aware_weights``).  Default "scaled": with pooled
     #: EfficientNet-Lite0 scene keys (distances ~10-15) the language gap (~0.5) barely counts, and
     #: offline retrieval accuracy on libero_goal was 0.20 with "paper" against 0.86 (docs/review.md).
-    retrieval_distance: str = "scaled"
+    retrieval_distance: RetrievalDistance = RetrievalDistance.SCALED
     max_failed_rollouts: int = 5
     smooth_window: int = 5
     low_frac: float = 1 / 8
@@ -243,20 +261,20 @@ class ReviewConfig:
     pad: int = 15
     #: What the band fractions are of: "max" = the smoothed EDC's maximum (the paper), "range" =
     #: min + frac * (max - min), for encoders whose EDC never approaches 0 (docs/review.md).
-    band_reference: str = "max"
+    band_reference: BandReference = BandReference.MAX
     #: What the EDM compares (``pipeline.review.weighting.EDC_FEATURES``).  The default differs from the
     #: paper's reading ("agentview" = raw pooled agentview embeddings; the paper names no camera):
     #: "agentview_rel" (each frame minus its episode's first frame) removes the render-to-render
     #: offset that keeps the raw curve's floor above the band; on 329 real failed pairs its band
     #: covered the true divergence frame 176 times against 39 by chance, the raw one 0 times
     #: (docs/review.md, "divergence localisation").
-    edc_features: str = "agentview_rel"
+    edc_features: EdcFeatures = EdcFeatures.AGENTVIEW_REL
     seg_bonus: float = 0.3
     clip_max: float = 2.0
     #: How a demo's clipped weights are normalised: "mean" = mean 1 per demo (every demo keeps the
     #: weight of its frame count, as with uniform weights), "l1" = sum 1 per demo (the paper's
     #: wording; with the batch-normalised loss every demo then counts equally whatever its length).
-    weight_norm: str = "mean"
+    weight_norm: WeightNorm = WeightNorm.MEAN
     adapt_epochs: int = 20
     #: How the local adaptation's optimiser starts (``ADAPT_STARTS``): "fresh" = a new AdamW at
     #: ``TrainConfig.lr`` (the paper), "warmup" = the same with a linear warmup over
@@ -265,13 +283,13 @@ class ReviewConfig:
     #: "carried" = the lifelong run's last optimiser state (its ``resume.pt``), at ``TrainConfig.lr``.
     #: The default differs from the paper: on real reviews only "low_lr" kept the first epoch's NLL
     #: on the retrieved demos no worse than theta's (docs/review.md, "adaptation starts").
-    adapt_start: str = "low_lr"
+    adapt_start: AdaptStart = AdaptStart.LOW_LR
     adapt_warmup_steps: int = 50
     adapt_low_lr: float = 1e-5
     adapt_prewarm_steps: int = 50
     #: Inference of review rollouts and tests: None = the policy's (``PolicyConfig.inference``),
     #: "sample" draws actions (episodes then differ per episode index, not only per init state).
-    rollout_inference: str | None = None
+    rollout_inference: Inference | None = None
     n_test_episodes: int = 20
     #: Also test the unadapted base policy on the same init states.
     test_base: bool = True
@@ -291,18 +309,12 @@ class ReviewConfig:
     lora_epochs: int = 20
 
     def __post_init__(self) -> None:
-        for name, allowed in (("weighting", WEIGHTING_MODES), ("band_reference", BAND_REFERENCES),
-                              ("weight_norm", WEIGHT_NORMS), ("adapt_start", ADAPT_STARTS),
-                              ("retrieval_distance", RETRIEVAL_DISTANCES)):  # fmt: skip
-            if getattr(self, name) not in allowed:
-                raise ValueError(f"review.{name} must be one of {', '.join(allowed)}; got {getattr(self, name)!r}")
-        if self.rollout_inference not in (None, "mode", "sample"):
-            raise ValueError(f"review.rollout_inference must be null, 'mode' or 'sample'; got {self.rollout_inference!r}")
+        # The mode fields were checked as they were set (``ModeFields``).
         for name in ("adapt_warmup_steps", "adapt_prewarm_steps"):
             if getattr(self, name) < 1:
-                raise ValueError(f"review.{name} must be >= 1; got {getattr(self, name)}")
+                raise ValidationError(f"review.{name} must be >= 1; got {getattr(self, name)}")
         if not self.adapt_low_lr > 0:
-            raise ValueError(f"review.adapt_low_lr must be > 0; got {self.adapt_low_lr}")
+            raise ValidationError(f"review.adapt_low_lr must be > 0; got {self.adapt_low_lr}")
 
     def alphas(self, suite: str) -> tuple[float, float]:
         """``retrieval_weights[suite]``; a LIBERO-PRO perturbation suite (``libero_object_swap``, ...)
@@ -337,17 +349,39 @@ class RunConfig:
     store: StoreConfig = field(default_factory=StoreConfig)
     policy: PolicyConfig = field(default_factory=PolicyConfig)
     train: TrainConfig = field(default_factory=TrainConfig)
+    #: Algorithm name -> that algorithm's own parameters (``pipeline.core.algorithm_config``): the
+    #: section of every algorithm with parameters registered in this process, with its defaults
+    #: where none was given, e.g. ``algorithms.ewc.lambda_``.  Every run records all of them.
+    algorithms: dict[str, Any] = field(default_factory=dict)
     review: ReviewConfig = field(default_factory=ReviewConfig)
 
+    def __post_init__(self) -> None:
+        self.algorithms = resolve_sections(self.algorithms)
+
     def to_dict(self) -> dict[str, Any]:
-        return dataclasses.asdict(self)
+        """Plain data (modes as strings); ``algorithms`` holds every registered section."""
+        data = dataclasses.asdict(self)
+        data["algorithms"] = {name: dataclasses.asdict(section) if dataclasses.is_dataclass(section) else section
+                              for name, section in resolve_sections(self.algorithms).items()}
+        return plain(data)
 
     def to_json(self) -> str:
         return json.dumps(self.to_dict(), indent=2, sort_keys=True)
 
+    def algorithm_config(self, name: str) -> Any:
+        """The section of algorithm ``name`` (None if it has no parameters here)."""
+        return resolve_sections(self.algorithms).get(name)
+
     @classmethod
     def from_dict(cls, data: dict[str, Any]) -> "RunConfig":
-        return _from_dict(cls, data)
+        """The config of a ``to_dict`` dict; unknown fields raise.
+
+        Also reads the flat layout written before the per-algorithm sections (``train.ewc_lambda``,
+        ``train.ewc_gamma``, ``train.packnet_prune_ratio``, ``train.packnet_post_prune_epochs`` in old
+        ``config.json``, ``provenance.json``, ``resume.pt`` and result files): those values move to
+        ``algorithms.ewc`` / ``algorithms.packnet`` (``algorithm_config.upgrade_layout``), so an old
+        file loads to the same effective values."""
+        return _from_dict(cls, upgrade_layout(data))
 
     @classmethod
     def from_json(cls, path: str | Path) -> "RunConfig":
@@ -359,7 +393,7 @@ def _from_dict(cls: type, data: dict[str, Any]) -> Any:
     known = {f.name: f for f in dataclasses.fields(cls)}
     unknown = set(data) - set(known)
     if unknown:
-        raise ValueError(f"unknown {cls.__name__} field(s): {sorted(unknown)}")
+        raise ValidationError(f"unknown {cls.__name__} field(s): {sorted(unknown)}")
     kwargs: dict[str, Any] = {}
     for name, value in data.items():
         section = _SECTION_TYPES.get(name) if cls is RunConfig else None

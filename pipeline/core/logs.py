@@ -1,7 +1,7 @@
 """Where the ``pipeline`` loggers' INFO lines go while a long call runs.
 
 The plain functions log one line per epoch (``pipeline.lifelong.loop``) and per review phase
-(``pipeline.review.review``) and never configure logging themselves.  Callers that show no progress bars
+(``pipeline.review.run``) and never configure logging themselves.  Callers that show no progress bars
 attach a handler for the duration of one call: the CLI with ``--no-progress`` (stderr) and the
 flows (the Prefect run log, ``flows.common.forward_logs``).
 """

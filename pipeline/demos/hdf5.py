@@ -1,4 +1,4 @@
-"""Demonstrations in memory (``Demo``) and on disk, in LIBERO's own HDF5 layout.
+"""Demonstrations on disk, in LIBERO's own HDF5 layout: write, merge and read demo files.
 
 One file holds the demos of one task (``<task_name>_demo.hdf5``, as LIBERO names them)::
 
@@ -34,194 +34,21 @@ import json
 import os
 import re
 import tempfile
-from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Iterator
 
+import h5py
 import numpy as np
 
 from pipeline.core.errors import DemoFileError, ValidationError
+from pipeline.demos.types import IMAGE_FIELDS, LOW_DIM_WIDTHS, Demo, DemoFileMeta, DemoIndexEntry, default_meta
+from pipeline.sim.suites import DIFFERENT_SCENES, DIFFERENT_SCENES_TASKS
 
 #: Version of our additions to LIBERO's layout (attribute ``data.attrs["rwla_format"]``).
 FORMAT_VERSION = 1
 #: robosuite's image convention for raw renders (``robosuite.macros.IMAGE_CONVENTION``): upside down.
 IMAGE_CONVENTION = "opengl"
-ACTION_DIM = 7
-
-_LOW_DIM_WIDTHS: dict[str, int] = {
-    "joint_states": 7,
-    "gripper_states": 2,
-    "ee_pos": 3,
-    "ee_ori": 3,
-}
-_IMAGE_FIELDS: tuple[str, ...] = ("agentview_rgb", "eye_in_hand_rgb")
 _DEMO_KEY = re.compile(r"^demo_(\d+)$")
-
-
-# --------------------------------------------------------------------------------------------
-# The in-memory demonstration
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass
-class Demo:
-    """One demonstration: T aligned steps of observations, actions and sim states.
-
-    Validated on construction: shapes, dtypes (images uint8; the rest are cast to float64) and
-    finite values; a bad field raises ``ValidationError`` naming it.
-    """
-
-    agentview_rgb: np.ndarray  #: (T, H, W, 3) uint8, raw env orientation (LIBERO's datasets)
-    eye_in_hand_rgb: np.ndarray  #: (T, H, W, 3) uint8
-    joint_states: np.ndarray  #: (T, 7)
-    gripper_states: np.ndarray  #: (T, 2)
-    ee_pos: np.ndarray  #: (T, 3)
-    ee_ori: np.ndarray  #: (T, 3) axis-angle
-    actions: np.ndarray  #: (T, 7) clean expert actions (the training labels)
-    states: np.ndarray  #: (T, S) flattened MuJoCo states; observation t is rendered from states[t]
-    language: str  #: the task's original instruction
-    suite: str
-    task_name: str
-    #: Index of the package init state the demo started from; None for demos of unknown origin
-    #: (official LIBERO files are teleoperated and carry no index).
-    init_state_index: int | None
-    rewards: np.ndarray | None = None  #: (T,) optional
-    dones: np.ndarray | None = None  #: (T,) optional
-    #: (T, 7) the actions actually executed (clean + DART noise, clipped); None if unknown.
-    executed_actions: np.ndarray | None = None
-    expert_seed: int | None = None
-    dart_noise_std: float | None = None
-    #: (B, 3) / (B, 4) the MuJoCo model's body positions and quaternions during the demo.  LIBERO
-    #: places fixtures (cabinets, stoves, racks) by writing ``model.body_pos`` at every reset, at
-    #: random within their regions (~1 cm); that layout is not part of ``states``, so replaying the
-    #: states needs it too.  None if unknown (official LIBERO files keep it in ``model_file``).
-    model_body_pos: np.ndarray | None = None
-    model_body_quat: np.ndarray | None = None
-    #: The demo's key in the file it was read from (``demo_3``); None for a demo not yet stored.
-    key: str | None = None
-    #: Anything else worth keeping (e.g. the source file for imported demos).
-    extra: dict[str, Any] = field(default_factory=dict)
-
-    def __post_init__(self) -> None:
-        self.validate()
-
-    def __len__(self) -> int:
-        return int(self.actions.shape[0])
-
-    @property
-    def ee_states(self) -> np.ndarray:
-        """(T, 6) = [ee_pos, ee_ori], LIBERO's ``obs/ee_states``."""
-        return np.concatenate([self.ee_pos, self.ee_ori], axis=1)
-
-    def validate(self) -> None:
-        """Check (and normalise dtypes of) every field; raise ``ValidationError`` naming the field."""
-        where = f"demo {self.suite}/{self.task_name} init {self.init_state_index}"
-        if not isinstance(self.language, str) or not self.language.strip():
-            raise ValidationError(f"{where}: field 'language' must be a non-empty string; got {self.language!r}")
-        for name in ("suite", "task_name"):
-            if not isinstance(getattr(self, name), str) or not getattr(self, name):
-                raise ValidationError(f"{where}: field {name!r} must be a non-empty string")
-        if self.init_state_index is not None:
-            if isinstance(self.init_state_index, bool) or not isinstance(self.init_state_index, (int, np.integer)):
-                raise ValidationError(f"{where}: field 'init_state_index' must be an int or None")
-            if self.init_state_index < 0:
-                raise ValidationError(f"{where}: field 'init_state_index' must be >= 0; got {self.init_state_index}")
-            self.init_state_index = int(self.init_state_index)
-
-        self.actions = _float_array(where, "actions", self.actions, width=ACTION_DIM)
-        n_steps = self.actions.shape[0]
-        if n_steps < 1:
-            raise ValidationError(f"{where}: field 'actions' has no steps")
-        for name in _IMAGE_FIELDS:
-            value = getattr(self, name)
-            if not isinstance(value, np.ndarray) or value.dtype != np.uint8:
-                raise ValidationError(
-                    f"{where}: field {name!r} must be a uint8 array; got {getattr(value, 'dtype', type(value))}"
-                )
-            if value.ndim != 4 or value.shape[-1] != 3:
-                raise ValidationError(f"{where}: field {name!r} must have shape (T, H, W, 3); got {value.shape}")
-        for name, width in _LOW_DIM_WIDTHS.items():
-            setattr(self, name, _float_array(where, name, getattr(self, name), width=width))
-        self.states = _float_array(where, "states", self.states, width=None)
-        if self.executed_actions is not None:
-            self.executed_actions = _float_array(where, "executed_actions", self.executed_actions, width=ACTION_DIM)
-        for name in ("rewards", "dones"):
-            value = getattr(self, name)
-            if value is not None:
-                value = np.asarray(value)
-                if value.ndim != 1:
-                    raise ValidationError(f"{where}: field {name!r} must have shape (T,); got {value.shape}")
-                if not np.all(np.isfinite(value.astype(np.float64))):
-                    raise ValidationError(f"{where}: field {name!r} has NaN/inf values")
-                setattr(self, name, value)
-        lengths = {
-            name: getattr(self, name).shape[0]
-            for name in (*_IMAGE_FIELDS, *_LOW_DIM_WIDTHS, "states", "executed_actions", "rewards", "dones")
-            if getattr(self, name) is not None
-        }
-        wrong = {name: n for name, n in lengths.items() if n != n_steps}
-        if wrong:
-            raise ValidationError(f"{where}: fields have lengths {wrong} but 'actions' has {n_steps} steps")
-        for name, width in (("model_body_pos", 3), ("model_body_quat", 4)):
-            if getattr(self, name) is not None:
-                setattr(self, name, _float_array(where, name, getattr(self, name), width=width))
-        if (self.model_body_pos is None) != (self.model_body_quat is None) or (
-            self.model_body_pos is not None and len(self.model_body_pos) != len(self.model_body_quat)
-        ):
-            raise ValidationError(f"{where}: fields 'model_body_pos' and 'model_body_quat' must come together, one row per body")
-        if self.dart_noise_std is not None:
-            self.dart_noise_std = float(self.dart_noise_std)
-        if self.expert_seed is not None:
-            self.expert_seed = int(self.expert_seed)
-
-
-def _float_array(where: str, name: str, value: Any, width: int | None) -> np.ndarray:
-    try:
-        array = np.asarray(value)
-    except Exception as exc:  # ragged lists and the like
-        raise ValidationError(f"{where}: field {name!r} is not an array ({exc})") from None
-    if not (np.issubdtype(array.dtype, np.floating) or np.issubdtype(array.dtype, np.integer)):
-        raise ValidationError(f"{where}: field {name!r} must be numeric; got dtype {array.dtype}")
-    array = array.astype(np.float64, copy=False)
-    if array.ndim != 2 or (width is not None and array.shape[1] != width):
-        expected = f"(T, {width})" if width is not None else "(T, S)"
-        raise ValidationError(f"{where}: field {name!r} must have shape {expected}; got {array.shape}")
-    if not np.all(np.isfinite(array)):
-        bad = int(np.argwhere(~np.isfinite(array))[0][0])
-        raise ValidationError(f"{where}: field {name!r} has NaN/inf values (first at step {bad})")
-    return array
-
-
-# --------------------------------------------------------------------------------------------
-# File-level metadata
-# --------------------------------------------------------------------------------------------
-
-
-@dataclass
-class DemoFileMeta:
-    """The ``data`` group's attributes of a demo file."""
-
-    language: str  #: problem_info["language_instruction"]
-    suite: str
-    task_name: str
-    bddl_file_name: str = ""
-    bddl_file_content: str = ""
-    problem_name: str = ""
-    domain_name: str = "robosuite"
-    env_name: str = ""
-    env_args: dict[str, Any] = field(default_factory=dict)
-    #: Our generation settings (seed, DART noise, jitter, ...): resume refuses to mix different ones.
-    generation: dict[str, Any] = field(default_factory=dict)
-    #: True if the file carries our ``rwla_format`` attribute (False: an official LIBERO file).
-    ours: bool = True
-
-
-def default_meta(demos: list[Demo], **overrides: Any) -> DemoFileMeta:
-    """File metadata taken from the demos themselves (all must be of one task)."""
-    if not demos:
-        raise ValidationError("cannot derive file metadata from an empty list of demos")
-    first = demos[0]
-    return DemoFileMeta(language=first.language, suite=first.suite, task_name=first.task_name, **overrides)
 
 
 # --------------------------------------------------------------------------------------------
@@ -265,8 +92,6 @@ def merge_demo_files(sources: list[tuple[str | os.PathLike, str]], path: str | o
     """Write the demos ``(file, key)`` of ``sources``, in that order, as ``demo_0..`` of a new file
     at ``path`` (atomic, like ``write_demo_file``).  Groups are copied as stored (compressed
     chunks, attributes), so no demo is decoded or held in memory."""
-    import h5py
-
     path = Path(path)
     if not sources:
         raise ValidationError(f"{path}: refusing to write a demo file with no demos")
@@ -289,8 +114,6 @@ def merge_demo_files(sources: list[tuple[str | os.PathLike, str]], path: str | o
 def _atomic_h5(path: Path) -> Iterator[Any]:
     """An h5py file open for writing under a temp name next to ``path``; renamed onto ``path`` only
     after it was closed and fsynced, deleted if anything fails."""
-    import h5py
-
     path.parent.mkdir(parents=True, exist_ok=True)
     fd, tmp_name = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
     os.close(fd)
@@ -355,12 +178,12 @@ def _write_demo_group(group, demo: Demo, compression: str | None) -> None:
     last_step = np.zeros(n_steps, dtype=np.uint8)
     last_step[-1] = 1
     obs = group.create_group("obs")
-    for name in _IMAGE_FIELDS:
+    for name in IMAGE_FIELDS:
         images = getattr(demo, name)
         obs.create_dataset(
             name, data=images, compression=compression, chunks=(1, *images.shape[1:]), fletcher32=True
         )
-    for name in _LOW_DIM_WIDTHS:
+    for name in LOW_DIM_WIDTHS:
         obs.create_dataset(name, data=getattr(demo, name), fletcher32=True)
     obs.create_dataset("ee_states", data=demo.ee_states, fletcher32=True)
     group.create_dataset("actions", data=demo.actions, fletcher32=True)
@@ -385,18 +208,6 @@ def _write_demo_group(group, demo: Demo, compression: str | None) -> None:
 # --------------------------------------------------------------------------------------------
 # Reading (ours and official LIBERO files)
 # --------------------------------------------------------------------------------------------
-
-
-@dataclass(frozen=True)
-class DemoIndexEntry:
-    """A demo's attributes only (no arrays): what resuming needs to know about a file."""
-
-    key: str
-    num_samples: int
-    init_state_index: int | None
-    expert_seed: int | None
-    #: the DART noise this demo was recorded with (None: not recorded, e.g. an official LIBERO file)
-    dart_noise_std: float | None = None
 
 
 @contextlib.contextmanager
@@ -538,7 +349,7 @@ class DemoFileReader:
         def optional(name: str) -> np.ndarray | None:
             return dataset(name) if name in group else None
 
-        obs = {name: dataset(f"obs/{name}") for name in (*_IMAGE_FIELDS, "joint_states", "gripper_states")}
+        obs = {name: dataset(f"obs/{name}") for name in (*IMAGE_FIELDS, "joint_states", "gripper_states")}
         for name, columns in (("ee_pos", slice(0, 3)), ("ee_ori", slice(3, 6))):
             value = optional(f"obs/{name}")
             if value is None:
@@ -601,8 +412,6 @@ def read_demo_index(path: str | os.PathLike) -> list[DemoIndexEntry]:
 
 
 def _open_h5(path: Path):
-    import h5py
-
     if not path.exists():
         raise DemoFileError(f"{path}: demo file does not exist")
     if not path.is_file():
@@ -670,8 +479,6 @@ def _task_name_from_paths(path: Path, bddl_file_name: str) -> str:
 def _suite_from_paths(task_name: str, bddl_file_name: str) -> str:
     """An official file's suite: the BDDL file's folder (``bddl_files/libero_object/x.bddl``), with
     the libero_90 tasks of this project's ``libero_different_scenes`` suite mapped to it."""
-    from pipeline.sim.suites import DIFFERENT_SCENES, DIFFERENT_SCENES_TASKS
-
     folder = Path(bddl_file_name).parent.name if bddl_file_name else ""
     if task_name in DIFFERENT_SCENES_TASKS and folder in ("", "libero_90"):
         return DIFFERENT_SCENES

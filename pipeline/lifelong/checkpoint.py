@@ -9,6 +9,7 @@ and renamed, so a killed writer never leaves a truncated checkpoint under the fi
 
 from __future__ import annotations
 
+import dataclasses
 import hashlib
 import json
 import os
@@ -17,8 +18,10 @@ from typing import Any
 
 import torch
 
-from pipeline.core.config import PolicyConfig
+from models.policy import BCTransformerPolicy
+from pipeline.core.config import PolicyConfig, TrainConfig
 from pipeline.core.errors import CheckpointError
+from pipeline.lifelong.algos import ALGORITHMS
 
 FORMAT = "rwla-policy/1"
 
@@ -36,8 +39,6 @@ PREDATING_POLICY_VALUES: dict[str, Any] = {"input_normalization": "none"}
 def _with_policy_defaults(arch: dict[str, Any]) -> dict[str, Any]:
     """Fill PolicyConfig fields a checkpoint predates with the value it was made with: the
     default, or ``PREDATING_POLICY_VALUES`` where the default changed since."""
-    import dataclasses
-
     if "policy" not in arch:
         return arch
     defaults = {f.name: getattr(PolicyConfig(), f.name) for f in dataclasses.fields(PolicyConfig)}
@@ -96,8 +97,6 @@ def load_policy_state(policy: torch.nn.Module, payload: dict[str, Any], source: 
 
 
 def build_policy(architecture: dict[str, Any]) -> torch.nn.Module:
-    from models.policy import BCTransformerPolicy  # models depends on pipeline, not the reverse
-
     if architecture.get("class") != BCTransformerPolicy.__name__:
         raise CheckpointError(f"unknown policy class {architecture.get('class')!r} in checkpoint")
     policy_fields = dict(_with_policy_defaults(architecture)["policy"])
@@ -132,9 +131,6 @@ def load_policy(
     load_policy_state(policy, payload, source=f"checkpoint {path}")
     meta = {k: v for k, v in payload.items() if k != "policy_state"}
     if stage is not None and payload.get("algorithm") and payload.get("algorithm_state") is not None:
-        from pipeline.lifelong.algos import ALGORITHMS
-        from pipeline.core.config import TrainConfig
-
         algo_cls = ALGORITHMS.get(payload["algorithm"])
         if algo_cls.needs_task_id_at_eval:
             algo = algo_cls(policy, TrainConfig())

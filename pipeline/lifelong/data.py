@@ -4,7 +4,7 @@ A window is the ``history`` consecutive frames of one demo that end at a given f
 would reach before the demo's first frame are padded at the front: the padded slots point at the
 demo's first frame (any real row would do) and are flagged in ``pad_mask`` so that the policy never
 attends to them and the loss ignores them.  ``PolicyRunner`` builds its inference window with the
-same ``window_offsets`` function, so training and inference pad identically.
+same ``models.inputs.window_offsets`` function, so training and inference pad identically.
 
 Everything is index arithmetic on whole arrays: the dataset keeps one ``(N, D)`` tensor per field and
 an ``(N, history)`` row-index array; a batch is a single gather.  No Python loop runs per sample.
@@ -18,17 +18,16 @@ import numpy as np
 import torch
 from torch import Tensor
 
+from models.inputs import PROPRIO_FIELD_DIMS, proprio_vector, window_offsets
 from pipeline.core.config import DEFAULT_PROPRIO_KEYS
 from pipeline.core.errors import ValidationError
-
-#: Dimensions of the FrameArrays fields that may make up the proprio input.
-PROPRIO_FIELD_DIMS: dict[str, int] = {"joint_states": 7, "gripper_states": 2, "ee_pos": 3, "ee_ori": 3}
+from store.types import FrameArrays
 
 Batch = dict[str, Tensor]
 
 
 class FrameArraysLike(Protocol):
-    """The fields of ``store.memory.FrameArrays`` this module reads (rows sorted by demo, frame)."""
+    """The fields of ``store.types.FrameArrays`` this module reads (rows sorted by demo, frame)."""
 
     demo_id: np.ndarray
     frame_index: np.ndarray
@@ -41,47 +40,6 @@ class FrameArraysLike(Protocol):
     ee_ori: np.ndarray
     actions: np.ndarray
     language: Mapping[str, np.ndarray]
-
-
-def proprio_dim(keys: Sequence[str]) -> int:
-    unknown = [k for k in keys if k not in PROPRIO_FIELD_DIMS]
-    if unknown:
-        raise ValidationError(f"unknown proprio key(s) {unknown}; known: {sorted(PROPRIO_FIELD_DIMS)}")
-    return sum(PROPRIO_FIELD_DIMS[k] for k in keys)
-
-
-def proprio_vector(fields: Mapping[str, Any], keys: Sequence[str]) -> np.ndarray:
-    """Concatenate the proprio fields ``keys`` (each ``(..., d)``) along the last axis as float32."""
-    parts = []
-    for key in keys:
-        if key not in fields or fields[key] is None:
-            raise ValidationError(f"proprio key {key!r} is missing (configured proprio keys: {list(keys)})")
-        value = np.asarray(fields[key], dtype=np.float32)
-        if value.shape[-1] != PROPRIO_FIELD_DIMS[key]:
-            raise ValidationError(
-                f"proprio field {key!r} has last dimension {value.shape[-1]}, expected {PROPRIO_FIELD_DIMS[key]}"
-            )
-        parts.append(value)
-    return np.concatenate(parts, axis=-1)
-
-
-def window_offsets(frame_index: np.ndarray, history: int) -> tuple[np.ndarray, np.ndarray]:
-    """Row offsets and padding of the window ending at each frame.
-
-    For a frame at position ``f`` of its demo, slot ``j`` of its window (``j = 0 .. history-1``,
-    the last slot being the frame itself) is the frame ``f - (history - 1) + j``.  Slots before the
-    demo's start are padding; their offset points at the demo's first frame (``-f``).
-
-    Returns ``offsets (N, history)`` (add to the frame's row to get the slot's row) and
-    ``pad (N, history)`` (True = padding).
-    """
-    if history < 1:
-        raise ValidationError(f"history must be >= 1, got {history}")
-    f = np.asarray(frame_index, dtype=np.int64)[:, None]
-    rel = np.arange(-(history - 1), 1, dtype=np.int64)[None, :]
-    pad = f + rel < 0
-    offsets = np.where(pad, -f, rel)
-    return offsets, pad
 
 
 def _check_sorted_contiguous(demo_id: np.ndarray, frame_index: np.ndarray) -> None:
@@ -314,13 +272,11 @@ def synthetic_frame_arrays(
     language_dim: int = 384,
     demo_prefix: str = "demo",
 ):
-    """``store.memory.FrameArrays`` of random embeddings whose actions are a fixed smooth function of
+    """``store.types.FrameArrays`` of random embeddings whose actions are a fixed smooth function of
     them (so a policy can learn them): for tests and benchmarks that need no simulator.
 
     Actions are ``tanh`` of a random linear map of (agentview, proprio) plus the demo's language,
     so they vary across frames and demos."""
-    from store.memory import FrameArrays
-
     n = int(sum(lengths))
     demo_id = np.concatenate([[f"{demo_prefix}-{i:03d}"] * length for i, length in enumerate(lengths)]).astype(object)
     frame_index = np.concatenate([np.arange(length) for length in lengths]).astype(np.int64)

@@ -13,25 +13,27 @@ the stage by a seed, so that nothing downstream can rely on task order inside a 
 
 from __future__ import annotations
 
-import argparse
 import hashlib
 import os
 import shutil
 import time
-from collections.abc import Callable, Iterable, Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import TYPE_CHECKING, Any
+from typing import Any
 
 import numpy as np
 from tqdm.auto import tqdm
 
+from models.encoders import get_image_encoder, get_language_encoder
+from pipeline.core.config import RunConfig
 from pipeline.core.errors import EncoderMismatchError, IngestError, ValidationError, one_line
+from pipeline.demos.augment import augment_images
+from pipeline.demos.hdf5 import iter_demo_file
+from pipeline.language.paraphrase import demo_description, get_paraphraser
+from store.memory import MemoryStore
 from store.search import gt_task_label
-
-if TYPE_CHECKING:
-    from pipeline.core.config import RunConfig
-    from store.memory import EncodedDemo, MemoryStore  # noqa: F401
+from store.types import EncodedDemo, demo_id_from_hash
 
 #: An image augmentation: uint8 (N, H, W, 3) images and an rng -> augmented uint8 images.
 Augmenter = Callable[[np.ndarray, np.random.Generator], np.ndarray]
@@ -63,8 +65,6 @@ def _stable_seed(*parts: object) -> int:
 
 def default_augmenter() -> Augmenter:
     """``pipeline.demos.augment.augment_images``: translation + colour jitter, as the paper trains."""
-    from pipeline.demos.augment import augment_images
-
     return augment_images
 
 
@@ -80,11 +80,8 @@ def encode_demo(
     paraphraser: Any = "template",
     n_aug: int = 0,
     augmenter: Augmenter | None = None,
-) -> "EncodedDemo":
+) -> EncodedDemo:
     """One demo's embeddings and description, ready for ``MemoryStore.add_demo``."""
-    from pipeline.language.paraphrase import demo_description
-    from store.memory import EncodedDemo
-
     description = demo_description(demo.language, content_hash, seed, paraphraser)
     agentview = image_encoder.encode(demo.agentview_rgb)
     eye_in_hand = image_encoder.encode(demo.eye_in_hand_rgb)
@@ -147,7 +144,7 @@ class IngestReport:
                 f"write {self.write_seconds:.1f} s)")
 
 
-def _check_encoders_against_store(store: "MemoryStore", image_encoder: Any, language_encoder: Any) -> None:
+def _check_encoders_against_store(store: MemoryStore, image_encoder: Any, language_encoder: Any) -> None:
     store.check_encoders(image_encoder.encoder_id, language_encoder.encoder_id)
     dims = store.dims()
     if dims is not None:
@@ -164,8 +161,6 @@ def _check_encoders_against_store(store: "MemoryStore", image_encoder: Any, lang
 
 
 def _iter_demos(path: str):
-    from pipeline.demos.hdf5 import iter_demo_file
-
     return iter_demo_file(path)
 
 
@@ -180,7 +175,7 @@ def validate_demo_files(paths: Sequence[str | os.PathLike]) -> dict[str, int]:
 
 def ingest_demo_files(
     paths: Sequence[str | os.PathLike],
-    store: "MemoryStore",
+    store: MemoryStore,
     image_encoder: Any,
     language_encoder: Any,
     *,
@@ -220,7 +215,7 @@ def ingest_demo_files(
     total = sum(counts[str(path)] for path in paths)
     present = store.content_hashes()
     bar = tqdm(total=total, desc=f"ingest stage {stage}", unit="demo", disable=not progress)
-    pending: list["EncodedDemo"] = []
+    pending: list[EncodedDemo] = []
 
     def flush() -> None:
         t0 = time.perf_counter()
@@ -268,12 +263,10 @@ def ingest_demo_files(
 
 
 def _demo_id(content_hash: str) -> str:
-    from store.memory import demo_id_from_hash
-
     return demo_id_from_hash(content_hash)
 
 
-def arrival_stream(store: "MemoryStore", stage: int, seed: int) -> list[str]:
+def arrival_stream(store: MemoryStore, stage: int, seed: int) -> list[str]:
     """The demo ids of arrival ``stage`` in the order training sees them: shuffled by ``seed``.
 
     Depends only on the set of the stage's demo ids (sorted first) and the seed, never on task
@@ -284,23 +277,19 @@ def arrival_stream(store: "MemoryStore", stage: int, seed: int) -> list[str]:
     return [ids[i] for i in rng.permutation(len(ids))]
 
 
-def paraphraser_from_config(cfg: "RunConfig") -> Any:
+def paraphraser_from_config(cfg: RunConfig) -> Any:
     """The paraphrase provider the run's StoreConfig names."""
     name = cfg.store.paraphraser
     if name == "template":
         return "template"
-    from pipeline.language.paraphrase import get_paraphraser
-
     kwargs: dict[str, Any] = {"seed": cfg.store.description_seed}
     if cfg.store.paraphraser_model_dir:
         kwargs["model_dir"] = cfg.store.paraphraser_model_dir
     return get_paraphraser(name, **kwargs)
 
 
-def encoders_from_config(cfg: "RunConfig", image_encoder: Any = None, language_encoder: Any = None) -> tuple[Any, Any]:
+def encoders_from_config(cfg: RunConfig, image_encoder: Any = None, language_encoder: Any = None) -> tuple[Any, Any]:
     """The given encoders, or for each one not given the one the run's EncoderConfig names."""
-    from models.encoders import get_image_encoder, get_language_encoder
-
     if image_encoder is None:
         image_encoder = get_image_encoder(
             cfg.encoder.image_encoder, checkpoint=cfg.encoder.image_checkpoint,
@@ -314,18 +303,16 @@ def encoders_from_config(cfg: "RunConfig", image_encoder: Any = None, language_e
 
 def ingest_from_config(
     paths: Sequence[str | os.PathLike],
-    cfg: "RunConfig",
+    cfg: RunConfig,
     *,
     stage: int,
     progress: bool = True,
-    store: "MemoryStore | None" = None,
+    store: MemoryStore | None = None,
     image_encoder: Any = None,
     language_encoder: Any = None,
     validated: Mapping[str, int] | None = None,
 ) -> IngestReport:
     """``ingest_demo_files`` with the store, encoders and paraphraser of a RunConfig."""
-    from store.memory import MemoryStore
-
     if store is None:
         store = MemoryStore.from_config(cfg.store)
     image_encoder, language_encoder = encoders_from_config(cfg, image_encoder, language_encoder)
@@ -337,7 +324,7 @@ def ingest_from_config(
 def ingest_files_as_stages(
     paths: Sequence[str | os.PathLike],
     stages: Sequence[int],
-    cfg: "RunConfig",
+    cfg: RunConfig,
     *,
     progress: bool = True,
     image_encoder: Any = None,
@@ -353,8 +340,6 @@ def ingest_files_as_stages(
     The encoders (default: the config's) and the paraphraser are built once for all files, and
     each file is read once to validate and once to encode.
     """
-    from store.memory import MemoryStore
-
     if len(paths) != len(stages):
         raise ValidationError(f"{len(paths)} file(s) but {len(stages)} stage(s)")
     counts = validate_demo_files(paths)
@@ -379,44 +364,3 @@ def ingest_files_as_stages(
                 + "; whole write batches of the failing file stay committed and a re-run skips them"
             ) from err
     return reports
-
-
-# ---------------------------------------------------------------------------------------------
-# CLI: `lifelong ingest`
-# ---------------------------------------------------------------------------------------------
-
-
-def add_cli(subparsers: Any) -> argparse.ArgumentParser:
-    from pipeline.protocols import add_config_arguments, add_store_argument
-
-    parser = subparsers.add_parser(
-        "ingest",
-        help="encode demo HDF5 files into the LanceDB memory",
-        description="Encode demo HDF5 files (ours or official LIBERO ones) into the memory. Each file "
-        "is one arrival stage in the order given (or use --stage for all of them). Idempotent: demos "
-        "already stored (same content hash) are skipped.",
-    )
-    parser.add_argument("files", nargs="+", help="demo HDF5 files")
-    parser.add_argument("--stage", type=int, default=None,
-                        help="arrival stage of every file (default: file i is stage first_stage + i)")
-    parser.add_argument("--first-stage", type=int, default=0)
-    add_store_argument(parser)
-    add_config_arguments(parser)
-    parser.set_defaults(func=run_ingest_cli)
-    return parser
-
-
-def run_ingest_cli(args: argparse.Namespace) -> int:
-    from pipeline.protocols import config_from_args
-
-    cfg = config_from_args(args)
-    if args.store:
-        cfg.store.uri = args.store
-    stages = [args.stage if args.stage is not None else args.first_stage + i for i in range(len(args.files))]
-    for report in ingest_files_as_stages(args.files, stages, cfg):
-        print(report.summary())
-    from pipeline.cli.memory import format_stats
-    from store.memory import MemoryStore
-
-    print(format_stats(MemoryStore.from_config(cfg.store, create=False).stats()))
-    return 0

@@ -5,10 +5,10 @@ order) the algorithm trains on the stage's demos D_K (plus replay from M for ER/
 ``n_epochs``; every ``eval_every`` epochs an evaluator (if given) measures success on the tasks seen
 so far and the best version is kept; then ``n_memory_per_stage`` random demos of D_K join M.
 
-No training code path reads a task id.  Stage membership comes from the store, M from the store's
-``add_to_memory``.  Only *measurement* maps stage positions to the suite's tasks (``stage_tasks``),
-because the rollout evaluator has to know which task to run; and PackNet, the task-ID reference,
-evaluates each task with its stage's weights.
+No training code path reads a task id.  Stage membership comes from the store; the run owns M (the
+store's ``choose_memory`` draws a stage's demos, the run records them).  Only *measurement* maps
+stage positions to the suite's tasks (``stage_tasks``), because the rollout evaluator has to know
+which task to run; and PackNet, the task-ID reference, evaluates each task with its stage's weights.
 
 After every stage ``<run_dir>/checkpoints/stage_XX.pt`` (policy + algorithm state, for evaluation)
 and ``<run_dir>/checkpoints/resume.pt`` (everything needed to continue: optimizer state, memory
@@ -19,13 +19,12 @@ bit-identical weights.
 
 from __future__ import annotations
 
-import argparse
 import copy
 import json
 import logging
 import os
 import random
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Callable, Sequence
 
@@ -34,12 +33,14 @@ import torch
 from tqdm.auto import tqdm
 
 from models.policy import NORMALIZED_INPUTS, BCTransformerPolicy
-from pipeline.lifelong.algos import ALGORITHMS, Algorithm, make_algorithm
-from pipeline.lifelong.checkpoint import architecture_diff, load_checkpoint, load_policy, load_policy_state, save_checkpoint
+from pipeline.core.algorithm_config import upgrade_layout
 from pipeline.core.config import RunConfig, TrainConfig
-from pipeline.lifelong.data import WindowDataset
 from pipeline.core.errors import CheckpointError, StoreError
 from pipeline.core.provenance import write_provenance
+from pipeline.lifelong.algos import ALGORITHMS, Algorithm, make_algorithm
+from pipeline.lifelong.checkpoint import load_checkpoint, load_policy, load_policy_state, save_checkpoint
+from pipeline.lifelong.data import WindowDataset
+from pipeline.sim.suites import list_tasks
 
 #: One INFO line per epoch and per evaluation (``flows.common.forward_logs`` sends them to the
 #: Prefect run's log, where no progress bar shows).
@@ -87,8 +88,6 @@ def stage_tasks(cfg: RunConfig, n_stages: int) -> list[int]:
     if cfg.tasks is not None:
         order = list(cfg.tasks)
     else:
-        from pipeline.sim.suites import list_tasks
-
         order = [t.index for t in list_tasks(cfg.suite)]
     if len(order) < n_stages:
         raise StoreError(
@@ -118,8 +117,9 @@ def comparable_config(cfg: RunConfig) -> dict[str, Any]:
 
 def _without_execution_fields(data: dict[str, Any]) -> dict[str, Any]:
     """A copy of a config dict without paths and ``EXECUTION_FIELDS`` (also applied to the config
-    a checkpoint recorded, which older versions wrote with them)."""
-    data = {k: dict(v) if isinstance(v, dict) else v for k, v in data.items()}
+    a checkpoint recorded, which older versions wrote with them, and in the flat layout before the
+    per-algorithm sections: ``upgrade_layout``)."""
+    data = {k: dict(v) if isinstance(v, dict) else v for k, v in upgrade_layout(data).items()}
     data.pop("run_dir", None)
     data.get("store", {}).pop("uri", None)
     for section, name in EXECUTION_FIELDS:
@@ -277,7 +277,8 @@ def run_lifelong(
             # The first stage's frames fix the input standardisation for the whole run (a
             # lifelong learner cannot see later stages); a resumed run reloads it with the weights.
             policy.fit_input_normalization({name: getattr(dataset, name) for name in NORMALIZED_INPUTS})
-            algorithm = make_algorithm(cfg.train.algorithm, policy, cfg.train)
+            algorithm = make_algorithm(cfg.train.algorithm, policy, cfg.train,
+                                       cfg.algorithm_config(cfg.train.algorithm))
             if state is not None:
                 load_policy_state(policy, state, source=f"checkpoint {resume_path}")
                 algorithm.load_state_dict(state["algorithm_state"])
@@ -319,7 +320,7 @@ def run_lifelong(
 
         for s in groups[position]:
             stage_ids = store.demo_ids(stage=s)
-            chosen = store.add_to_memory(stage_ids, cfg.store.n_memory_per_stage, seed=int(rng.integers(2**31)))
+            chosen = store.choose_memory(stage_ids, cfg.store.n_memory_per_stage, seed=int(rng.integers(2**31)))
             memory_ids += [d for d in chosen if d not in memory_ids]
 
         lifelong_state = {
@@ -411,82 +412,3 @@ def _check_resumable(state: dict[str, Any], cfg: RunConfig, stages: list[int], p
         raise CheckpointError(
             f"{path} was trained on arrival stages {state['lifelong']['stages']}, the store now has {stages}"
         )
-
-
-# ------------------------------------------------------------------------------------------------
-# CLI: ``lifelong train``
-# ------------------------------------------------------------------------------------------------
-
-
-def add_cli(subparsers) -> argparse.ArgumentParser:
-    """``lifelong train``: the lifelong phase for one suite / algorithm / seed."""
-    from pipeline.protocols import add_config_arguments, add_store_argument
-
-    parser = subparsers.add_parser(
-        "train",
-        help="lifelong training over the memory's arrival stages (resumable)",
-        description=run_lifelong.__doc__,
-    )
-    add_config_arguments(parser)
-    parser.add_argument("--algorithm", choices=ALGORITHMS.names(), default=None, help="default: the config's")
-    parser.add_argument("--seed", type=int, default=None)
-    parser.add_argument("--run-dir", default=None, help="default: the config's run_dir")
-    add_store_argument(parser)
-    parser.add_argument("--evaluate", action="store_true", help="evaluate success with real rollouts during training")
-    parser.add_argument("--workers", type=int, default=0, help="rollout worker processes (0 = one per core)")
-    parser.add_argument("--episode-cache", default=None, metavar="DIR",
-                        help="keep evaluation episodes in DIR (a review's <run_dir>/review/episodes reuses them)")
-    parser.add_argument("--evaluate-stages", action="store_true",
-                        help="after training, evaluate every saved stage checkpoint on the tasks seen by then "
-                             "(the success matrix, without pausing training for rollouts)")
-    parser.add_argument("--no-resume", action="store_true", help="start fresh even if run_dir has a checkpoint")
-    parser.add_argument("--no-progress", action="store_true")
-    parser.set_defaults(func=run_train_cli)
-    return parser
-
-
-def train_config_from_args(args: argparse.Namespace) -> RunConfig:
-    from pipeline.protocols import config_from_args
-
-    cfg = config_from_args(args)
-    if args.algorithm is not None:
-        cfg.train.algorithm = args.algorithm
-    if args.seed is not None:
-        cfg.seed = args.seed
-    if args.run_dir is not None:
-        cfg.run_dir = args.run_dir
-    if args.store is not None:
-        cfg.store.uri = args.store
-    return cfg
-
-
-def run_train_cli(args: argparse.Namespace) -> int:
-    from store.memory import MemoryStore
-
-    cfg = train_config_from_args(args)
-    store = MemoryStore.open(cfg.store.uri, dtype=cfg.store.dtype, create=False)
-    evaluator = None
-    if args.evaluate or args.evaluate_stages:
-        from pipeline.lifelong.rollout import EpisodeCache, make_evaluator
-
-        cache = EpisodeCache(args.episode_cache) if args.episode_cache else None
-        evaluator = make_evaluator(cfg, n_workers=args.workers, image_encoder_id=store.image_encoder_id,
-                                   progress=not args.no_progress, cache=cache)
-    try:
-        result = run_lifelong(cfg, store, evaluator=evaluator if args.evaluate else None,
-                              progress=not args.no_progress, resume=not args.no_resume)
-        if args.evaluate_stages:
-            assert evaluator is not None
-            result.success_matrix = success_matrix_array(evaluate_stage_checkpoints(result.run_dir, evaluator))
-    finally:
-        if evaluator is not None:
-            evaluator.close()
-    print(f"final checkpoint: {result.final_checkpoint}")
-    if result.success_matrix is not None:
-        print("success matrix (rows: after stage, cols: stage tasks " + str(result.stage_tasks) + "):")
-        for row in result.success_matrix:
-            print("  " + " ".join("  -  " if np.isnan(v) else f"{v:5.2f}" for v in row))
-    last = result.loss_curve[-1] if result.loss_curve else None
-    if last:
-        print(f"last epoch loss: {last['loss']:.4f} (stage {last['stage']}, epoch {last['epoch']})")
-    return 0

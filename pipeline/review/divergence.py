@@ -37,7 +37,7 @@ import numpy as np
 
 from pipeline.core.errors import ValidationError
 from pipeline.sim.experts.goals import describe_target, goal_of
-from pipeline.sim.experts.primitives import body_pos, robot_state
+from pipeline.sim.experts.scene import body_pos, robot_state
 from pipeline.review.weighting import separation_segment
 
 #: Default distance (metres) beyond which a rollout frame no longer "follows" a demo frame: a few

@@ -24,6 +24,8 @@ from __future__ import annotations
 
 import copy
 import math
+import tempfile
+import time
 from typing import Sequence
 
 import numpy as np
@@ -32,6 +34,13 @@ from torch import Tensor, nn
 
 from pipeline.core.config import RunConfig
 from pipeline.core.errors import ValidationError
+from pipeline.lifelong.checkpoint import param_digest
+from pipeline.lifelong.data import WindowDataset
+from pipeline.lifelong.episode import PolicySource, load_policy_source, save_policy_module, worker_meta
+from pipeline.lifelong.rollout import RolloutPool, run_episodes, success_rate
+from pipeline.lifelong.train import train_epochs
+from pipeline.review.adapt import scenario_seed
+from pipeline.review.results import ReviewResult, default_settings, make_scenario
 
 #: The policy's input projection MLPs (names of BCTransformerPolicy attributes).
 INPUT_PROJECTIONS: tuple[str, ...] = ("agentview_mlp", "eye_in_hand_mlp", "language_mlp", "proprio_mlp")
@@ -170,9 +179,6 @@ def lora_finetune(pretrained: nn.Module, frames, cfg: RunConfig, seed: int, prog
 
     Returns ``(merged tuned policy, epoch losses)``; ``pretrained`` is left untouched.
     """
-    from pipeline.lifelong.data import WindowDataset
-    from pipeline.lifelong.train import train_epochs
-
     r = cfg.review
     tuned = apply_lora(pretrained, r.lora_rank, r.lora_alpha, seed=seed)
     torch.manual_seed(seed)
@@ -186,16 +192,10 @@ def lora_reference(pretrained_checkpoint: str, store, suite: str, task: int, cfg
                    progress: bool = True):  # fmt: skip
     """LoRA-FT on one target task, then ``n_test_episodes`` on the scenario's test init states.
 
-    Returns a ``pipeline.review.review.ReviewResult`` with method "LoRA-FT" (no retrieval, no weighting),
-    so the report tabulates it next to the review variants.
+    Returns a ``pipeline.review.results.ReviewResult`` with method "LoRA-FT" (no retrieval, no
+    weighting), so the report tabulates it next to the review variants; labelled against
+    ``cfg.review`` like a review variant (its epochs are ``lora_epochs``).
     """
-    import tempfile
-    import time
-
-    from pipeline.review.review import ReviewResult, make_scenario, param_digest, scenario_seed
-    from pipeline.lifelong.rollout import PolicySource, RolloutPool, load_policy_source, run_episodes, save_policy_module
-    from pipeline.lifelong.rollout import success_rate, worker_meta
-
     scenario = make_scenario(suite, task, cfg)
     source = PolicySource.from_path(pretrained_checkpoint)
     pretrained, meta = load_policy_source(source)
@@ -218,13 +218,15 @@ def lora_reference(pretrained_checkpoint: str, store, suite: str, task: int, cfg
         if own:
             pool.close()
     nan = float("nan")
+    settings = dict(weighting="lora", adapt_epochs=cfg.review.lora_epochs, low_frac=cfg.review.low_frac,
+                    high_frac=cfg.review.high_frac, pad=cfg.review.pad, band_reference="max")  # fmt: skip
     return ReviewResult(
         method="LoRA-FT", base_method=str(meta.get("algorithm") or "multitask").upper(), seed=cfg.seed, suite=suite,
-        task=scenario.task, task_name=scenario.task_name, description=scenario.description, weighting="lora",
-        adapt_epochs=cfg.review.lora_epochs, low_frac=cfg.review.low_frac, high_frac=cfg.review.high_frac,
-        pad=cfg.review.pad, review_init_states=[], review_successes=[], retrieved_ids=[], retrieved_distances=[],
+        task=scenario.task, task_name=scenario.task_name, description=scenario.description, **settings,
+        review_init_states=[], review_successes=[], retrieved_ids=[], retrieved_distances=[],
         retrieval_accuracy=nan, n_failed_used=0, n_no_band=0, test_init_states=list(scenario.test_init_states),
         adapted_successes=[e.success for e in tests], base_successes=None, adapted_asr=success_rate(tests),
         base_asr=None, start_digest=param_digest(pretrained), adapt_losses=losses,
         wall_s={"adaptation": t1 - t0, "adapted_tests": time.perf_counter() - t1},
+        default_settings=default_settings(settings, cfg.review),
     )  # fmt: skip

@@ -1,7 +1,10 @@
 """The reviewed run's memory M and what the review reads from it: retrieval, held-out demos.
 
-The run owns M (its ``resume.pt`` records ``memory_ids``); these functions read the run's state and
-ask the store for demos by id.
+The run owns M: its ``resume.pt`` records ``memory_ids`` (``run_memory_ids``); the store records
+no M (several runs share one store with different Ms).  Every read of M here takes those ids and
+refuses without them (``require_memory_ids``): a review of a policy that comes without its
+lifelong run (a policy module, a checkpoint without ``resume.pt`` beside it) must be given them.
+The store is never modified.
 """
 
 from __future__ import annotations
@@ -15,7 +18,7 @@ import numpy as np
 from pipeline.core.config import ReviewConfig
 from pipeline.core.errors import StoreError
 from pipeline.lifelong.checkpoint import load_checkpoint
-from store.search import brute_force_top_k, scale_aware_weights
+from store.search import scale_aware_weights
 
 
 def run_optimizer_state(checkpoint: str | os.PathLike) -> dict[str, Any] | None:
@@ -26,7 +29,16 @@ def run_optimizer_state(checkpoint: str | os.PathLike) -> dict[str, Any] | None:
 
 def run_memory_ids(checkpoint: str | os.PathLike) -> list[str] | None:
     """The memory M of the lifelong run that wrote ``checkpoint`` (its ``resume.pt``), if recorded."""
-    resume = Path(checkpoint).parent / "resume.pt"
+    return _recorded_memory_ids(Path(checkpoint).parent / "resume.pt")
+
+
+def memory_ids_of_run(run_dir: str | os.PathLike) -> list[str] | None:
+    """The memory M the lifelong run in ``run_dir`` recorded (``<run_dir>/checkpoints/resume.pt``):
+    for a checkpoint that was copied away from its run (a deployed policy), given its run."""
+    return _recorded_memory_ids(Path(run_dir) / "checkpoints" / "resume.pt")
+
+
+def _recorded_memory_ids(resume: Path) -> list[str] | None:
     if not resume.is_file():
         return None
     state = load_checkpoint(resume).get("lifelong") or {}
@@ -34,26 +46,37 @@ def run_memory_ids(checkpoint: str | os.PathLike) -> list[str] | None:
     return sorted(str(d) for d in ids) if ids is not None else None
 
 
+def require_memory_ids(memory_ids: Sequence[str] | None, what: str) -> list[str]:
+    """The run's M as sorted unique ids; a one-line ``StoreError`` saying what to pass when there is none."""
+    if memory_ids is None:
+        raise StoreError(f"{what}: no memory M to review with: the reviewed policy comes without its lifelong run "
+                         "(no resume.pt beside the checkpoint); pass memory_ids= the run's M (its resume.pt's "
+                         "lifelong.memory_ids, e.g. run_memory_ids(<a checkpoint of that run>))")
+    return sorted({str(d) for d in memory_ids})
+
+
 def check_memory_not_empty(store, memory_ids: Sequence[str] | None, what: str) -> None:
-    """Refuse a review whose memory M (the run's ``memory_ids``, else the store's flags) is empty,
-    before any rollout is spent on it."""
-    size = len(set(memory_ids)) if memory_ids is not None else store.memory_size()
-    if size == 0:
+    """Refuse a review without the run's memory M, with an empty one or with one the store does not
+    hold, before any rollout is spent on it."""
+    ids = require_memory_ids(memory_ids, what)
+    if not ids:
         raise StoreError(f"{what}: the memory M to retrieve from is empty (store {getattr(store, 'uri', '?')!r}); "
                          "train a lifelong run on the store first")
+    stored = set(store.demo_ids())
+    missing = [d for d in ids if d not in stored]
+    if missing:
+        raise StoreError(f"{what}: the reviewed run's memory M names demos not in the store "
+                         f"{getattr(store, 'uri', '?')!r}{' (the store is empty)' if not stored else ''}: {missing[:5]}")
 
 
 def memory_keys(store, memory_ids: Sequence[str] | None) -> tuple[list[str], np.ndarray, np.ndarray]:
-    """(demo ids, scene keys, language embeddings) of the memory M (the run's, else the store's flags)."""
-    frame = store.demos_frame(columns=["demo_id", "scene_key", "language_emb", "in_memory"])
-    if memory_ids is None:
-        frame = frame[frame["in_memory"]]
-    else:
-        wanted = set(memory_ids)
-        frame = frame[frame["demo_id"].isin(wanted)]
-        missing = sorted(wanted - set(frame["demo_id"]))
-        if missing:
-            raise StoreError(f"the reviewed run's memory M names demos not in the store: {missing[:5]}")
+    """(demo ids, scene keys, language embeddings) of the run's memory M, sorted by demo id."""
+    wanted = set(require_memory_ids(memory_ids, "the memory's retrieval keys"))
+    frame = store.demos_frame(columns=["demo_id", "scene_key", "language_emb"])
+    frame = frame[frame["demo_id"].isin(wanted)]
+    missing = sorted(wanted - set(frame["demo_id"]))
+    if missing:
+        raise StoreError(f"the reviewed run's memory M names demos not in the store: {missing[:5]}")
     scene_keys = np.stack(frame["scene_key"].to_numpy()).astype(np.float32)
     lang_embs = np.stack(frame["language_emb"].to_numpy()).astype(np.float32)
     return list(frame["demo_id"]), scene_keys, lang_embs
@@ -73,28 +96,21 @@ def retrieval_alphas(store, memory_ids: Sequence[str] | None, suite: str, review
 
 def retrieve_from_memory(store, memory_ids: Sequence[str] | None, scene_emb: np.ndarray, lang_emb: np.ndarray,
                          k: int, alpha_v: float, alpha_l: float) -> tuple[list[Any], str]:  # fmt: skip
-    """The k demos of the reviewed run's M with the smallest D_R, and which path found them.
+    """The k demos of the reviewed run's M with the smallest D_R, and the path that found them.
 
-    Several lifelong runs (seeds, algorithms) can share one store, and each flags its own M in the
-    ``in_memory`` column.  When the run's M (``memory_ids``, from its ``resume.pt``) equals the
-    store's flags, the store's LanceDB search answers (``"store"``); otherwise the exact numpy D_R
-    over the run's M does (``"run-memory"``: ``store.search.brute_force_top_k``, the
-    reference the store's search is tested to equal).  The store is never modified.
+    The store's LanceDB search answers, prefiltered to the run's M (``MemoryStore.retrieve(...,
+    among=memory_ids)``); the path is recorded as ``"store"``.
     """
-    if memory_ids is None or sorted(set(memory_ids)) == store.demo_ids(in_memory=True):
-        return store.retrieve(scene_emb, lang_emb, k=k, alpha_v=alpha_v, alpha_l=alpha_l), "store"
-    ids, scene_keys, lang_embs = memory_keys(store, memory_ids)
-    found = brute_force_top_k(ids, scene_keys, lang_embs, scene_emb, lang_emb, k, alpha_v, alpha_l)
-    return found, "run-memory"
+    ids = require_memory_ids(memory_ids, "retrieval")
+    return store.retrieve(scene_emb, lang_emb, k=k, alpha_v=alpha_v, alpha_l=alpha_l, among=ids), "store"
 
 
 def heldout_demo_ids(store, memory_ids: Sequence[str] | None, task_label: str) -> list[str]:
     """METRICS ONLY (reads the ground-truth task labels): the demos of ``task_label`` in the store
-    that are not in the memory M (the run's ``memory_ids``, else the store's flags), sorted.  The
-    lifelong run trained on them in their own stage, but retrieval can never return them, so they
-    show whether a local adaptation generalises beyond the demos it was tuned on."""
-    frame = store.demos_frame(columns=["demo_id", "in_memory"])
-    ids = list(frame["demo_id"])
-    in_memory = set(memory_ids) if memory_ids is not None else set(frame["demo_id"][frame["in_memory"]])
+    that are not in the run's memory M, sorted.  The lifelong run trained on them in their own
+    stage, but retrieval can never return them, so they show whether a local adaptation
+    generalises beyond the demos it was tuned on."""
+    memory = set(require_memory_ids(memory_ids, "the held-out demos"))
+    ids = list(store.demos_frame(columns=["demo_id"])["demo_id"])
     labels = store.gt_tasks_for_metrics(ids)
-    return sorted(d for d, label in zip(ids, labels) if label == task_label and d not in in_memory)
+    return sorted(d for d, label in zip(ids, labels) if label == task_label and d not in memory)

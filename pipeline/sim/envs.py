@@ -28,13 +28,14 @@ import contextlib
 import hashlib
 import io
 import logging
-import os
 import weakref
 from dataclasses import dataclass
 from typing import Any
 
+import mujoco
 import numpy as np
 
+from pipeline.core.errors import ValidationError
 from pipeline.sim.suites import TaskInfo, get_init_state, get_task
 
 #: Camera names of LIBERO's datasets, in the order (agentview, eye-in-hand).
@@ -54,10 +55,9 @@ class _DropRobosuiteNoise(logging.Filter):
 
 def _import_libero():
     """Import LIBERO's env classes with offscreen GL set and robosuite's import noise filtered."""
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
     logging.getLogger("robosuite_logs").addFilter(_DropRobosuiteNoise())
     with contextlib.redirect_stdout(io.StringIO()):
+        # local: LIBERO's env classes import robosuite (seconds), which only building an env needs
         from libero.libero.envs.env_wrapper import ControlEnv, OffScreenRenderEnv
     return ControlEnv, OffScreenRenderEnv
 
@@ -101,8 +101,6 @@ def to_upright(images: np.ndarray) -> np.ndarray:
     """(..., H, W, 3) raw env images -> upright (flipped along both image axes)."""
     images = np.asarray(images)
     if images.ndim < 3 or images.shape[-1] != 3:
-        from pipeline.core.errors import ValidationError
-
         raise ValidationError(f"to_upright expects (..., H, W, 3) images; got shape {images.shape}")
     return images[..., ::-1, ::-1, :]
 
@@ -208,8 +206,6 @@ class LiberoEnv:
 
     def _configure_renderer(self, msaa_samples: int | None, shadows: bool, reflections: bool) -> None:
         """``msaa_samples=None`` keeps the model's own setting (MuJoCo's default: 4 samples)."""
-        import mujoco
-
         ctx = self._render_context()
         ctx.gl_ctx.make_current()
         model = self.raw.env.sim.model._model
@@ -280,12 +276,8 @@ class LiberoEnv:
         self._check_open()
         action = np.asarray(action, dtype=np.float64).reshape(-1)
         if action.shape != (ACTION_DIM,):
-            from pipeline.core.errors import ValidationError
-
             raise ValidationError(f"{self.task.name}: action must have {ACTION_DIM} entries; got {action.shape}")
         if not np.all(np.isfinite(action)):
-            from pipeline.core.errors import ValidationError
-
             raise ValidationError(f"{self.task.name}: action has NaN/inf entries: {action}")
         self.raw.step(np.clip(action, -1.0, 1.0))
         return self._observe()
@@ -305,8 +297,6 @@ class LiberoEnv:
         state = np.asarray(state, dtype=np.float64)
         expected = self.raw.get_sim_state().shape
         if state.shape != expected:
-            from pipeline.core.errors import ValidationError
-
             raise ValidationError(
                 f"{self.task.suite}/{self.task.name}: sim state must have shape {expected}; got {state.shape}"
             )

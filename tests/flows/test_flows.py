@@ -46,7 +46,8 @@ def smoke_overrides(root: Path, **extra) -> dict:
 
 def synthetic_demo_files(root: Path) -> list[str]:
     """Two demos per task, with the tasks' real init states and instructions, 64x64 noise images."""
-    from pipeline.demos.hdf5 import Demo, write_demo_file
+    from pipeline.demos.hdf5 import write_demo_file
+    from pipeline.demos.types import Demo
     from pipeline.sim.suites import get_task, load_init_states
 
     paths = []
@@ -128,8 +129,8 @@ def test_lifelong_flow_ends_with_base_checkpoint_and_memory(trained):
     assert pointer["checkpoint"] == run["checkpoint"] and pointer["seed"] == 1
     stats = store_stats(overrides["store"]["uri"])
     assert stats["demos"] == 4 and stats["frames"] == 4 * FRAMES and stats["demos_per_stage"] == {0: 2, 1: 2}
-    # smoke keeps 2 demos per stage in M: every demo of these 2-demo stages
-    assert stats["memory_per_stage"] == {0: 2, 1: 2} and len(run["memory_ids"]) == 4
+    # smoke keeps 2 demos per stage in M: every demo of these 2-demo stages (the run records M)
+    assert len(set(run["memory_ids"])) == 4 and not {"memory", "memory_per_stage"} & set(stats)
     assert (Path(run["run_dir"]) / "loss_curve.png").is_file()
     assert artifacts_with_key_prefix("lifelong-libero-object-smoke-er-seed1%")
     assert artifacts_with_key_prefix("ingest-libero-object-smoke%")
@@ -146,7 +147,7 @@ def test_ingest_and_lifelong_twice_duplicate_nothing(trained):
     assert [r["demos_added"] for r in again["reports"]] == [0, 0]
     rerun = lifelong_flow(suite=SUITE, protocol="smoke", algorithm="er", overrides=overrides, demo_files=files)
     after = store_stats(overrides["store"]["uri"])
-    for key in ("demos", "frames", "frame_rows", "memory"):
+    for key in ("demos", "frames", "frame_rows"):
         assert after[key] == before[key], key
     assert rerun["runs"][0]["checkpoint_sha256"] == out["runs"][0]["checkpoint_sha256"]
 
@@ -162,7 +163,7 @@ def test_review_flow_writes_results_and_report(trained):
     report = Path(result["report_files"][0])
     assert report.name == "report.md" and "ER-RWLA" in report.read_text()
     assert artifacts_with_key_prefix("review-libero-object-smoke-seed1-report%")
-    # The scenario's phases reach the run log (pipeline.review.review's logger, forwarded by the task).
+    # The scenario's phases reach the run log (pipeline.review.run's logger, forwarded by the task).
     messages = run_log_messages()
     name = row["task_name"]
     for phase in ("review rollouts", "retrieved", "pairs without a band", "adapted 1 epochs", "adapted policy tests"):

@@ -21,7 +21,8 @@ from pathlib import Path
 import numpy as np
 
 from pipeline.core.config import PolicyConfig, RunConfig, TrainConfig
-from pipeline.demos.hdf5 import Demo, write_demo_file
+from pipeline.demos.hdf5 import write_demo_file
+from pipeline.demos.types import Demo
 
 REPO = Path(__file__).resolve().parents[2]
 SUITE = "libero_object"
@@ -164,7 +165,7 @@ VOLATILE_COLUMNS = ("write_id", "ingested_at", "source_file")
 def snapshot(store) -> dict:
     """Everything a store holds that must be equal between two correct ingests of the same input:
     the demos table (but when/where-written columns) and every committed frame, as numpy."""
-    frame = store.demos_frame([c for c in store._demos().schema.names if c not in VOLATILE_COLUMNS])
+    frame = store.demos_frame([c for c in store.tables.demos().schema.names if c not in VOLATILE_COLUMNS])
     ids = frame["demo_id"].tolist()
     frames = store.load_frames(ids)
     arrays = {name: getattr(frames, name) for name in (
@@ -194,10 +195,10 @@ def snapshot_differences(a: dict, b: dict) -> list[str]:
 
 def demo_counts(store) -> tuple[int, int, int]:
     """(demos rows, distinct content hashes, frame rows incl. invisible orphans)."""
-    if not store._has_tables():
+    if not store.tables.exist():
         return 0, 0, 0
-    hashes = store._demos().search().select(["content_hash"]).limit(None).to_arrow()["content_hash"].to_pylist()
-    return len(hashes), len(set(hashes)), store._frames().count_rows()
+    hashes = store.tables.demos().search().select(["content_hash"]).limit(None).to_arrow()["content_hash"].to_pylist()
+    return len(hashes), len(set(hashes)), store.tables.frames().count_rows()
 
 
 # --------------------------------------------------------------------------------------------
@@ -209,7 +210,8 @@ DIM = 16
 
 def synthetic_store(uri: Path, n_stages: int = 2, per_stage: int = 3, seed: int = 0):
     """A real LanceDB store of random embeddings (learnable actions), ``n_stages`` arrival stages."""
-    from store.memory import EncodedDemo, MemoryStore
+    from store.memory import MemoryStore
+    from store.types import EncodedDemo
 
     rng = np.random.default_rng(seed)
     store = MemoryStore.open(uri)

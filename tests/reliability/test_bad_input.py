@@ -18,7 +18,8 @@ from pipeline.demos.hdf5 import write_demo_file
 from pipeline.core.errors import (CheckpointError, DemoFileError, EncoderMismatchError, LifelongError, StoreError,
                              UnknownNameError, UnknownSuiteError, UnknownTaskError, ValidationError)
 from pipeline.lifelong.ingest import ingest_demo_files
-from store.memory import EncodedDemo, MemoryStore
+from store.memory import MemoryStore
+from store.types import EncodedDemo
 
 
 class Tally:
@@ -43,9 +44,9 @@ class Tally:
 
 def store_state(store: MemoryStore) -> tuple:
     """Row counts and table versions: any write changes at least the versions."""
-    if not store._has_tables():
+    if not store.tables.exist():
         return (0, 0, 0, None, None)
-    return (*demo_counts(store), store._demos().version, store._frames().version)
+    return (*demo_counts(store), store.tables.demos().version, store.tables.frames().version)
 
 
 class IdOnlyEncoder:

@@ -12,7 +12,8 @@ from drills import demo_counts, report, snapshot, snapshot_differences, write_de
 from pipeline.demos.hdf5 import read_demo_file
 from pipeline.core.errors import StoreError
 from pipeline.lifelong.ingest import demo_content_hash
-from store.memory import MemoryStore, demo_id_from_hash
+from store.memory import MemoryStore
+from store.types import demo_id_from_hash
 
 
 def concurrent_ingest_drill(tmp_path, worker, *, rounds: int, demos_per_file: int, seed: int) -> dict:
@@ -74,7 +75,7 @@ def readers_drill(tmp_path, worker, *, demos_per_file: int, n_files: int, seed: 
     exit_, _ = worker.run(uri, files[:1])  # a first stage, so that M is not empty
     assert exit_.exit == 0
     store = MemoryStore.open(uri, create=False)
-    store.add_to_memory(store.demo_ids(), n_per_stage=4, seed=0)
+    memory = store.choose_memory(store.demo_ids(), n_per_stage=4, seed=0)  # a run's M
     query = store.load_frames(store.demo_ids()[:1])
     scene, lang = query.agentview[0], next(iter(query.language.values()))
 
@@ -95,9 +96,9 @@ def readers_drill(tmp_path, worker, *, demos_per_file: int, n_files: int, seed: 
                     problems.append(f"{demo_id}: {rows.stop - rows.start} frames, length {lengths[demo_id]}")
             if set(frames.demo_slices()) != set(ids):
                 problems.append("load_frames returned other demos than asked")
-            hits = store.retrieve(scene, lang, k=3)
+            hits = store.retrieve(scene, lang, k=3, among=memory)
             counts["retrievals"] += 1
-            if not {h.demo_id for h in hits} <= set(store.demo_ids(in_memory=True)):
+            if not {h.demo_id for h in hits} <= set(memory):
                 problems.append("retrieval returned a demo outside M")
             table = store.sql(CONSISTENCY_SQL)
             bad = table[(table["n"] != table["length"]) | (table["last"] != table["length"] - 1)]

@@ -37,8 +37,7 @@ def determinism_drill(tmp_path, worker, *, demos_per_file: int, seed: int, algor
                      arrival_streams_equal=int(streams_equal), weights_differing=len(weight_diffs),
                      stage_checkpoint_differences=stage_ckpt_diffs,
                      loss_curves_equal=int(runs[0].loss_curve == runs[1].loss_curve),
-                     memory_equal=int(runs[0].memory_ids == runs[1].memory_ids and
-                                      store_a.demo_ids(in_memory=True) == store_b.demo_ids(in_memory=True)),
+                     memory_equal=int(runs[0].memory_ids == runs[1].memory_ids),
                      seconds=time.perf_counter() - start)
     assert not table_diffs and streams_equal, table_diffs
     assert not weight_diffs and stage_ckpt_diffs == 0, weight_diffs[:5]

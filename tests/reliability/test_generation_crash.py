@@ -17,7 +17,9 @@ import pytest
 
 from drills import REPO, SUITE, report
 from pipeline.core.config import RunConfig
-from pipeline.demos.record import demo_file_path, generate_demos, read_demo_file
+from pipeline.demos.generate import generate_demos
+from pipeline.demos.hdf5 import read_demo_file
+from pipeline.demos.outdir import demo_file_path
 from pipeline.sim.suites import get_task
 
 ARRAYS = ("agentview_rgb", "eye_in_hand_rgb", "joint_states", "gripper_states", "ee_pos", "ee_ori", "actions",
@@ -27,7 +29,7 @@ GENERATE = textwrap.dedent("""
     import sys
     sys.path.insert(0, {repo!r})
     from pipeline.core.config import RunConfig
-    from pipeline.demos.record import generate_demos
+    from pipeline.demos.generate import generate_demos
     if __name__ == "__main__":
         generate_demos({suite!r}, [0], RunConfig.from_json({cfg!r}), progress=False)
 """)

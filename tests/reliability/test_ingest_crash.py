@@ -12,7 +12,8 @@ import pytest
 from drills import demo_counts, report, snapshot, snapshot_differences, write_demo_files
 from pipeline.demos.hdf5 import read_demo_file
 from pipeline.lifelong.ingest import demo_content_hash
-from store.memory import MemoryStore, demo_id_from_hash
+from store.memory import MemoryStore
+from store.types import demo_id_from_hash
 
 
 def ingest_crash_drill(tmp_path, worker, *, kills: int, n_files: int, demos_per_file: int, seed: int,
@@ -39,7 +40,7 @@ def ingest_crash_drill(tmp_path, worker, *, kills: int, n_files: int, demos_per_
         if exit_.signal == 9:
             n_kills += 1
             store = MemoryStore.open(uri) if uri.exists() else None
-            committed = len(store.demo_ids()) if store is not None and store._has_tables() else 0
+            committed = len(store.demo_ids()) if store is not None and store.tables.exist() else 0
             mid_write += committed < len(wanted)
         else:
             assert exit_.exit == 0, f"ingest child failed after {n_kills} kills: {exit_.error or exit_}"

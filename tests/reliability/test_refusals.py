@@ -20,17 +20,18 @@ def files_under(path: Path) -> list[str]:
 
 
 def store_state(store: MemoryStore) -> tuple:
-    return (len(store), store._frames().count_rows(), store.memory_size(), store._demos().version,
-            store._frames().version)
+    return (len(store), store.tables.frames().count_rows(), store.tables.demos().version,
+            store.tables.frames().version)
 
 
 def refusal_drill(tmp_path: Path, monkeypatch) -> dict:
     from models.policy import BCTransformerPolicy
     from pipeline.lifelong.algos import ALGORITHMS
-    from pipeline.demos.record import generate_demos
+    from pipeline.demos.generate import generate_demos
     from pipeline.lifelong.loop import run_lifelong
     from pipeline.protocols import get_protocol
-    from pipeline.review.review import make_scenario, review_scenario
+    from pipeline.review.results import make_scenario
+    from pipeline.review.run import review_scenario, review_variants
     from pipeline.sim.suites import get_task
     from models.encoders import get_image_encoder
 
@@ -98,27 +99,30 @@ def refusal_drill(tmp_path: Path, monkeypatch) -> dict:
         expect("foreign or corrupt checkpoint", CheckpointError, match,
                lambda name=name: load_policy(alien / name), watch=[alien])
 
-    # An empty memory at review time: refused before any rollout is spent.
+    # No memory M, an empty one, or one the store does not hold at review time: refused before
+    # any rollout is spent.
     rollouts: list = []
 
     def no_rollouts(*args, **kwargs):
         rollouts.append(args)
         raise AssertionError("review started rollouts although the memory M is empty")
 
-    monkeypatch.setattr("pipeline.review.review.run_episodes", no_rollouts)
+    monkeypatch.setattr("pipeline.review.run.run_episodes", no_rollouts)
     review_cfg = tiny_config(tmp_path / "run")
     scenario = make_scenario(SUITE, 0, review_cfg)
-    store.clear_memory()
-    bare = tmp_path / "bare"  # a checkpoint without its run's resume.pt: the store's (empty) M is used
+    bare = tmp_path / "bare"  # a checkpoint without its run's resume.pt: no run, so no M
     bare.mkdir()
     (bare / "stage_01.pt").write_bytes(run.final_checkpoint.read_bytes())
-    expect("empty memory at review", StoreError, "empty",
+    expect("no memory at review", StoreError, "pass memory_ids=",
            lambda: review_scenario(str(bare / "stage_01.pt"), store, scenario, review_cfg, progress=False),
            watch=watch, state=st)
+    expect("empty memory at review", StoreError, "empty",
+           lambda: review_variants(str(bare / "stage_01.pt"), store, scenario, review_cfg, memory_ids=[],
+                                   progress=False), watch=watch, state=st)
     empty = MemoryStore.open(tmp_path / "empty-store")
     expect("empty memory at review", StoreError, "empty",
-           lambda: review_scenario(str(bare / "stage_01.pt"), empty, scenario, review_cfg, progress=False),
-           watch=watch)
+           lambda: review_variants(str(bare / "stage_01.pt"), empty, scenario, review_cfg, memory_ids=run.memory_ids,
+                                   progress=False), watch=watch)
     assert not rollouts
     figures = report("refusals", tried=tried, refused=refused, kinds=len(kinds), seconds=time.perf_counter() - start)
     for kind, n in kinds.items():

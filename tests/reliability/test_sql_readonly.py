@@ -20,7 +20,7 @@ def attacks(leak_dir) -> list[str]:
     writes = [
         "INSERT INTO demos SELECT * FROM demos", "insert into demos select * from demos",
         "InSeRt InTo frames SELECT * FROM frames", "INSERT OR REPLACE INTO demos SELECT * FROM demos",
-        "UPDATE demos SET in_memory = true", "update DEMOS set stage = 7 where true",
+        "UPDATE demos SET stage = 0", "update DEMOS set stage = 7 where true",
         "DELETE FROM frames", "delete from demos where stage = 0", "TRUNCATE demos",
         "DROP TABLE demos", "drop table if exists frames", "DROP VIEW demos",
         "CREATE TABLE x AS SELECT * FROM demos", "create view v as select 1", "CREATE MACRO m(a) AS a",
@@ -79,14 +79,13 @@ VALID = [
 
 
 def store_fingerprint(store) -> tuple:
-    return (len(store), store._frames().count_rows(), store._demos().version, store._frames().version,
-            tuple(store._table_names()), store.demos_frame(["demo_id", "stage", "in_memory"]).values.tolist().__repr__())
+    return (len(store), store.tables.frames().count_rows(), store.tables.demos().version, store.tables.frames().version,
+            tuple(store.tables.names()), store.demos_frame(["demo_id", "stage"]).values.tolist().__repr__())
 
 
 def sql_drill(tmp_path) -> dict:
     start = time.perf_counter()
     store = synthetic_store(tmp_path / "memory")
-    store.add_to_memory(store.demo_ids(stage=0), n_per_stage=2)
     leak_dir = tmp_path / "leaks"
     leak_dir.mkdir()
     before = store_fingerprint(store)

@@ -3,11 +3,13 @@
 After each stage the batch-level empirical Fisher (mean over the stage's batches of the squared
 loss gradient) is folded into the running Fisher, ``F <- gamma * F + F_new``, and the weights are
 anchored (theta*).  Later stages add ``lambda * sum F (theta - theta*)^2`` to the loss.
-Uses stage boundaries (when to compute the Fisher), not task ids.
+Uses stage boundaries (when to compute the Fisher), not task ids.  Its parameters (lambda, gamma)
+are ``EWCConfig``, the ``algorithms.ewc`` section of the run config.
 """
 
 from __future__ import annotations
 
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
@@ -15,8 +17,25 @@ import torch
 from torch import Tensor, nn
 from tqdm.auto import tqdm
 
+from pipeline.core.algorithm_config import AlgorithmConfig, register_algorithm_config
+from pipeline.core.errors import ValidationError
 from pipeline.lifelong.algos.base import ALGORITHMS, Algorithm
 from pipeline.lifelong.data import Batch, WindowDataset, epoch_batches
+
+
+@register_algorithm_config("ewc")
+@dataclass
+class EWCConfig(AlgorithmConfig):
+    #: Weight of the penalty ``sum F (theta - theta*)^2`` added to the NLL (LIBERO's EWC).
+    lambda_: float = 5e4
+    #: Decay of the running Fisher per stage: ``F <- gamma * F + F_new`` (online EWC).
+    gamma: float = 0.9
+
+    def validate(self) -> None:
+        if not self.lambda_ >= 0:
+            raise ValidationError(f"{self.field_name('lambda_')} must be >= 0; got {self.lambda_}")
+        if not 0.0 <= self.gamma <= 1.0:
+            raise ValidationError(f"{self.field_name('gamma')} must be in [0, 1]; got {self.gamma}")
 
 
 def ewc_penalty(named_params: dict[str, Tensor], anchor: dict[str, Tensor], fisher: dict[str, Tensor]) -> Tensor:
@@ -49,8 +68,11 @@ def empirical_fisher(
 
 @ALGORITHMS.register("ewc")
 class EWC(Algorithm):
-    def __init__(self, policy: nn.Module, cfg) -> None:
-        super().__init__(policy, cfg)
+    config_class = EWCConfig
+    params: EWCConfig
+
+    def __init__(self, policy: nn.Module, cfg, params: EWCConfig | dict | None = None) -> None:
+        super().__init__(policy, cfg, params)
         self.fisher: dict[str, Tensor] = {}
         self.anchor: dict[str, Tensor] = {}
 
@@ -59,13 +81,13 @@ class EWC(Algorithm):
 
     def backward(self, policy: nn.Module, batch: Batch, memory_batch: Batch | None) -> Tensor:
         nll = policy.loss(batch)
-        loss = nll + self.cfg.ewc_lambda * self.penalty() if self.fisher else nll
+        loss = nll + self.params.lambda_ * self.penalty() if self.fisher else nll
         loss.backward()
         return nll.detach()
 
     def end_stage(self, dataset: WindowDataset, rng: np.random.Generator, *, progress: bool = True) -> bool:
         new = empirical_fisher(self.policy, dataset, self.cfg.batch_size, rng, progress)
-        gamma = self.cfg.ewc_gamma
+        gamma = self.params.gamma
         self.fisher = {n: gamma * self.fisher[n] + f if n in self.fisher else f for n, f in new.items()}
         self.anchor = {n: p.detach().clone() for n, p in self.policy.named_parameters() if n in self.fisher}
         return False

@@ -1,9 +1,11 @@
 """PackNet (Mallya & Lazebnik 2018), as LIBERO implements it: the task-ID reference.
 
 Every Linear weight has an owner: the stage it belongs to, or -1 (free).  A stage trains only the
-free weights; afterwards ``packnet_prune_ratio`` (75%) of them, smallest magnitude first, are zeroed
-and left free for later stages, the rest become the stage's, and the stage's weights are fine-tuned
-for ``packnet_post_prune_epochs`` (default: as many as the stage trained, LIBERO's).  Biases and norm parameters are trained in the first stage only.
+free weights; afterwards ``prune_ratio`` (75%) of them, smallest magnitude first, are zeroed and
+left free for later stages, the rest become the stage's, and the stage's weights are fine-tuned for
+``post_prune_epochs`` (default: as many as the stage trained, LIBERO's); both are ``PackNetConfig``,
+the ``algorithms.packnet`` section of the run config.  Biases and norm parameters are trained in the
+first stage only.
 Weights owned by earlier stages are restored after every optimizer step, so they stay bit-identical.
 
 Evaluating stage j's tasks uses only the weights of stages <= j (later ones are zeroed): evaluation
@@ -14,17 +16,37 @@ needs the task's stage, i.e. the task id.  That is why PackNet is the task-ID re
 from __future__ import annotations
 
 import copy
+from dataclasses import dataclass
 from typing import Any
 
 import numpy as np
 import torch
 from torch import Tensor, nn
 
+from pipeline.core.algorithm_config import AlgorithmConfig, register_algorithm_config
+from pipeline.core.errors import ValidationError
 from pipeline.lifelong.algos.base import ALGORITHMS, Algorithm
 from pipeline.lifelong.data import WindowDataset
 from pipeline.lifelong.train import train_epochs
 
 FREE = -1
+
+
+@register_algorithm_config("packnet")
+@dataclass
+class PackNetConfig(AlgorithmConfig):
+    #: Fraction of a stage's free weights zeroed (and left free) after the stage.
+    prune_ratio: float = 0.75
+    #: Post-prune fine-tuning epochs; None = the stage's ``n_epochs`` (LIBERO's PackNet fine-tunes
+    #: as long as it trained: 50 under the paper's protocol).
+    post_prune_epochs: int | None = None
+
+    def validate(self) -> None:
+        if not 0.0 <= self.prune_ratio <= 1.0:
+            raise ValidationError(f"{self.field_name('prune_ratio')} must be in [0, 1]; got {self.prune_ratio}")
+        if self.post_prune_epochs is not None and self.post_prune_epochs < 0:
+            raise ValidationError(f"{self.field_name('post_prune_epochs')} must be null or >= 0; "
+                                  f"got {self.post_prune_epochs}")
 
 
 def linear_weight_names(policy: nn.Module) -> list[str]:
@@ -52,9 +74,11 @@ def prune_free_weights(weight: Tensor, owner: Tensor, stage: int, prune_ratio: f
 @ALGORITHMS.register("packnet")
 class PackNet(Algorithm):
     needs_task_id_at_eval = True
+    config_class = PackNetConfig
+    params: PackNetConfig
 
-    def __init__(self, policy: nn.Module, cfg) -> None:
-        super().__init__(policy, cfg)
+    def __init__(self, policy: nn.Module, cfg, params: PackNetConfig | dict | None = None) -> None:
+        super().__init__(policy, cfg, params)
         params = dict(policy.named_parameters())
         self.weight_names = linear_weight_names(policy)
         self.owner: dict[str, Tensor] = {n: torch.full_like(params[n], FREE, dtype=torch.int16) for n in self.weight_names}
@@ -88,12 +112,12 @@ class PackNet(Algorithm):
         params = dict(self.policy.named_parameters())
         with torch.no_grad():
             for name in self.weight_names:
-                weight, owner = prune_free_weights(params[name], self.owner[name], stage, self.cfg.packnet_prune_ratio)
+                weight, owner = prune_free_weights(params[name], self.owner[name], stage, self.params.prune_ratio)
                 params[name].copy_(weight)
                 self.owner[name] = owner
         self.pruned_through = stage
         self._freeze_all_but({n: o == stage for n, o in self.owner.items()})
-        post_epochs = self.cfg.n_epochs if self.cfg.packnet_post_prune_epochs is None else self.cfg.packnet_post_prune_epochs
+        post_epochs = self.cfg.n_epochs if self.params.post_prune_epochs is None else self.params.post_prune_epochs
         if post_epochs > 0:
             train_epochs(
                 self.policy, dataset, self.cfg, post_epochs, rng,

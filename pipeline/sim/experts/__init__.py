@@ -1,31 +1,36 @@
 """Scripted experts: ``make_expert(env, rng, cfg)`` picks one from the task's BDDL goal.
 
-Dispatch is on goal predicates, never on task names.  Each expert module registers an entry in
-``EXPERTS`` with ``register_expert(name, claims=..., priority=...)``: ``claims(env, predicate)``
-says whether it can bring that predicate about in this scene, and the decorated builder makes the
-expert.  For every goal predicate the claiming entry with the highest priority wins (so a
-specialised expert, e.g. "put the bowl in the drawer", outranks the generic pick-and-place).  A
-goal with several predicates (e.g. moka pot on the stove *and* stove on) becomes a
-``SequenceExpert`` that runs one expert per predicate in the BDDL's order.
-
-    builder(env, predicate, ctx, *, goal_check, max_steps, post_success_steps) -> ScriptedExpert
+Dispatch is on goal predicates, never on task names.  Every expert module registers an entry in
+``registry.EXPERTS`` when it is imported (this package imports them all, ``EXPERT_MODULES``).  For
+every goal predicate the claiming entry with the highest priority wins (so a specialised expert,
+e.g. "put the bowl in the drawer", outranks the generic pick-and-place).  A goal with several
+predicates (e.g. moka pot on the stove *and* stove on) becomes a ``SequenceExpert`` that runs one
+expert per predicate in the BDDL's order.
 
 The ``Expert`` protocol (all experts are ``ScriptedExpert`` subclasses):
     ``act() -> (7,)`` the next clean action from privileged sim state; ``finished``.
+
+Modules: ``goals`` (the BDDL goal as data), ``geometry`` (pure rotation / hand maths), ``scene``
+(privileged sim reads), ``articulation`` (fixture joints), ``primitives`` (skills and the
+``ScriptedExpert`` base), ``registry``; the experts ``pick_place`` (with ``grasp`` planning),
+``drawer``, ``hinge`` and ``push``.
 """
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-from typing import Callable, Iterator, Protocol
+from typing import Iterator, Protocol
 
 import numpy as np
 
 from pipeline.core.config import DEFAULT_STEP_CAPS, DemoConfig
 from pipeline.core.errors import UnknownNameError
+from pipeline.sim.experts import drawer, hinge, pick_place, push
 from pipeline.sim.experts.goals import GoalPredicate, goal_holds, goal_of, predicate_holds
 from pipeline.sim.experts.primitives import ExpertContext, ScriptedExpert
-from pipeline.core.registry import Registry
+from pipeline.sim.experts.registry import EXPERTS, ExpertEntry
+
+#: The modules whose import registers the experts (dispatch sees exactly these).
+EXPERT_MODULES = (pick_place, drawer, hinge, push)
 
 
 class Expert(Protocol):
@@ -35,33 +40,8 @@ class Expert(Protocol):
     def finished(self) -> bool: ...
 
 
-Builder = Callable[..., ScriptedExpert]
-
-
-@dataclass(frozen=True)
-class ExpertEntry:
-    name: str
-    claims: Callable[[object, GoalPredicate], bool]
-    build: Builder
-    priority: int = 0
-
-
-EXPERTS: Registry[ExpertEntry] = Registry("expert")
-
-
-def register_expert(name: str, *, claims: Callable[[object, GoalPredicate], bool], priority: int = 0):
-    """Decorator registering an expert builder for the predicates ``claims`` accepts."""
-
-    def decorator(build: Builder) -> Builder:
-        EXPERTS.register(name)(ExpertEntry(name, claims, build, priority))
-        return build
-
-    return decorator
-
-
 def entry_for(env, pred: GoalPredicate) -> ExpertEntry:
     """The highest-priority registered expert that claims ``pred`` in this env's scene."""
-    _load_expert_modules()
     candidates = [EXPERTS.get(n) for n in EXPERTS.names()]
     claiming = [e for e in candidates if e.claims(env, pred)]
     if not claiming:
@@ -100,18 +80,11 @@ class SequenceExpert(ScriptedExpert):
                 return
 
 
-def _load_expert_modules() -> None:
-    """Importing an expert module registers its experts (one import line per module)."""
-    from pipeline.sim.experts import pick_place  # noqa: F401
-    from pipeline.sim.experts import articulated, push  # noqa: F401
-
-
 def make_expert(env, rng: np.random.Generator, cfg: DemoConfig | None = None, *, max_steps: int | None = None):
     """The scripted expert for ``env``'s task, chosen from its BDDL goal predicates.
 
     ``max_steps`` (default: the suite's step cap) is the budget after which the expert gives up.
     """
-    _load_expert_modules()
     cfg = cfg or DemoConfig()
     preds = goal_of(env)
     budget = int(max_steps if max_steps is not None else DEFAULT_STEP_CAPS.get(env.task.suite, 400))
@@ -128,11 +101,9 @@ def make_expert(env, rng: np.random.Generator, cfg: DemoConfig | None = None, *,
 
 
 __all__ = [
-    "EXPERTS",
+    "EXPERT_MODULES",
     "Expert",
-    "ExpertEntry",
     "SequenceExpert",
     "entry_for",
     "make_expert",
-    "register_expert",
 ]

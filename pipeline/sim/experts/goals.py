@@ -58,6 +58,7 @@ def _to_predicates(goal_state: list, source: str) -> tuple[GoalPredicate, ...]:
 @functools.lru_cache(maxsize=None)
 def parse_goal(bddl_file: str) -> tuple[GoalPredicate, ...]:
     """The goal predicates of a BDDL file, in the file's order."""
+    # local: bddl_utils imports robosuite (~3 s); only parsing a file needs it, not a built env's goal
     import libero.libero.envs.bddl_utils as bddl_utils
 
     try:

@@ -1,135 +1,54 @@
 """The pick-and-place expert: ``(On obj target)`` / ``(In obj region)`` for a movable object.
 
 Plan, re-evaluated from the sim every step (closed loop):
-1. Grasp choice (``plan_grasp``): top-down, at the object's centre for solid objects, on the rim
-   for hollow ones (bowls, mugs: the fingers straddle the wall), on the thinnest part for objects
-   too wide for the hand (a pan's handle).  The yaw is the candidate with the least overlap
-   between the hand (two fingers; the palm ~3 cm above the grip point spanning ~+-10 cm along the
-   finger axis) and the neighbouring objects and fixtures.
+1. Grasp choice (``grasp.plan_grasp``): top-down, at the object's centre for solid objects, on the
+   rim for hollow ones (bowls, mugs: the fingers straddle the wall), on the thinnest part for
+   objects too wide for the hand (a pan's handle), at the yaw with the least hand overlap with
+   the neighbouring objects and fixtures.
 2. Approach above the grasp point, descend decelerating, close the gripper over several steps,
    lift; if the object did not rise with the hand, open and re-grasp.
 3. Transport at a height that clears everything between here and the target, lower until the
-   object's bottom is just above the support (ray cast) under the place point, release (for rim
-   grasps the hand moves toward the object's centre while opening), retreat.
+   object's bottom is just above the support (ray cast) under the place point, release where the
+   hand is (freeing the fingers if the object clings to them), retreat.
 4. If the goal does not hold after release, grasp and place again (``ScriptedExpert`` restarts).
 """
 
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Iterator
 
-import mujoco
 import numpy as np
 
-from pipeline.sim.experts import register_expert
+from pipeline.sim.experts.geometry import aabb, current_yaw, footprint_widths, rotz, top_down_rotation, width_along
 from pipeline.sim.experts.goals import GoalPredicate, TargetInfo, describe_target
+from pipeline.sim.experts.grasp import FINGER_Z_LO, GraspPlan, plan_grasp, track_grasp
 from pipeline.sim.experts.primitives import (
     GRIPPER_CLOSE,
     GRIPPER_OPEN,
-    MAX_GRIPPER_WIDTH,
     ExpertContext,
     Pose,
     ScriptedExpert,
-    aabb,
-    body_pos,
-    box_overlap,
-    collision_geoms,
-    current_yaw,
-    geom_corners,
     hold,
     move_to,
-    nearest_equivalent_yaw,
-    obstacle_corners,
     retreat,
     set_gripper,
+)
+from pipeline.sim.experts.registry import register_expert
+from pipeline.sim.experts.scene import (
+    body_pos,
+    collision_geoms,
+    geom_corners,
+    obstacle_corners,
     site_pos,
     site_rot,
-    rotz,
-    top_down_rotation,
-    width_along,
-    yaw_of_finger_axis,
+    surface_height,
 )
-
-#: Hand geometry relative to the grip site (measured on LIBERO's Panda): fingertips ~1 cm below
-#: it, the palm from ~3 cm above it, spanning ~+-10 cm along the finger axis and ~+-3 cm across.
-FINGER_HALF = 0.012
-PALM_HALF_U, PALM_HALF_V = 0.105, 0.035
-PALM_Z_LO, PALM_Z_HI = 0.035, 0.16
-FINGER_Z_LO = -0.013
-#: Rim grasps prefer a grip point at this horizontal distance (m) from the robot's base: the
-#: arm reaches down steeply there (near the base it cannot, far away it runs out of reach).
-COMFORT_REACH = 0.6
-REACH_COST = 3.0
-#: Largest object width the open fingers close around comfortably.
-GRASPABLE_WIDTH = 0.068
-
-
-@dataclass
-class GraspPlan:
-    pos: np.ndarray  #: grip-site target (3,)
-    yaw: float
-    rim: bool  #: grasped on a rim (release moves toward the centre)
-    centre: np.ndarray  #: object centre (3,), for release
-    phi: float = 0.0  #: rim grasps: direction from the centre to the grasped wall
-    radius: float = 0.0  #: rim grasps: wall radius
-    depth: float = 0.0  #: solid grasps: grip point below the object's top
-    cost: float = 0.0  #: planning cost (collision overlap * 1e5 + preferences)
-    about_origin: bool = False  #: rim planned around the body origin (a handle skews the bounds)
-
-
-def rim_top(corners: np.ndarray, centre: np.ndarray, phi: float, radius: float) -> float:
-    """Height of a hollow object's wall top in direction ``phi`` (it may be tilted)."""
-    pc = corners.mean(axis=1)
-    rel = pc[:, :2] - centre[:2]
-    ang = np.arctan2(rel[:, 1], rel[:, 0])
-    dang = np.abs((ang - phi + np.pi) % (2 * np.pi) - np.pi)
-    near = (dang < 0.45) & (np.linalg.norm(rel, axis=1) > 0.5 * radius)
-    tops = corners[..., 2].max(axis=1)
-    return float(tops[near].max()) if near.any() else float(tops.max())
-
-
-def _candidate_cost(obstacles, grip: np.ndarray, u: np.ndarray, opening: float) -> float:
-    """Overlap volume of the hand at a grasp with the obstacles (fingers and palm)."""
-    cost = 0.0
-    for side in (-1.0, 1.0):
-        tip = grip + side * u * (opening / 2 + FINGER_HALF)
-        cost += box_overlap(obstacles, tip, u, FINGER_HALF, FINGER_HALF * 1.5, grip[2] + FINGER_Z_LO, grip[2] + PALM_Z_LO)
-    cost += box_overlap(obstacles, grip, u, PALM_HALF_U, PALM_HALF_V, grip[2] + PALM_Z_LO, grip[2] + PALM_Z_HI)
-    return cost
-
-
-def footprint_widths(corners: np.ndarray, n_angles: int) -> tuple[np.ndarray, np.ndarray]:
-    """Horizontal extents of ``corners`` along ``n_angles`` directions evenly spread over [0, pi)."""
-    angles = np.linspace(0, math.pi, n_angles, endpoint=False)
-    widths = np.array([width_along(corners, np.array([math.cos(a), math.sin(a), 0.0])) for a in angles])
-    return angles, widths
-
-
-def surface_height(env, xy: np.ndarray, z_from: float, exclude_geoms: set[int]) -> float | None:
-    """Height of the first surface below (xy, z_from), ignoring the robot and ``exclude_geoms``."""
-    model, data = env.sim.model._model, env.sim.data._data
-    pnt = np.array([xy[0], xy[1], z_from], dtype=np.float64)
-    vec = np.array([0.0, 0.0, -1.0])
-    geomid = np.zeros(1, dtype=np.int32)
-    for _ in range(12):
-        dist = mujoco.mj_ray(model, data, pnt, vec, None, 1, -1, geomid)
-        if dist < 0:
-            return None
-        g = int(geomid[0])
-        hit = pnt + vec * dist
-        body = model.body(int(model.geom_bodyid[g])).name
-        if g in exclude_geoms or body.startswith(("robot", "gripper")) or (
-            model.geom_contype[g] == 0 and model.geom_conaffinity[g] == 0
-        ):
-            pnt = hit + vec * 1e-4
-            continue
-        return float(hit[2])
-    return None
 
 
 class PickPlaceExpert(ScriptedExpert):
+    """Grasp ``pred.subject`` and put it on / in ``pred.target`` (an object, fixture or region)."""
+
     #: attempts at grasp-and-place before giving up
     max_attempts = 5
 
@@ -185,120 +104,9 @@ class PickPlaceExpert(ScriptedExpert):
         return self.ctx.gripper > 0 and st.gripper_width > 0.004 and (left or right) and (left and right or st.gripper_width < 0.07)
 
     # ------------------------------------------------------------------ grasp planning
-    def robot_base(self) -> np.ndarray:
-        try:
-            return body_pos(self.env, "robot0_base")
-        except Exception:  # another robot naming: the base stands at -x of the table centre
-            return np.array([-0.66, 0.0, 0.9])
-
     def plan_grasp(self) -> GraspPlan:
-        corners = self.obj_corners()
-        lo, hi = aabb(corners)
-        centre = (lo + hi) / 2
-        height = hi[2] - lo[2]
-        obstacles = obstacle_corners(self.env, exclude=[self.obj])
-        cur = current_yaw(self.ctx.state().ee_rot)
-        bad = self._failed_yaws
-        surface = surface_height(self.env, centre[:2], hi[2] + 0.05, set())
-        hollow = (
-            surface is not None
-            and height > 0.025
-            and hi[2] - surface > 0.55 * height
-            and min(hi[0] - lo[0], hi[1] - lo[1]) > 0.05
-        )
-        best: tuple[float, GraspPlan] | None = None
-        wide = max(hi[0] - lo[0], hi[1] - lo[1]) > 0.16
-        if hollow and wide:
-            # too wide for a bowl-like rim grasp (a pan): take its handle if the hand fits there
-            plan = self._thin_part_grasp(corners, obstacles, cur)
-            if plan is not None and plan.cost < 1.0:
-                return plan
-        if hollow:
-            # rim: pieces whose top is near the top of the body; wall radius from their centres
-            tops = corners[..., 2].max(axis=1)
-            if wide:  # centre on the body's origin (a handle skews the bounding box)
-                origin = body_pos(self.env, self.obj)
-                centre = np.array([origin[0], origin[1], centre[2]])
-                near = np.linalg.norm(corners.mean(axis=1)[:, :2] - centre[:2], axis=1) < 0.13
-                rim_pieces = corners[near & (tops > tops[near].max() - 0.015)]
-            else:
-                rim_pieces = corners[tops > hi[2] - 0.015]
-            piece_centres = rim_pieces.mean(axis=1)
-            radii = np.linalg.norm(piece_centres[:, :2] - centre[:2], axis=1)
-            radius = float(np.median(radii)) if len(radii) else 0.5 * min(hi[0] - lo[0], hi[1] - lo[1]) - 0.01
-            # the object's own parts outside the wall (a mug's handle) are obstacles for the fingers
-            all_centres = corners.mean(axis=1)
-            outside = np.linalg.norm(all_centres[:, :2] - centre[:2], axis=1) > radius + 0.015
-            rim_obstacles = np.concatenate([obstacles, corners[outside]]) if outside.any() else obstacles
-            base = self.robot_base()
-            for k in range(16):
-                phi = 2 * math.pi * k / 16
-                d = np.array([math.cos(phi), math.sin(phi), 0.0])
-                z = rim_top(corners, centre, phi, radius) - 0.012
-                grip = np.array([centre[0], centre[1], z]) + d * radius
-                cost = _candidate_cost(rim_obstacles, grip, d, 0.05) * 1e5
-                # prefer a grip point at a comfortable reach from the robot's base (the side
-                # facing the robot for most objects, the far side for one close to the base,
-                # where the hand cannot come down steeply) and a small turn from now
-                cost += REACH_COST * abs(float(np.linalg.norm(grip[:2] - base[:2])) - COMFORT_REACH)
-                yaw = nearest_equivalent_yaw(yaw_of_finger_axis(d), cur)
-                cost += 0.05 * abs(yaw - cur)
-                cost += sum(1.0 for b in bad if abs(math.remainder(phi - b, 2 * math.pi)) < 0.5)
-                if best is None or cost < best[0]:
-                    best = (cost, GraspPlan(grip, yaw, True, centre, phi=phi, radius=radius, about_origin=wide))
-            assert best is not None
-            return best[1]
-        depth = float(np.clip(0.5 * height, 0.008, 0.03))
-        grip_centre = np.array([centre[0], centre[1], hi[2] - depth])
-        for k in range(18):
-            yaw = math.pi * k / 18 - math.pi / 2
-            u = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
-            width = width_along(corners, u)
-            cost = _candidate_cost(obstacles, grip_centre, u, min(MAX_GRIPPER_WIDTH, width + 0.02)) * 1e5
-            cost += max(0.0, width - GRASPABLE_WIDTH) * 100 + 0.5 * width
-            yaw_c = nearest_equivalent_yaw(yaw, cur)
-            cost += 0.02 * abs(yaw_c - cur)
-            cost += sum(1.0 for b in bad if abs(math.remainder(yaw - b, math.pi)) < 0.3)
-            if best is None or cost < best[0]:
-                best = (cost, GraspPlan(grip_centre, yaw_c, False, centre, depth=depth))
-        assert best is not None
-        plan = best[1]
-        u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
-        if width_along(corners, u) > GRASPABLE_WIDTH:
-            plan = self._thin_part_grasp(corners, obstacles, cur) or plan
-        return plan
-
-    def _thin_part_grasp(self, corners, obstacles, cur: float) -> GraspPlan | None:
-        """For objects wider than the hand: grasp the longest thin piece that sticks out of the
-        bulk (a pan's handle), a little toward the bulk from the piece's middle."""
-        lo, hi = aabb(corners)
-        centre = (lo + hi) / 2
-        origin = body_pos(self.env, self.obj)
-        best = None
-        for piece in corners:
-            plo, phi_ = aabb(piece)
-            pc = (plo + phi_) / 2
-            for k in range(12):
-                yaw = math.pi * k / 12 - math.pi / 2
-                u = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
-                width = width_along(piece, u)
-                length = width_along(piece, np.array([-u[1], u[0], 0.0]))
-                if width > GRASPABLE_WIDTH - 0.015 or length < 0.05:
-                    continue
-                along = np.array([-u[1], u[0], 0.0])
-                if (origin - pc)[:2] @ along[:2] < 0:
-                    along = -along
-                xy = pc[:2] + along[:2] * 0.2 * length
-                grip = np.array([xy[0], xy[1], phi_[2] - float(np.clip(0.5 * (phi_[2] - plo[2]), 0.008, 0.02))])
-                cost = _candidate_cost(obstacles, grip, u, width + 0.03) * 1e5
-                # prefer long pieces far from the bulk (handles), then a small turn
-                cost -= 1.0 * float(np.linalg.norm(pc[:2] - origin[:2])) + 0.5 * length
-                yaw_c = nearest_equivalent_yaw(yaw, cur)
-                cost += 0.02 * abs(yaw_c - cur)
-                if best is None or cost < best[0]:
-                    overlap = _candidate_cost(obstacles, grip, u, width + 0.03) * 1e5
-                    best = (cost, GraspPlan(grip, yaw_c, False, centre, cost=overlap))
-        return None if best is None else best[1]
+        """The grasp for the object as it lies now (``grasp.plan_grasp``), avoiding failed ones."""
+        return plan_grasp(self.env, self.obj, self.obj_corners(), current_yaw(self.ctx.state().ee_rot), self._failed_yaws)
 
     # ------------------------------------------------------------------ place planning
     def _under_point(self) -> np.ndarray | None:
@@ -456,26 +264,9 @@ class PickPlaceExpert(ScriptedExpert):
             self._failed_yaws.append(self.plan.phi if self.plan.rim else self.plan.yaw)
 
     def plan_grasp_tracked(self) -> GraspPlan:
-        """The grasp plan moved with the object (it may settle, tilt or be nudged while the hand
-        approaches): same yaw and grasp side, grip point recomputed from the current geometry."""
-        plan = self.plan
-        assert plan is not None
-        corners = self.obj_corners()
-        lo, hi = aabb(corners)
-        centre = (lo + hi) / 2
-        if plan.rim:
-            if plan.about_origin:  # wide object: keep tracking the body origin
-                origin = body_pos(self.env, self.obj)
-                centre = np.array([origin[0], origin[1], centre[2]])
-            d = np.array([math.cos(plan.phi), math.sin(plan.phi), 0.0])
-            z = rim_top(corners, centre, plan.phi, plan.radius) - 0.012
-            pos = np.array([centre[0], centre[1], z]) + d * plan.radius
-        else:
-            shift = centre - plan.centre
-            pos = plan.pos + shift
-            if plan.depth > 0:
-                pos[2] = hi[2] - plan.depth
-        return GraspPlan(pos, plan.yaw, plan.rim, centre, plan.phi, plan.radius, plan.depth, plan.cost, plan.about_origin)
+        """The grasp plan moved with the object (``grasp.track_grasp``)."""
+        assert self.plan is not None
+        return track_grasp(self.env, self.obj, self.plan, self.obj_corners())
 
     def transport_and_place(self) -> Iterator[np.ndarray]:
         ctx = self.ctx

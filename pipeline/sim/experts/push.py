@@ -18,14 +18,18 @@ from typing import Iterator
 
 import numpy as np
 
-from pipeline.sim.experts import register_expert
-from pipeline.sim.experts.articulated import (
+from pipeline.sim.experts.geometry import (
+    PALM_HALF_U,
+    PALM_HALF_V,
+    PALM_Z_HI,
+    PALM_Z_LO,
     TIP_BELOW_GRIP,
     TIP_HALF,
+    aabb,
+    box_overlap,
     closer_finger_sign,
     grip_for_tip,
     grip_frame,
-    hold_forever,
     tilted_approach,
 )
 from pipeline.sim.experts.goals import GoalPredicate
@@ -34,14 +38,12 @@ from pipeline.sim.experts.primitives import (
     ExpertContext,
     Pose,
     ScriptedExpert,
-    aabb,
-    box_overlap,
     hold,
+    hold_forever,
     move_to,
-    object_corners,
-    obstacle_corners,
-    site_pos,
 )
+from pipeline.sim.experts.registry import register_expert
+from pipeline.sim.experts.scene import object_corners, obstacle_corners, site_pos
 
 #: An object lower than this (m) and wider than ``WIDE`` is pushed rather than grasped.
 FLAT_HEIGHT = 0.03
@@ -50,9 +52,6 @@ WIDE = 0.10
 
 #: Candidate angles (rad) of the hand's finger axis relative to the push direction.
 HAND_ANGLES = (0.0, np.pi / 4, np.pi / 2, 3 * np.pi / 4)
-#: Palm box around the grip site (m): half length along the finger axis, half width across it,
-#: and its height range above the fingertips (the palm starts ~4 cm above them).
-PALM_HALF_U, PALM_HALF_V, PALM_Z_LO, PALM_Z_HI = 0.105, 0.035, 0.035, 0.16
 #: Distance (m) from the fingertips to the middle of the palm along the hand's axis.
 PALM_MID = 0.08
 
@@ -135,7 +134,7 @@ class PushExpert(ScriptedExpert):
         centre, d, reach, bottom = self.geometry()
         goal = self.goal_xy()
         starts = [centre - d * (reach + TIP_HALF + self._stand_off), goal - d * (reach + TIP_HALF)]
-        z_tip = bottom + self.tip_height
+        z_tip = bottom + self.tip_height  # the palm box's heights are taken above the fingertips here
         best, best_cost = 0.0, None
         for angle in HAND_ANGLES:
             u = rotate_xy(d, angle)

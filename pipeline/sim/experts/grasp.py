@@ -1,0 +1,210 @@
+"""Grasp planning for the pick-and-place expert: where and at which yaw the hand grasps an object.
+
+``plan_grasp`` picks a top-down grasp from the object's collision-geom corners and the scene:
+at the centre for solid objects, on the rim for hollow ones (bowls, mugs: the fingers straddle
+the wall), on the thinnest part for objects too wide for the hand (a pan's handle).  The yaw is
+the candidate with the least overlap between the hand (two fingers; the palm ~3 cm above the grip
+point spanning ~+-10 cm along the finger axis) and the neighbouring objects and fixtures
+(``candidate_cost``), plus preferences (a comfortable reach for rims, a small turn, away from
+grasps that failed).  ``track_grasp`` moves a plan with the object as it settles or is nudged.
+Every function reads the sim and changes nothing.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Sequence
+
+import numpy as np
+
+from pipeline.sim.experts.geometry import (
+    MAX_GRIPPER_WIDTH,
+    PALM_HALF_U,
+    PALM_HALF_V,
+    PALM_Z_HI,
+    PALM_Z_LO,
+    aabb,
+    box_overlap,
+    nearest_equivalent_yaw,
+    width_along,
+    yaw_of_finger_axis,
+)
+from pipeline.sim.experts.scene import body_pos, obstacle_corners, robot_base, surface_height
+
+#: Finger geometry relative to the grip site (measured on LIBERO's Panda): fingertips ~1 cm below
+#: it; the palm box is ``geometry.PALM_*``.
+FINGER_HALF = 0.012
+FINGER_Z_LO = -0.013
+#: Rim grasps prefer a grip point at this horizontal distance (m) from the robot's base: the
+#: arm reaches down steeply there (near the base it cannot, far away it runs out of reach).
+COMFORT_REACH = 0.6
+REACH_COST = 3.0
+#: Largest object width the open fingers close around comfortably.
+GRASPABLE_WIDTH = 0.068
+
+
+@dataclass
+class GraspPlan:
+    pos: np.ndarray  #: grip-site target (3,)
+    yaw: float
+    rim: bool  #: grasped on a rim (the fingers straddle the wall)
+    centre: np.ndarray  #: object centre (3,), for release
+    phi: float = 0.0  #: rim grasps: direction from the centre to the grasped wall
+    radius: float = 0.0  #: rim grasps: wall radius
+    depth: float = 0.0  #: solid grasps: grip point below the object's top
+    cost: float = 0.0  #: planning cost (collision overlap * 1e5 + preferences)
+    about_origin: bool = False  #: rim planned around the body origin (a handle skews the bounds)
+
+
+def rim_top(corners: np.ndarray, centre: np.ndarray, phi: float, radius: float) -> float:
+    """Height of a hollow object's wall top in direction ``phi`` (it may be tilted)."""
+    pc = corners.mean(axis=1)
+    rel = pc[:, :2] - centre[:2]
+    ang = np.arctan2(rel[:, 1], rel[:, 0])
+    dang = np.abs((ang - phi + np.pi) % (2 * np.pi) - np.pi)
+    near = (dang < 0.45) & (np.linalg.norm(rel, axis=1) > 0.5 * radius)
+    tops = corners[..., 2].max(axis=1)
+    return float(tops[near].max()) if near.any() else float(tops.max())
+
+
+def candidate_cost(obstacles, grip: np.ndarray, u: np.ndarray, opening: float) -> float:
+    """Overlap volume of the hand at a grasp with the obstacles (fingers and palm)."""
+    cost = 0.0
+    for side in (-1.0, 1.0):
+        tip = grip + side * u * (opening / 2 + FINGER_HALF)
+        cost += box_overlap(obstacles, tip, u, FINGER_HALF, FINGER_HALF * 1.5, grip[2] + FINGER_Z_LO, grip[2] + PALM_Z_LO)
+    cost += box_overlap(obstacles, grip, u, PALM_HALF_U, PALM_HALF_V, grip[2] + PALM_Z_LO, grip[2] + PALM_Z_HI)
+    return cost
+
+
+def plan_grasp(env, obj: str, corners: np.ndarray, cur: float, failed: Sequence[float]) -> GraspPlan:
+    """The grasp of object ``obj`` (collision-geom ``corners``, hand yaw now ``cur``) with the least
+    hand overlap with its neighbours, avoiding the yaws / rim directions of ``failed`` grasps:
+    on the rim of a hollow object, on the thin part of one too wide for the hand, else solid
+    (top-down at the centre)."""
+    lo, hi = aabb(corners)
+    centre = (lo + hi) / 2
+    height = hi[2] - lo[2]
+    obstacles = obstacle_corners(env, exclude=[obj])
+    surface = surface_height(env, centre[:2], hi[2] + 0.05, set())
+    hollow = (
+        surface is not None
+        and height > 0.025
+        and hi[2] - surface > 0.55 * height
+        and min(hi[0] - lo[0], hi[1] - lo[1]) > 0.05
+    )
+    best: tuple[float, GraspPlan] | None = None
+    wide = max(hi[0] - lo[0], hi[1] - lo[1]) > 0.16
+    if hollow and wide:
+        # too wide for a bowl-like rim grasp (a pan): take its handle if the hand fits there
+        plan = thin_part_grasp(env, obj, corners, obstacles, cur)
+        if plan is not None and plan.cost < 1.0:
+            return plan
+    if hollow:
+        # rim: pieces whose top is near the top of the body; wall radius from their centres
+        tops = corners[..., 2].max(axis=1)
+        if wide:  # centre on the body's origin (a handle skews the bounding box)
+            origin = body_pos(env, obj)
+            centre = np.array([origin[0], origin[1], centre[2]])
+            near = np.linalg.norm(corners.mean(axis=1)[:, :2] - centre[:2], axis=1) < 0.13
+            rim_pieces = corners[near & (tops > tops[near].max() - 0.015)]
+        else:
+            rim_pieces = corners[tops > hi[2] - 0.015]
+        piece_centres = rim_pieces.mean(axis=1)
+        radii = np.linalg.norm(piece_centres[:, :2] - centre[:2], axis=1)
+        radius = float(np.median(radii)) if len(radii) else 0.5 * min(hi[0] - lo[0], hi[1] - lo[1]) - 0.01
+        # the object's own parts outside the wall (a mug's handle) are obstacles for the fingers
+        all_centres = corners.mean(axis=1)
+        outside = np.linalg.norm(all_centres[:, :2] - centre[:2], axis=1) > radius + 0.015
+        rim_obstacles = np.concatenate([obstacles, corners[outside]]) if outside.any() else obstacles
+        base = robot_base(env)
+        for k in range(16):
+            phi = 2 * math.pi * k / 16
+            d = np.array([math.cos(phi), math.sin(phi), 0.0])
+            z = rim_top(corners, centre, phi, radius) - 0.012
+            grip = np.array([centre[0], centre[1], z]) + d * radius
+            cost = candidate_cost(rim_obstacles, grip, d, 0.05) * 1e5
+            # prefer a grip point at a comfortable reach from the robot's base (the side
+            # facing the robot for most objects, the far side for one close to the base,
+            # where the hand cannot come down steeply) and a small turn from now
+            cost += REACH_COST * abs(float(np.linalg.norm(grip[:2] - base[:2])) - COMFORT_REACH)
+            yaw = nearest_equivalent_yaw(yaw_of_finger_axis(d), cur)
+            cost += 0.05 * abs(yaw - cur)
+            cost += sum(1.0 for b in failed if abs(math.remainder(phi - b, 2 * math.pi)) < 0.5)
+            if best is None or cost < best[0]:
+                best = (cost, GraspPlan(grip, yaw, True, centre, phi=phi, radius=radius, about_origin=wide))
+        assert best is not None
+        return best[1]
+    depth = float(np.clip(0.5 * height, 0.008, 0.03))
+    grip_centre = np.array([centre[0], centre[1], hi[2] - depth])
+    for k in range(18):
+        yaw = math.pi * k / 18 - math.pi / 2
+        u = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+        width = width_along(corners, u)
+        cost = candidate_cost(obstacles, grip_centre, u, min(MAX_GRIPPER_WIDTH, width + 0.02)) * 1e5
+        cost += max(0.0, width - GRASPABLE_WIDTH) * 100 + 0.5 * width
+        yaw_c = nearest_equivalent_yaw(yaw, cur)
+        cost += 0.02 * abs(yaw_c - cur)
+        cost += sum(1.0 for b in failed if abs(math.remainder(yaw - b, math.pi)) < 0.3)
+        if best is None or cost < best[0]:
+            best = (cost, GraspPlan(grip_centre, yaw_c, False, centre, depth=depth))
+    assert best is not None
+    plan = best[1]
+    u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
+    if width_along(corners, u) > GRASPABLE_WIDTH:
+        plan = thin_part_grasp(env, obj, corners, obstacles, cur) or plan
+    return plan
+
+
+def thin_part_grasp(env, obj: str, corners: np.ndarray, obstacles: np.ndarray, cur: float) -> GraspPlan | None:
+    """For objects wider than the hand: grasp the longest thin piece that sticks out of the
+    bulk (a pan's handle), a little toward the bulk from the piece's middle."""
+    lo, hi = aabb(corners)
+    centre = (lo + hi) / 2
+    origin = body_pos(env, obj)
+    best = None
+    for piece in corners:
+        plo, phi_ = aabb(piece)
+        pc = (plo + phi_) / 2
+        for k in range(12):
+            yaw = math.pi * k / 12 - math.pi / 2
+            u = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
+            width = width_along(piece, u)
+            length = width_along(piece, np.array([-u[1], u[0], 0.0]))
+            if width > GRASPABLE_WIDTH - 0.015 or length < 0.05:
+                continue
+            along = np.array([-u[1], u[0], 0.0])
+            if (origin - pc)[:2] @ along[:2] < 0:
+                along = -along
+            xy = pc[:2] + along[:2] * 0.2 * length
+            grip = np.array([xy[0], xy[1], phi_[2] - float(np.clip(0.5 * (phi_[2] - plo[2]), 0.008, 0.02))])
+            cost = candidate_cost(obstacles, grip, u, width + 0.03) * 1e5
+            # prefer long pieces far from the bulk (handles), then a small turn
+            cost -= 1.0 * float(np.linalg.norm(pc[:2] - origin[:2])) + 0.5 * length
+            yaw_c = nearest_equivalent_yaw(yaw, cur)
+            cost += 0.02 * abs(yaw_c - cur)
+            if best is None or cost < best[0]:
+                overlap = candidate_cost(obstacles, grip, u, width + 0.03) * 1e5
+                best = (cost, GraspPlan(grip, yaw_c, False, centre, cost=overlap))
+    return None if best is None else best[1]
+
+
+def track_grasp(env, obj: str, plan: GraspPlan, corners: np.ndarray) -> GraspPlan:
+    """``plan`` moved with the object (it may settle, tilt or be nudged while the hand
+    approaches): same yaw and grasp side, grip point recomputed from the current geometry."""
+    lo, hi = aabb(corners)
+    centre = (lo + hi) / 2
+    if plan.rim:
+        if plan.about_origin:  # wide object: keep tracking the body origin
+            origin = body_pos(env, obj)
+            centre = np.array([origin[0], origin[1], centre[2]])
+        d = np.array([math.cos(plan.phi), math.sin(plan.phi), 0.0])
+        z = rim_top(corners, centre, plan.phi, plan.radius) - 0.012
+        pos = np.array([centre[0], centre[1], z]) + d * plan.radius
+    else:
+        shift = centre - plan.centre
+        pos = plan.pos + shift
+        if plan.depth > 0:
+            pos[2] = hi[2] - plan.depth
+    return GraspPlan(pos, plan.yaw, plan.rim, centre, plan.phi, plan.radius, plan.depth, plan.cost, plan.about_origin)

@@ -1,0 +1,173 @@
+"""The store's own retrieval: LanceDB vector searches of the ``demos`` table among given demo ids.
+
+``retrieve`` returns the k demos among ``among`` (a run's memory M: the store records no M) with
+the smallest D_R (``store.search``), with their distances.  Candidates come from one LanceDB top-c
+vector search per weighted column (``scene_key``, ``language_emb``), prefiltered to ``among``;
+they are united and re-ranked exactly with ``store.search.retrieval_distance``.  With ``exact``
+the searches are flat and c grows until ``union_bound_is_exact`` proves that no demo outside the
+union can be in the top-k, so the result equals ``store.search.brute_force_top_k`` over ``among``
+(same distances, same order, ties broken by demo id).  With an IVF_PQ index (``ensure_index``)
+the searches may be approximate (``nprobes``, ``refine_factor``; ``MemoryStore.index_recall``
+measures them).
+Nothing here writes a row.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import numpy as np
+import pyarrow as pa
+from lancedb.index import IvfPq
+
+from pipeline.core.errors import StoreError, ValidationError
+from store.arrow import in_list, to_numpy
+from store.schema import fixed_width
+from store.search import Retrieved, rank_by_distance, retrieval_distance, union_bound_is_exact
+from store.tables import StoreTables
+
+#: The two retrieval columns of the ``demos`` table.
+RETRIEVAL_COLUMNS = ("scene_key", "language_emb")
+
+
+def has_index(tables: StoreTables) -> bool:
+    """Whether both retrieval columns have an ANN index."""
+    columns = set()
+    for index in tables.demos().list_indices():
+        columns.update(index.columns)
+    return set(RETRIEVAL_COLUMNS) <= columns
+
+
+def ensure_index(tables: StoreTables, index_threshold: int, *, force: bool = False,
+                 num_partitions: int | None = None, num_sub_vectors: int | None = None) -> bool:
+    """Build IVF_PQ indices on both retrieval columns when the demos table passes
+    ``index_threshold`` rows (or ``force``).  Returns whether an index exists afterwards."""
+    if not tables.exist():
+        return False
+    rows = tables.demos().count_rows()
+    if has_index(tables):
+        return True
+    if not force and rows <= index_threshold:
+        return False
+    if rows < 256:
+        raise StoreError(f"an IVF_PQ index needs at least 256 rows; demos has {rows}")
+    parts = num_partitions or max(1, min(1024, int(np.sqrt(rows))))
+    for column in RETRIEVAL_COLUMNS:
+        dim = fixed_width(tables.demos().schema, column)
+        wanted = num_sub_vectors or max(1, dim // 16)
+        subs = max(s for s in range(1, min(wanted, dim) + 1) if dim % s == 0)
+        tables.demos().create_index(column, config=IvfPq(distance_type="l2", num_partitions=parts,
+                                                         num_sub_vectors=subs), replace=True)
+    return True
+
+
+def among_filter(tables: StoreTables, among: Sequence[str]) -> tuple[int, str | None]:
+    """(number of demos, LanceDB filter selecting them) of the id set ``among``; the filter is
+    None when ``among`` is every committed demo.  ``StoreError`` if ``among`` is empty or names a
+    demo the store does not hold."""
+    wanted = sorted(set(among))
+    if not wanted:
+        raise StoreError(f"the memory M to retrieve from is empty (store {tables.uri!r}); pass the run's "
+                         "memory ids as among=")
+    stored = tables.ids()
+    missing = sorted(set(wanted) - set(stored))
+    if missing:
+        raise StoreError(f"the memory M names demos not in the store {tables.uri!r}: {missing[:5]}"
+                         f"{' ...' if len(missing) > 5 else ''}")
+    return len(wanted), (None if len(wanted) == len(stored) else in_list("demo_id", wanted))
+
+
+def among_vectors(tables: StoreTables, where: str | None) -> tuple[list[str], np.ndarray, np.ndarray]:
+    """(ids, scene keys, language embeddings) of the demos matching ``where`` (None = all)."""
+    query = tables.demos().search()
+    if where is not None:
+        query = query.where(where)
+    rows = query.select(["demo_id", *RETRIEVAL_COLUMNS]).limit(None).to_arrow()
+    dims = tables.dims()
+    return (rows["demo_id"].to_pylist(), to_numpy(rows["scene_key"], dims["agentview"]),
+            to_numpy(rows["language_emb"], dims["language"]))
+
+
+def column_candidates(tables: StoreTables, column: str, query: np.ndarray, c: int, where: str | None, *,
+                      exact: bool, nprobes: int, refine_factor: int) -> pa.Table:
+    """The top-c rows by L2 on ``column`` among the rows matching ``where`` (prefiltered)."""
+    search = tables.demos().search(query, vector_column_name=column)
+    if where is not None:
+        search = search.where(where, prefilter=True)
+    search = search.select(["demo_id", *RETRIEVAL_COLUMNS, "_distance"]).limit(c)
+    if exact:
+        search = search.bypass_vector_index()
+    else:
+        search = search.nprobes(nprobes).refine_factor(refine_factor)
+    return search.to_arrow()
+
+
+def retrieve(
+    tables: StoreTables,
+    scene_emb: np.ndarray,
+    lang_emb: np.ndarray,
+    among: Sequence[str],
+    k: int,
+    alpha_v: float,
+    alpha_l: float,
+    *,
+    index_threshold: int,
+    exact: bool | None,
+    n_candidates: int | None,
+    nprobes: int,
+    refine_factor: int,
+) -> list[Retrieved]:
+    """The k demos of ``among`` with the smallest D_R (see the module docstring).  ``exact=None``:
+    past ``index_threshold`` demos the ANN index is built once (then used); below, exact."""
+    if k < 1:
+        raise ValidationError(f"k must be >= 1; got {k}")
+    dims = tables.dims()
+    if dims is None:
+        raise StoreError(f"memory store at {tables.uri!r} is empty (nothing ingested yet)")
+    scene_q = np.asarray(scene_emb, dtype=np.float32).reshape(-1)
+    lang_q = np.asarray(lang_emb, dtype=np.float32).reshape(-1)
+    if scene_q.shape[0] != dims["agentview"] or lang_q.shape[0] != dims["language"]:
+        raise ValidationError(
+            f"retrieve: query widths ({scene_q.shape[0]}, {lang_q.shape[0]}) != store widths "
+            f"({dims['agentview']}, {dims['language']})"
+        )
+    if not (np.isfinite(scene_q).all() and np.isfinite(lang_q).all()):
+        raise ValidationError("retrieve: query contains NaN or inf")
+    m, where = among_filter(tables, among)
+    k = min(k, m)
+    if exact is None:
+        if tables.count() > index_threshold:
+            ensure_index(tables, index_threshold)
+        exact = not has_index(tables)
+    columns = [(col, q, a) for col, q, a in (("scene_key", scene_q, alpha_v), ("language_emb", lang_q, alpha_l))
+               if a > 0]
+    if not columns:  # both weights zero: every demo is at distance 0, order by id
+        columns = [("scene_key", scene_q, 0.0)]
+    c = n_candidates or max(4 * k, 64)
+    while True:
+        if exact and c >= m:
+            ids, keys, langs = among_vectors(tables, where)
+            break
+        found = [column_candidates(tables, col, q, c, where, exact=exact, nprobes=nprobes,
+                                   refine_factor=refine_factor) for col, q, _ in columns]
+        union = pa.concat_tables([f.drop_columns(["_distance"]) for f in found])
+        _, first = np.unique(np.asarray(union["demo_id"].to_pylist(), dtype=str), return_index=True)
+        union = union.take(pa.array(np.sort(first)))
+        ids = union["demo_id"].to_pylist()
+        keys = to_numpy(union["scene_key"], dims["agentview"])
+        langs = to_numpy(union["language_emb"], dims["language"])
+        if not exact:
+            break
+        d_r, _, _ = retrieval_distance(keys, langs, scene_q, lang_q, alpha_v, alpha_l)
+        kth = float(np.sort(d_r)[k - 1]) if len(d_r) >= k else np.inf
+        thresholds = [
+            (a, float(np.sqrt(np.max(f["_distance"].to_numpy()))) if f.num_rows >= c else np.inf)
+            for (_, _, a), f in zip(columns, found)
+        ]
+        if union_bound_is_exact(kth, thresholds):
+            break
+        c *= 4
+    d_r, d_v, d_l = retrieval_distance(keys, langs, scene_q, lang_q, alpha_v, alpha_l)
+    order = rank_by_distance(d_r, ids, k)
+    return [Retrieved(str(ids[i]), float(d_r[i]), float(d_v[i]), float(d_l[i])) for i in order]
+

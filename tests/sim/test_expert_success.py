@@ -1,0 +1,73 @@
+"""benchmarks/expert_success.py: resumable records and tabulating from them (no simulator)."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+
+from tests.factories import load_benchmark
+
+
+@pytest.fixture()
+def script(monkeypatch):
+    module = load_benchmark("expert_success", monkeypatch)
+    ran: list[tuple[str, int, list[int]]] = []
+
+    def fake_run_task(job):
+        suite, task, inits, seed, dart_noise_std = job
+        ran.append((suite, task, list(inits)))
+        return [module.EpisodeRecord(suite, task, f"task{task}", i, i % 2 == 0, 100 + i, 90, 0.0, "Fake", dart_noise_std)
+                for i in inits]
+
+    monkeypatch.setattr(module, "run_task", fake_run_task)
+    module.ran = ran
+    return module
+
+
+def test_records_resume_and_tabulate_only(script, tmp_path, capsys):
+    records = tmp_path / "records.jsonl"
+    common = ["--suite", "libero_object", "--tasks", "1,3", "--workers", "1", "--records", str(records)]
+    assert script.main(common + ["--inits", "0-1"]) == 0
+    assert script.ran == [("libero_object", 1, [0, 1]), ("libero_object", 3, [0, 1])]
+    assert len(records.read_text().splitlines()) == 4
+
+    script.ran.clear()
+    assert script.main(common + ["--inits", "0-3"]) == 0  # only the missing init states run
+    assert script.ran == [("libero_object", 1, [2, 3]), ("libero_object", 3, [2, 3])]
+    lines = [json.loads(line) for line in records.read_text().splitlines()]
+    assert sorted((r["task"], r["init_state"]) for r in lines) == [(t, i) for t in (1, 3) for i in range(4)]
+
+    script.ran.clear()
+    capsys.readouterr()
+    assert script.main(common + ["--inits", "0-3", "--tabulate-only"]) == 0
+    assert script.ran == []
+    out = capsys.readouterr().out
+    # inits 0 and 2 succeed in the fake: 50%, failed [1, 3]; 8 episodes from the records
+    assert "| libero_object | 1 | task1 | 4 | 50% | 101 | 102 | 280 | [1, 3] |" in out
+    assert "8 episodes tabulated" in out
+
+
+def test_records_of_another_dart_noise_are_kept_apart(script, tmp_path, capsys):
+    records = tmp_path / "records.jsonl"
+    common = ["--suite", "libero_object", "--tasks", "1", "--inits", "0-1", "--workers", "1", "--records", str(records)]
+    assert script.main(common + ["--dart-noise", "0"]) == 0
+    script.ran.clear()
+    assert script.main(common + ["--dart-noise", "0.1"]) == 0  # the clean records do not count as done
+    assert script.ran == [("libero_object", 1, [0, 1])]
+    noise = sorted(json.loads(line)["dart_noise_std"] for line in records.read_text().splitlines())
+    assert noise == [0.0, 0.0, 0.1, 0.1]
+    capsys.readouterr()
+    assert script.main(common + ["--dart-noise", "0.1", "--tabulate-only"]) == 0
+    assert "2 episodes tabulated" in capsys.readouterr().out  # only the noisy ones
+
+
+def test_tabulate_only_needs_records(script):
+    with pytest.raises(SystemExit):
+        script.main(["--suite", "libero_object", "--tabulate-only"])
+
+
+def test_long_failed_lists_are_counted(script):
+    assert script.failed_cell([]) == ""
+    assert script.failed_cell([1, 2]) == "[1, 2]"
+    assert script.failed_cell(list(range(11))) == "11 inits"

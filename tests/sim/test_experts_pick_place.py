@@ -1,0 +1,167 @@
+"""Motion primitives (pure maths), BDDL goal parsing, expert dispatch, and the pick-and-place
+expert on the real simulator."""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from pipeline.core.config import DemoConfig
+from pipeline.core.errors import UnknownNameError, ValidationError
+from pipeline.sim.envs import LiberoEnv
+from pipeline.sim.experts import entry_for, make_expert
+from pipeline.sim.experts.geometry import (
+    axis_angle_from_matrix,
+    box_overlap,
+    finger_axis,
+    nearest_equivalent_yaw,
+    rotation_error,
+    rotz,
+    top_down_rotation,
+    width_along,
+    yaw_of_finger_axis,
+)
+from pipeline.sim.experts.goals import GoalPredicate, parse_goal
+from pipeline.sim.experts.primitives import pose_action
+from pipeline.sim.suites import get_task
+
+# ----------------------------------------------------------------------------- pure maths
+
+
+def test_top_down_rotation_points_down_and_fingers_follow_yaw():
+    for yaw in (-1.2, 0.0, 0.4, 1.5):
+        r = top_down_rotation(yaw)
+        np.testing.assert_allclose(r @ r.T, np.eye(3), atol=1e-12)
+        assert np.linalg.det(r) == pytest.approx(1.0)
+        np.testing.assert_allclose(r[:, 2], [0, 0, -1], atol=1e-12)  # approach axis down
+        np.testing.assert_allclose(finger_axis(r), [-math.sin(yaw), math.cos(yaw), 0], atol=1e-12)
+        assert yaw_of_finger_axis(finger_axis(r)) == pytest.approx(yaw)
+
+
+def test_nearest_equivalent_yaw_uses_the_half_turn_symmetry():
+    assert nearest_equivalent_yaw(1.5, -1.5) == pytest.approx(1.5 - math.pi)
+    assert nearest_equivalent_yaw(0.2, 0.0) == pytest.approx(0.2)
+
+
+def test_rotation_error_is_the_world_axis_angle_between_rotations():
+    cur = top_down_rotation(0.3)
+    tgt = rotz(0.5) @ cur
+    np.testing.assert_allclose(rotation_error(tgt, cur), [0, 0, 0.5], atol=1e-12)
+    # near a half turn the axis is still recovered
+    half = rotz(math.pi - 1e-9)
+    np.testing.assert_allclose(np.abs(axis_angle_from_matrix(half)), [0, 0, math.pi], atol=1e-6)
+
+
+def test_pose_action_decelerates_near_target_and_clips_far_away():
+    rot = top_down_rotation(0.0)
+    far = pose_action(np.zeros(3), rot, np.array([0.5, 0, 0]), rot, 1.0, max_speed=0.6)
+    assert far[:3] == pytest.approx([0.6, 0, 0])
+    assert far[6] == 1.0 and np.allclose(far[3:6], 0)
+    near = pose_action(np.zeros(3), rot, np.array([0.004, 0, 0]), rot, -1.0, max_speed=0.6, pos_gain=2.5)
+    assert 0 < near[0] < 0.25
+    closer = pose_action(np.zeros(3), rot, np.array([0.001, 0, 0]), rot, -1.0, max_speed=0.6, pos_gain=2.5)
+    assert closer[0] < near[0]
+    turn = pose_action(np.zeros(3), rot, np.zeros(3), rotz(0.1) @ rot, -1.0)
+    np.testing.assert_allclose(turn[3:6], [0, 0, 0.2], atol=1e-9)  # 0.1 rad / 0.5 rad scale
+
+
+def test_box_overlap_and_width_of_boxes():
+    unit = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+    cube = (unit * 0.01 + np.array([0.1, 0.0, 0.5]))[None]  # a 2 cm cube at (0.1, 0, 0.5)
+    assert box_overlap(cube, np.array([0.1, 0.0]), np.array([1.0, 0, 0]), 0.05, 0.05, 0.0, 1.0) == pytest.approx(8e-6)
+    assert box_overlap(cube, np.array([0.3, 0.0]), np.array([1.0, 0, 0]), 0.05, 0.05, 0.0, 1.0) == 0.0
+    assert box_overlap(cube, np.array([0.1, 0.0]), np.array([1.0, 0, 0]), 0.05, 0.05, 0.6, 1.0) == 0.0
+    assert width_along(cube, np.array([1.0, 1.0, 0])) == pytest.approx(0.02 * math.sqrt(2))
+
+
+# ----------------------------------------------------------------------------- goals and dispatch
+
+
+def test_parse_goal_reads_bddl_predicates():
+    assert parse_goal(get_task("libero_object", 0).bddl_file) == (
+        GoalPredicate("in", ("alphabet_soup_1", "basket_1_contain_region")),
+    )
+    moka = parse_goal(get_task("libero_different_scenes", 8).bddl_file)
+    assert [p.name for p in moka] == ["on", "turnon"]
+    with pytest.raises(ValidationError, match="not found"):
+        parse_goal("/nonexistent/task.bddl")
+
+
+@pytest.mark.sim
+def test_dispatch_picks_pick_place_for_on_and_in_goals():
+    with LiberoEnv("libero_goal", 6, cameras=False) as env:  # cream cheese in the bowl: (On ...)
+        assert entry_for(env, GoalPredicate("on", ("cream_cheese_1", "akita_black_bowl_1"))).name == "pick_place"
+        # articulated goals are not pick-and-place (another expert claims them, or none does)
+        try:
+            entry = entry_for(env, GoalPredicate("open", ("wooden_cabinet_1_top_region",)))
+            assert entry.name != "pick_place"
+        except UnknownNameError as exc:
+            assert "open" in str(exc)
+
+
+# ----------------------------------------------------------------------------- real sim
+
+
+def _run(suite: str, task: int, init: int, seed: int = 0, cfg: DemoConfig | None = None):
+    with LiberoEnv(suite, task, cameras=False) as env:
+        env.reset(init)
+        expert = make_expert(env, np.random.default_rng(seed), cfg or DemoConfig())
+        actions = []
+        while not expert.finished:
+            a = expert.act()
+            assert a.shape == (7,) and np.all(np.abs(a) <= 1.0 + 1e-9)
+            actions.append(a)
+            env.step(a)
+        return expert, env.success(), np.array(actions)
+
+
+@pytest.mark.sim
+def test_pick_place_expert_puts_cream_cheese_in_basket():
+    expert, success, actions = _run("libero_object", 1, 0)
+    assert expert.succeeded and success
+    assert len(actions) <= 280
+    # gradual gripper phase changes: the closing label ramps over several steps
+    g = actions[:, 6]
+    assert len(np.unique(np.round(g, 3))) > 4
+    # released at the end (post-success phase)
+    assert g[-1] == -1.0
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@pytest.mark.parametrize(
+    "suite,task,init",
+    [
+        ("libero_spatial", 0, 1),  # bowl onto the plate (rim grasp)
+        ("libero_goal", 6, 2),  # cream cheese into the bowl
+        ("libero_goal", 2, 0),  # wine bottle on top of the cabinet
+        ("libero_different_scenes", 14, 0),  # red mug on the left plate
+    ],
+)
+def test_pick_place_expert_on_other_kinds(suite, task, init):
+    expert, success, _ = _run(suite, task, init)
+    assert expert.succeeded and success, f"{suite}/{task} init {init}"
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@pytest.mark.parametrize("init", [0, 5])
+def test_tall_carton_stays_in_the_basket_after_release(init):
+    """The milk carton used to be released as soon as it entered the basket region (4 cm above
+    the floor) and to hang on a finger pad under its gable roof; a long post-success phase (the
+    hand has released, freed its fingers and risen) must still see it in the basket."""
+    expert, success, actions = _run("libero_object", 7, init, cfg=DemoConfig(post_success_steps=40))
+    assert expert.succeeded and success, f"milk init {init}"
+    assert actions[-1, 6] == -1.0
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@pytest.mark.parametrize("suite,task,init", [("libero_different_scenes", 16, 1), ("libero_different_scenes", 18, 0)])
+def test_book_goes_into_the_caddy_front_compartment(suite, task, init):
+    """Narrow ``In`` region: the book is turned onto the compartment's axis (closed loop), its
+    footprint centred on the compartment, and lowered in."""
+    expert, success, _ = _run(suite, task, init)
+    assert expert.succeeded and success, f"{suite}/{task} init {init}"
