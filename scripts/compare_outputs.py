@@ -5,8 +5,11 @@
 What a refactor must leave unchanged is the science: demo arrays, the memory's tables, checkpoint
 tensors, review results, report tables.  What may differ between two runs of the same code is
 bookkeeping: wall-clock times, dates, host names, absolute paths under the two roots, LanceDB's
-internal file names.  Keys matching ``--ignore-key`` (default: times, dates, hosts, pids) are
-skipped; the two roots are replaced by ``<ROOT>`` in every string before comparing.  Exit status 0
+internal file names, a write's random id, the git revision.  Keys matching ``--ignore-key``
+(default: those) are skipped; the two roots are replaced by ``<ROOT>`` in every string before
+comparing.  Run configs (dicts with ``train``, ``policy`` and ``review``) are compared in the
+current layout (``pipeline.core.algorithm_config.upgrade_layout``), so a config written before
+the per-algorithm sections compares by its values.  Exit status 0
 when every compared value is equal (floats and tensors bit for bit), 1 otherwise; each difference
 is printed as ``path: what differs``.
 """
@@ -24,14 +27,17 @@ import h5py
 import numpy as np
 import torch
 
+from pipeline.core.algorithm_config import upgrade_layout
+
 #: Bookkeeping keys: wall-clock durations and timestamps, machine identity.
 DEFAULT_IGNORE = (r"(^|_)(wall|seconds|elapsed|time|timestamp|date|created|started|finished|host|hostname|pid)(_|s?$)",
-                  r"^wall_s$", r"_s$", r"^when$", r"^duration")
+                  r"_s$", r"_at$", r"^when$", r"^duration", r"^write_id$", r"^git_revision$")
 
 
 class Comparer:
-    def __init__(self, roots: tuple[Path, Path], ignore: list[str]):
+    def __init__(self, roots: tuple[Path, Path], ignore: list[str], aliases: list[tuple[str, str]] = ()):
         self.roots = roots
+        self.aliases = list(aliases)
         self.ignore = [re.compile(p) for p in ignore]
         self.differences: list[str] = []
         self.compared = 0
@@ -44,12 +50,17 @@ class Comparer:
 
     def norm(self, value: Any, side: int) -> Any:
         if isinstance(value, str):
+            if side == 0:
+                for old, new in self.aliases:
+                    value = value.replace(old, new)
             return value.replace(str(self.roots[side].resolve()), "<ROOT>").replace(str(self.roots[side]), "<ROOT>")
         return value
 
     def values(self, where: str, a: Any, b: Any) -> None:
         self.compared += 1
         if isinstance(a, dict) and isinstance(b, dict):
+            if {"train", "policy", "review"} <= set(a) and {"train", "policy", "review"} <= set(b):
+                a, b = upgrade_layout(a), upgrade_layout(b)
             for key in sorted(set(a) | set(b), key=str):
                 if self.ignored(str(key)):
                     continue
@@ -134,7 +145,21 @@ class Comparer:
         x, y = rows(a), rows(b)
         for column in sorted(set(x) ^ set(y)):
             print(f"note: {rel}: column {column!r} only in {'before' if column in x else 'after'} (not compared)")
-        self.values(rel, {c: x[c] for c in x if c in y}, {c: y[c] for c in y if c in x})
+        for column in sorted(set(x) & set(y)):
+            if self.ignored(column):
+                continue
+            where = f"{rel}.{column}"
+            if len(x[column]) != len(y[column]):
+                self.differ(where, f"{len(x[column])} rows != {len(y[column])}")
+                continue
+            before = len(self.differences)
+            for i, (u, v) in enumerate(zip(x[column], y[column])):
+                self.values(f"{where}[{i}]", u, v)
+            if len(self.differences) - before > 3:  # one line per column, not one per row
+                n = len(self.differences) - before
+                first = self.differences[before]
+                del self.differences[before:]
+                self.differ(where, f"{n} of {len(x[column])} rows differ, first: {first}")
 
     def text_file(self, rel: str, a: Path, b: Path) -> None:
         self.values(rel, self.norm(a.read_text(), 0).splitlines(), self.norm(b.read_text(), 1).splitlines())
@@ -165,8 +190,13 @@ def main(argv: list[str] | None = None) -> int:
                         help="skip JSON/attribute keys matching REGEX (added to the defaults)")
     parser.add_argument("--skip", action="append", default=[r"\.log$", r"\.lock$"], metavar="REGEX",
                         help="skip files whose relative path matches REGEX (default: logs, locks)")
+    parser.add_argument("--alias", action="append", default=[], metavar="OLD=NEW",
+                        help="in BEFORE's strings read OLD as NEW (e.g. two paths of one virtualenv)")
     args = parser.parse_args(argv)
-    cmp = Comparer((args.before, args.after), args.ignore_key)
+    aliases = [tuple(a.split("=", 1)) for a in args.alias]
+    if any(len(a) != 2 for a in aliases):
+        parser.error("--alias takes OLD=NEW")
+    cmp = Comparer((args.before, args.after), args.ignore_key, aliases)
     (fa, ta), (fb, tb) = output_files(args.before), output_files(args.after)
     skip = [re.compile(p) for p in args.skip]
     for rel in sorted((fa | fb) | (ta | tb)):

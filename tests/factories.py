@@ -35,10 +35,11 @@ from store.types import EncodedDemo
 REPO = Path(__file__).resolve().parents[1]
 
 
-def load_benchmark(name: str, monkeypatch: pytest.MonkeyPatch | None = None) -> ModuleType:
-    """``benchmarks/<name>.py`` imported as module ``name``, registered in sys.modules (dataclasses
-    resolve their module by name): through ``monkeypatch`` (undone after the test) when given."""
-    spec = importlib.util.spec_from_file_location(name, REPO / "benchmarks" / f"{name}.py")
+def load_benchmark(name: str, monkeypatch: pytest.MonkeyPatch | None = None, folder: str = "benchmarks") -> ModuleType:
+    """``<folder>/<name>.py`` (a benchmark or script) imported as module ``name``, registered in
+    sys.modules (dataclasses resolve their module by name): through ``monkeypatch`` (undone after
+    the test) when given."""
+    spec = importlib.util.spec_from_file_location(name, REPO / folder / f"{name}.py")
     module = importlib.util.module_from_spec(spec)
     if monkeypatch is not None:
         monkeypatch.setitem(sys.modules, spec.name, module)
