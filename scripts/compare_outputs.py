@@ -109,8 +109,19 @@ class Comparer:
                     torch.load(b, map_location="cpu", weights_only=True))
 
     def npz_file(self, rel: str, a: Path, b: Path) -> None:
+        def entries(f: Any) -> dict[str, Any]:
+            out = {}
+            for k in f.files:
+                value = f[k]
+                if value.dtype.kind == "U" and value.ndim == 0 and str(value)[:1] in "{[":
+                    try:  # a JSON record stored as a string (e.g. an episode's meta)
+                        value = json.loads(str(value))
+                    except json.JSONDecodeError:
+                        pass
+                out[k] = value
+            return out
         with np.load(a, allow_pickle=False) as x, np.load(b, allow_pickle=False) as y:
-            self.values(rel, {k: x[k] for k in x.files}, {k: y[k] for k in y.files})
+            self.values(rel, entries(x), entries(y))
 
     def hdf5_file(self, rel: str, a: Path, b: Path) -> None:
         def walk(f: h5py.File) -> dict[str, Any]:
