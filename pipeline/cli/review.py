@@ -11,7 +11,9 @@ import argparse
 
 import torch
 
+from pipeline.core.errors import StoreError
 from pipeline.protocols import add_config_arguments, add_store_argument, config_from_args
+from pipeline.review.memory import memory_ids_of_run
 from pipeline.review.run import review_run
 from pipeline.review.variants import SWEEPS
 from pipeline.sim.suites import resolve_tasks
@@ -30,6 +32,9 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
     parser.add_argument("--no-progress", action="store_true")
     parser.add_argument("--no-episode-cache", action="store_true",
                         help="run every episode even if <run_dir>/review/episodes has it (default: reuse finished episodes)")
+    parser.add_argument("--memory-of", default=None, metavar="RUN_DIR",
+                        help="take the memory M from the lifelong run in RUN_DIR (its checkpoints/resume.pt), for a "
+                             "checkpoint copied away from its run (default: the run beside --checkpoint)")
     parser.add_argument("--skip-done", action="store_true",
                         help="skip a scenario whose every variant already has its result from these weights and "
                              "settings (a resumed sweep does not adapt again)")
@@ -42,8 +47,15 @@ def _cli_review(args: argparse.Namespace) -> int:
     torch.set_num_threads(cfg.train.num_threads)
     store = MemoryStore.open(args.store or cfg.store.uri, index_threshold=cfg.store.index_threshold, create=False)
     tasks = resolve_tasks(cfg.suite, args.tasks) if args.tasks is not None else None
+    memory_ids = None
+    if args.memory_of is not None:
+        memory_ids = memory_ids_of_run(args.memory_of)
+        if memory_ids is None:
+            raise StoreError(f"--memory-of {args.memory_of}: no lifelong run there (no checkpoints/resume.pt with "
+                             "memory_ids)")
     results = review_run(args.checkpoint, store, cfg, tasks=tasks, sweep=args.sweep, progress=not args.no_progress,
-                         episode_cache=not args.no_episode_cache, skip_done=args.skip_done)  # fmt: skip
+                         episode_cache=not args.no_episode_cache, skip_done=args.skip_done,
+                         memory_ids=memory_ids)  # fmt: skip
     for r in results:
         base = "n/a" if r.base_asr is None else f"{r.base_asr:.2f}"
         print(

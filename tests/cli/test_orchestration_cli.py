@@ -69,3 +69,29 @@ def test_unexpected_errors_are_one_line_and_debug_shows_the_traceback(tmp_path, 
 def test_no_command_prints_help(capsys):
     assert main([]) == 2
     assert "COMMAND" in capsys.readouterr().out
+
+
+def test_review_takes_the_memory_of_a_named_run_for_a_copied_checkpoint(tmp_path, capsys, monkeypatch):
+    import torch
+
+    import pipeline.cli.review
+    from pipeline.lifelong.checkpoint import FORMAT
+
+    run = tmp_path / "run"
+    (run / "checkpoints").mkdir(parents=True)
+    torch.save({"format": FORMAT, "lifelong": {"memory_ids": ["demo-b", "demo-a"]}}, run / "checkpoints" / "resume.pt")
+    seen = {}
+
+    def fake_review_run(checkpoint, store, cfg, **kwargs):
+        seen.update(kwargs, checkpoint=checkpoint)
+        return []
+
+    monkeypatch.setattr(pipeline.cli.review, "review_run", fake_review_run)
+    monkeypatch.setattr(pipeline.cli.review.MemoryStore, "open", classmethod(lambda cls, *a, **k: object()))
+    args = ["review", "--protocol", "smoke", "--root", str(tmp_path), "--checkpoint", str(tmp_path / "deployed.pt")]
+    assert main(args + ["--memory-of", str(run)]) == 0
+    assert seen["memory_ids"] == ["demo-a", "demo-b"] and seen["checkpoint"] == str(tmp_path / "deployed.pt")
+    assert main(args) == 0 and seen["memory_ids"] is None  # default: the run beside the checkpoint
+    assert main(args + ["--memory-of", str(tmp_path / "nowhere")]) == 1
+    err = capsys.readouterr().err
+    assert "nowhere" in err and "no lifelong run there" in err and "Traceback" not in err
