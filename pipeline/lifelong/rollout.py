@@ -45,9 +45,7 @@ from pipeline.sim.suites import get_task
 
 
 def _worker_init(num_threads: int) -> None:
-    exit_with_parent()
-    os.environ.setdefault("MUJOCO_GL", "egl")
-    os.environ.setdefault("PYOPENGL_PLATFORM", os.environ["MUJOCO_GL"])
+    exit_with_parent()  # the offscreen GL platform is set by importing pipeline.sim (above)
     torch.set_num_threads(num_threads)
     worker_state(num_threads)
 
