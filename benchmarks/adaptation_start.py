@@ -55,7 +55,7 @@ def main(argv: list[str] | None = None) -> int:
     torch.set_num_threads(args.threads)
     cfg = config_from_args(args)
     cfg.review = dataclasses.replace(cfg.review, test_base=False)
-    store = MemoryStore.open(args.store or cfg.store.uri, index_threshold=cfg.store.index_threshold, create=False)
+    store = MemoryStore.reader(cfg.store, args.store)
     tasks = args.tasks if args.tasks is not None else list(cfg.tasks or [])
     out_path = Path(args.out)
     # Resumable: the JSON is rewritten after every scenario, and a rerun keeps the rows it holds

@@ -159,7 +159,7 @@ def main(argv: list[str] | None = None) -> int:
     # The review rollouts and retrieval; with --with-base-tests also the base policy's test
     # episodes (the review's own, from the cache once it ran): more failed rollouts to score.
     cfg.review = dataclasses.replace(cfg.review, test_base=args.with_base_tests)
-    store = MemoryStore.open(args.store or cfg.store.uri, index_threshold=cfg.store.index_threshold, create=False)
+    store = MemoryStore.reader(cfg.store, args.store)
     sources = store.demos_frame(columns=["demo_id", "source_file", "source_demo"]).set_index("demo_id")
     tasks = args.tasks if args.tasks is not None else list(cfg.tasks or [])
     candidates = candidate_names()

@@ -4,16 +4,10 @@
    uint8 images + the low-dim arrays as float64, LIBERO's HDF5 dtypes).
 2. Ingest frames/s: end to end with the real EfficientNet-Lite0 + MiniLM encoders from a demo HDF5
    file, and store-write-only (embeddings precomputed).
-3. Retrieval latency p50/p95 at memories of growing size (synthetic clustered vectors of the real
-   widths: 1280-d scene keys, 384-d unit language vectors), LanceDB exact path (== brute force) vs
-   numpy brute force over in-RAM arrays, and the IVF_PQ index with its recall@k vs brute force.
 
     .venv/bin/python benchmarks/store_bench.py                 # defaults used for docs/memory.md
-    .venv/bin/python benchmarks/store_bench.py --sizes 1000 10000 --queries 20 --quick
 
-Retrieval searches the ``demos`` table (one scene key + one description embedding per demo), so
-"memory size" below is the number of rows searched.  A memory of F frames holds about F / L demos
-(L = mean demo length, ~150 steps in LIBERO); the table also reports that frame equivalent.
+Retrieval at scale is ``benchmarks/retrieval_scale.py``.
 """
 
 from __future__ import annotations
@@ -28,17 +22,14 @@ import tempfile
 import time
 from pathlib import Path
 
-import lancedb
 import numpy as np
-import pyarrow as pa
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.demos.hdf5 import write_demo_file  # noqa: E402
 from pipeline.demos.types import Demo  # noqa: E402
-from store.search import brute_force_top_k, recall_at_k  # noqa: E402
 from store.memory import MemoryStore  # noqa: E402
-from store.schema import DEMOS_TABLE, FRAMES_TABLE, LOW_DIM_WIDTHS, demos_model, frames_model  # noqa: E402
+from store.schema import DEMOS_TABLE, FRAMES_TABLE, LOW_DIM_WIDTHS  # noqa: E402
 from store.types import EncodedDemo  # noqa: E402
 
 IMAGE_DIM, LANGUAGE_DIM = 1280, 384
@@ -137,118 +128,8 @@ def bench_real_ingest(root: Path, n_demos: int, T: int) -> dict | None:
     }
 
 
-# ---------------------------------------------------------------------------------------------
-# 3: retrieval latency
-# ---------------------------------------------------------------------------------------------
-
-
-def clustered_vectors(n: int, rng: np.random.Generator, n_clusters: int = 100) -> tuple[np.ndarray, np.ndarray]:
-    """Scene keys and language vectors grouped like demos of tasks/scenes (not uniform noise)."""
-    centres_v = np.abs(rng.normal(size=(n_clusters, IMAGE_DIM))).astype(np.float32)
-    centres_l = rng.normal(size=(n_clusters, LANGUAGE_DIM)).astype(np.float32)
-    label = rng.integers(0, n_clusters, n)
-    keys = np.empty((n, IMAGE_DIM), np.float32)
-    langs = np.empty((n, LANGUAGE_DIM), np.float32)
-    for s in range(0, n, 50_000):
-        e = min(n, s + 50_000)
-        keys[s:e] = centres_v[label[s:e]] + 0.3 * rng.normal(size=(e - s, IMAGE_DIM)).astype(np.float32)
-        lang = centres_l[label[s:e]] + 0.5 * rng.normal(size=(e - s, LANGUAGE_DIM)).astype(np.float32)
-        langs[s:e] = lang / np.linalg.norm(lang, axis=1, keepdims=True)
-    return keys, langs
-
-
-def write_memory(uri: Path, keys: np.ndarray, langs: np.ndarray) -> MemoryStore:
-    """A store whose demos table holds ``len(keys)`` demos (frames table empty); retrieval searches
-    among all of them."""
-    n = len(keys)
-    db = lancedb.connect(str(uri))
-    db.create_table(FRAMES_TABLE, schema=frames_model(IMAGE_DIM, IMAGE_DIM).to_arrow_schema())
-    schema = demos_model(IMAGE_DIM, LANGUAGE_DIM).to_arrow_schema()
-    table = db.create_table(DEMOS_TABLE, schema=schema)
-    for s in range(0, n, 20_000):
-        e = min(n, s + 20_000)
-        m = e - s
-        ids = [f"demo-{i:016x}" for i in range(s, e)]
-        columns = {
-            "demo_id": ids, "write_id": ids, "content_hash": [f"{i:064x}" for i in range(s, e)],
-            "description": ["d"] * m,
-            "language_emb": pa.FixedSizeListArray.from_arrays(pa.array(langs[s:e].ravel()), LANGUAGE_DIM),
-            "scene_key": pa.FixedSizeListArray.from_arrays(pa.array(keys[s:e].ravel()), IMAGE_DIM),
-            "length": [0] * m, "stage": [0] * m, "source_file": ["bench"] * m, "source_demo": ids,
-            "suite": ["libero_object"] * m, "gt_task": ["libero_object/bench"] * m,
-            "image_encoder_id": ["bench-image"] * m, "language_encoder_id": ["bench-lang"] * m,
-            "n_aug": [0] * m, "ingested_at": [0.0] * m,
-        }
-        table.add(pa.table(columns).cast(schema))
-    return MemoryStore.open(uri, index_threshold=n + 1)
-
-
-def _pct(samples: list[float], cpu: list[float] | None = None) -> dict:
-    ms = np.asarray(samples) * 1e3
-    out = {"p50_ms": float(np.percentile(ms, 50)), "p95_ms": float(np.percentile(ms, 95))}
-    if cpu is not None:  # CPU seconds of all this process's threads: robust to other jobs' load
-        out["cpu_ms_mean"] = float(np.mean(cpu) * 1e3)
-    return out
-
-
-def bench_retrieval(root: Path, n: int, n_queries: int, k: int, alphas: tuple[float, float], ann: bool) -> dict:
-    rng = np.random.default_rng(n)
-    keys, langs = clustered_vectors(n, rng)
-    t0 = time.perf_counter()
-    store = write_memory(root / f"retrieval-{n}", keys, langs)
-    write_s = time.perf_counter() - t0
-    ids = [f"demo-{i:016x}" for i in range(n)]
-    # Queries: near a stored key (a deployment scene resembles stored demos' scenes).
-    picks = rng.integers(0, n, n_queries)
-    scene_q = keys[picks] + 0.3 * rng.normal(size=(n_queries, IMAGE_DIM)).astype(np.float32)
-    lang_q = langs[picks] + 0.2 * rng.normal(size=(n_queries, LANGUAGE_DIM)).astype(np.float32)
-    a_v, a_l = alphas
-    out: dict = {"rows": n, "frame_equivalent": n * MEAN_DEMO_LENGTH, "write_s": write_s, "k": k,
-                 "alphas": alphas, "queries": n_queries}
-
-    brute, lance_exact, truth, brute_cpu, lance_cpu = [], [], [], [], []
-    store.retrieve(scene_q[0], lang_q[0], k, a_v, a_l, among=ids, exact=True)  # warm-up (opens files)
-    for q in range(n_queries):
-        t, c = time.perf_counter(), time.process_time()
-        ref = brute_force_top_k(ids, keys, langs, scene_q[q], lang_q[q], k, a_v, a_l)
-        brute.append(time.perf_counter() - t)
-        brute_cpu.append(time.process_time() - c)
-        t, c = time.perf_counter(), time.process_time()
-        got = store.retrieve(scene_q[q], lang_q[q], k, a_v, a_l, among=ids, exact=True)
-        lance_exact.append(time.perf_counter() - t)
-        lance_cpu.append(time.process_time() - c)
-        if got != ref:
-            raise AssertionError(f"exact LanceDB retrieval differs from brute force at n={n}, query {q}")
-        truth.append([r.demo_id for r in ref])
-    out["numpy_brute_force"] = _pct(brute, brute_cpu)
-    out["lancedb_exact"] = _pct(lance_exact, lance_cpu) | {"equals_brute_force": True}
-    if ann:
-        t = time.perf_counter()
-        store.ensure_index(force=True)
-        out["index_build_s"] = time.perf_counter() - t
-        for nprobes, refine in ((20, 10), (50, 20)):
-            lat, recalls, cpu = [], [], []
-            store.retrieve(scene_q[0], lang_q[0], k, a_v, a_l, among=ids, exact=False, nprobes=nprobes,
-                           refine_factor=refine)
-            for q in range(n_queries):
-                t, c = time.perf_counter(), time.process_time()
-                got = store.retrieve(scene_q[q], lang_q[q], k, a_v, a_l, among=ids, exact=False,
-                                     nprobes=nprobes, refine_factor=refine)
-                lat.append(time.perf_counter() - t)
-                cpu.append(time.process_time() - c)
-                recalls.append(recall_at_k([r.demo_id for r in got], truth[q]))
-            out[f"ivf_pq_nprobes{nprobes}_refine{refine}"] = _pct(lat, cpu) | {"recall_at_k": float(np.mean(recalls))}
-    out["disk_bytes"] = _du(root / f"retrieval-{n}")
-    del keys, langs
-    return out
-
-
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--sizes", type=int, nargs="+", default=[1_000, 10_000, 100_000])
-    parser.add_argument("--ann-min", type=int, default=10_000, help="build IVF_PQ from this size up")
-    parser.add_argument("--queries", type=int, default=50)
-    parser.add_argument("--k", type=int, default=8)
     parser.add_argument("--bytes-demos", type=int, default=24)
     parser.add_argument("--demo-length", type=int, default=MEAN_DEMO_LENGTH)
     parser.add_argument("--real-demos", type=int, default=2)
@@ -279,24 +160,6 @@ def main(argv: list[str] | None = None) -> int:
                       f"write-only is {b['float32']['write_frames_per_s'] / r['frames_per_s']:.0f}x faster")
             else:
                 print(f"ingest with real encoders: {r}")
-        results["retrieval"] = []
-        for n in args.sizes:
-            r = bench_retrieval(root, n, args.queries, args.k, (1.0, 0.5), ann=n >= args.ann_min)
-            results["retrieval"].append(r)
-            line = (f"retrieval n={n} rows (~{r['frame_equivalent']:.0e} frames): numpy brute force "
-                    f"p50 {r['numpy_brute_force']['p50_ms']:.1f} / p95 {r['numpy_brute_force']['p95_ms']:.1f} ms "
-                    f"(CPU {r['numpy_brute_force']['cpu_ms_mean']:.1f} ms); "
-                    f"LanceDB exact p50 {r['lancedb_exact']['p50_ms']:.1f} / p95 {r['lancedb_exact']['p95_ms']:.1f} ms "
-                    f"(CPU {r['lancedb_exact']['cpu_ms_mean']:.1f} ms) "
-                    f"(== brute force on all {args.queries} queries; ratio "
-                    f"{r['lancedb_exact']['p50_ms'] / r['numpy_brute_force']['p50_ms']:.2f}x)")
-            for key, v in r.items():
-                if key.startswith("ivf_pq"):
-                    line += (f"; {key} p50 {v['p50_ms']:.1f} / p95 {v['p95_ms']:.1f} ms "
-                             f"(CPU {v['cpu_ms_mean']:.1f} ms), recall@{args.k} "
-                             f"{v['recall_at_k']:.3f} (index build {r['index_build_s']:.0f} s)")
-            print(line, flush=True)
-            shutil.rmtree(root / f"retrieval-{n}", ignore_errors=True)
         results["loadavg_end"] = os.getloadavg()
     finally:
         if not args.root:

@@ -60,7 +60,7 @@ def review_scenario_task(checkpoint: str, cfg: dict[str, Any], task_index: int, 
 
     run_cfg = cfg_of(cfg)
     torch.set_num_threads(run_cfg.train.num_threads)
-    store = MemoryStore.open(run_cfg.store.uri, index_threshold=run_cfg.store.index_threshold, create=False)
+    store = MemoryStore.reader(run_cfg.store)
     with forward_logs():  # no progress bars in a worker: one log line per review phase instead
         # A deployed copy of a checkpoint has no run beside it: its M is the base run's.
         memory_ids = run_memory_ids(checkpoint)

@@ -60,11 +60,16 @@ ORPHAN_GRACE_S = 600.0
 class MemoryStore:
     """A LanceDB database with the ``frames`` and ``demos`` tables (see module docstring)."""
 
-    def __init__(self, tables: StoreTables, *, index_threshold: int, orphan_grace_s: float) -> None:
+    def __init__(self, tables: StoreTables, *, index_threshold: int, orphan_grace_s: float,
+                 retrieval_ram_mb: int = StoreConfig.retrieval_ram_mb) -> None:
+        if retrieval_ram_mb < 0:
+            raise ValidationError(f"retrieval_ram_mb must be >= 0; got {retrieval_ram_mb}")
         self.tables = tables
         self.uri = tables.uri
         self.index_threshold = int(index_threshold)
         self.orphan_grace_s = float(orphan_grace_s)
+        self.retrieval_ram_bytes = int(retrieval_ram_mb) * 2**20
+        self._retrieval_cache = vector_search.RetrievalCache()
 
     # -- opening -------------------------------------------------------------------------------
 
@@ -77,6 +82,7 @@ class MemoryStore:
         create: bool = True,
         n_aug: int | None = None,
         index_threshold: int = StoreConfig.index_threshold,
+        retrieval_ram_mb: int = StoreConfig.retrieval_ram_mb,
         read_consistency_interval: float | None = 0.0,
         orphan_grace_s: float = ORPHAN_GRACE_S,
         storage_options: dict[str, str] | None = None,
@@ -87,7 +93,8 @@ class MemoryStore:
         ``dtype``/``n_aug`` default to the existing tables' (float32 / 0 for a new store); an
         explicit value that contradicts existing tables is an error.  ``index_threshold``: the
         demos past which retrieval builds and uses an ANN index (``StoreConfig.index_threshold``;
-        callers with a config pass theirs, e.g. through ``from_config``).
+        callers with a config pass theirs, e.g. through ``from_config``); ``retrieval_ram_mb``:
+        how much of M's retrieval vectors exact retrieval keeps in RAM (``StoreConfig``).
         ``read_consistency_interval`` (seconds; None = only on ``refresh()``) is how soon reads see
         other processes' commits.  ``clean`` deletes orphan frames of crashed writes older than
         ``orphan_grace_s`` (pass False for a reader without write access).
@@ -102,7 +109,8 @@ class MemoryStore:
             raise StoreError(f"no memory store at {uri!r} (open with create=True to make one)")
         tables = StoreTables.connect(uri, dtype=dtype, n_aug=n_aug, read_consistency_interval=read_consistency_interval,
                                      storage_options=storage_options)
-        store = cls(tables, index_threshold=index_threshold, orphan_grace_s=orphan_grace_s)
+        store = cls(tables, index_threshold=index_threshold, orphan_grace_s=orphan_grace_s,
+                    retrieval_ram_mb=retrieval_ram_mb)
         if not create and not tables.exist():
             raise StoreError(f"memory store at {uri!r} has no {FRAMES_TABLE!r}/{DEMOS_TABLE!r} tables")
         if tables.exist():
@@ -115,7 +123,15 @@ class MemoryStore:
     def from_config(cls, cfg: StoreConfig, **kwargs) -> "MemoryStore":
         """Open the store a ``pipeline.core.config.StoreConfig`` describes."""
         return cls.open(cfg.uri, dtype=cfg.dtype, n_aug=cfg.n_aug,
-                        index_threshold=cfg.index_threshold, **kwargs)
+                        index_threshold=cfg.index_threshold, retrieval_ram_mb=cfg.retrieval_ram_mb, **kwargs)
+
+    @classmethod
+    def reader(cls, cfg: StoreConfig, uri: str | os.PathLike | None = None, **kwargs) -> "MemoryStore":
+        """Open the existing store at ``uri`` (default ``cfg.uri``), whatever its dtype and
+        ``n_aug``, with the config's retrieval settings (``index_threshold``, ``retrieval_ram_mb``):
+        what a review or an analysis that retrieves from it opens."""
+        return cls.open(uri or cfg.uri, create=False, index_threshold=cfg.index_threshold,
+                        retrieval_ram_mb=cfg.retrieval_ram_mb, **kwargs)
 
     def refresh(self) -> None:
         """See commits made by other processes since this store was opened."""
@@ -426,12 +442,14 @@ class MemoryStore:
 
         With ``exact`` (the default unless an ANN index exists) the result equals
         ``store.search.brute_force_top_k`` over ``among``; with an index the candidates are
-        approximate (``nprobes``, ``refine_factor``); measure with ``index_recall``.  See
-        ``store.vector_search``.
+        approximate (``nprobes``, ``refine_factor``); measure with ``index_recall``.  Exact queries
+        on an M within ``retrieval_ram_mb`` are answered from RAM after the first (see
+        ``store.vector_search``).
         """
         return vector_search.retrieve(self.tables, scene_emb, lang_emb, among, k, alpha_v, alpha_l,
                                       index_threshold=self.index_threshold, exact=exact,
-                                      n_candidates=n_candidates, nprobes=nprobes, refine_factor=refine_factor)
+                                      n_candidates=n_candidates, nprobes=nprobes, refine_factor=refine_factor,
+                                      ram_budget_bytes=self.retrieval_ram_bytes, cache=self._retrieval_cache)
 
     def index_recall(self, scene_queries: np.ndarray, lang_queries: np.ndarray, k: int = 8,
                      alpha_v: float = 1.0, alpha_l: float = 0.5, *, among: Sequence[str], **ann_kwargs) -> float:

@@ -15,6 +15,7 @@ from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
+from threadpoolctl import ThreadpoolController
 
 from pipeline.core.errors import ValidationError
 
@@ -117,6 +118,126 @@ def rank_by_distance(distances: np.ndarray, demo_ids: Sequence[str], k: int | No
     # lexsort sorts by the last key first; ids as str give a total order for ties.
     order = candidates[np.lexsort((ids[candidates].astype(str), distances[candidates]))]
     return order if k is None else order[:k]
+
+
+#: Unit roundoff of float32, the arithmetic of the screening dot products.
+_F32_UNIT_ROUNDOFF = 2.0**-24
+
+_BLAS_CONTROLLER: ThreadpoolController | None = None
+
+
+def _one_blas_thread():
+    """A block with one BLAS thread.  A matrix-vector product is memory-bound, so a second thread
+    gains little, and with both cores busy OpenBLAS's thread hand-off cost 50x the product
+    (1000 x 1280 float32: 7.5 ms of CPU with its threads, 0.10 ms with one; docs/memory.md)."""
+    global _BLAS_CONTROLLER
+    if _BLAS_CONTROLLER is None:  # inspects the loaded libraries once
+        _BLAS_CONTROLLER = ThreadpoolController()
+    return _BLAS_CONTROLLER.limit(limits=1, user_api="blas")
+
+
+@dataclass(frozen=True, eq=False)
+class RetrievalMatrix:
+    """The retrieval vectors of a memory M held in RAM, for repeated exact queries
+    (``screened_top_k``).  Build it with ``RetrievalMatrix.build``; rows keep the given order."""
+
+    demo_ids: np.ndarray  #: (N,) str
+    scene_keys: np.ndarray  #: (N, Dv) float32, C-contiguous
+    lang_embs: np.ndarray  #: (N, Dl) float32, C-contiguous
+    scene_norms: np.ndarray  #: (N,) float64 Euclidean norms of the rows
+    lang_norms: np.ndarray  #: (N,) float64
+
+    @classmethod
+    def build(cls, demo_ids: Sequence[str], scene_keys: np.ndarray, lang_embs: np.ndarray) -> "RetrievalMatrix":
+        ids = np.asarray(list(demo_ids), dtype=str)
+        keys = np.ascontiguousarray(scene_keys, dtype=np.float32)
+        langs = np.ascontiguousarray(lang_embs, dtype=np.float32)
+        if keys.ndim != 2 or langs.ndim != 2 or not (len(ids) == len(keys) == len(langs)):
+            raise ValidationError(f"RetrievalMatrix needs N ids, (N, Dv) keys and (N, Dl) language vectors; "
+                                  f"got {ids.shape}, {keys.shape}, {langs.shape}")
+        if len(ids) == 0:
+            raise ValidationError("RetrievalMatrix of an empty memory")
+        if len(set(ids.tolist())) != len(ids):
+            raise ValidationError("RetrievalMatrix: demo ids are not unique")
+        if not (np.isfinite(keys).all() and np.isfinite(langs).all()):
+            raise ValidationError("RetrievalMatrix: vectors contain NaN or inf")
+        return cls(ids, keys, langs, _row_norms(keys), _row_norms(langs))
+
+    def __len__(self) -> int:
+        return len(self.demo_ids)
+
+    @property
+    def nbytes(self) -> int:
+        return int(self.scene_keys.nbytes + self.lang_embs.nbytes + self.scene_norms.nbytes + self.lang_norms.nbytes)
+
+
+def _row_norms(vectors: np.ndarray) -> np.ndarray:
+    norms = np.empty(len(vectors), np.float64)
+    for start in range(0, len(vectors), _BLOCK_ROWS):
+        block = vectors[start:start + _BLOCK_ROWS].astype(np.float64)
+        norms[start:start + _BLOCK_ROWS] = np.einsum("ij,ij->i", block, block)
+    return np.sqrt(norms)
+
+
+def l2_distance_bounds(vectors: np.ndarray, norms: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Certified (lower, upper) bounds on the L2 distance of each row of ``vectors`` (float32) to
+    ``query``, from one float32 matrix-vector product: d^2 = |x|^2 + |q|^2 - 2 x.q.
+
+    A float32 dot product of length n, summed in any order, is within gamma_n * |x| |q| of the
+    exact one (gamma_n = n u / (1 - n u), u = 2^-24); the bounds widen d^2 by twice that
+    (a safety factor of 2) plus a float64 term, so the exact distance always lies inside.
+    """
+    q = np.asarray(query, dtype=np.float32)
+    dots = (vectors @ q).astype(np.float64)
+    q64 = q.astype(np.float64)
+    q_sq = float(q64 @ q64)
+    n = vectors.shape[1]
+    gamma = n * _F32_UNIT_ROUNDOFF / (1.0 - n * _F32_UNIT_ROUNDOFF)
+    d_sq = norms * norms + q_sq - 2.0 * dots
+    err = 4.0 * gamma * norms * np.sqrt(q_sq) + 1e-12 * (norms * norms + q_sq)
+    return np.sqrt(np.maximum(d_sq - err, 0.0)), np.sqrt(np.maximum(d_sq + err, 0.0))
+
+
+def screened_top_k(
+    matrix: RetrievalMatrix,
+    scene_q: np.ndarray,
+    lang_q: np.ndarray,
+    k: int,
+    alpha_v: float,
+    alpha_l: float,
+) -> list[Retrieved]:
+    """``brute_force_top_k`` over ``matrix``, equal to it (ids, distances, order), at the cost of
+    one float32 matrix-vector product per weighted column.
+
+    Certified bounds (``l2_distance_bounds``) give each demo an interval [lo, hi] around its D_R.
+    Every demo of the exact top-k (ties at the boundary included) has lo <= the k-th smallest hi,
+    so those demos are the only candidates; they are ranked with ``retrieval_distance``, the
+    reference's own arithmetic.
+    """
+    if k < 1:
+        raise ValidationError(f"k must be >= 1; got {k}")
+    scene_q = np.asarray(scene_q, dtype=np.float32).reshape(-1)
+    lang_q = np.asarray(lang_q, dtype=np.float32).reshape(-1)
+    if scene_q.shape[0] != matrix.scene_keys.shape[1] or lang_q.shape[0] != matrix.lang_embs.shape[1]:
+        raise ValidationError(f"screened_top_k: query widths ({scene_q.shape[0]}, {lang_q.shape[0]}) != "
+                              f"memory widths ({matrix.scene_keys.shape[1]}, {matrix.lang_embs.shape[1]})")
+    if alpha_v < 0 or alpha_l < 0 or not np.isfinite([alpha_v, alpha_l]).all():
+        raise ValidationError(f"retrieval weights must be finite and >= 0; got ({alpha_v}, {alpha_l})")
+    k = min(k, len(matrix))
+    lo = np.zeros(len(matrix))
+    hi = np.zeros(len(matrix))
+    with _one_blas_thread():
+        for alpha, vectors, norms, query in ((alpha_v, matrix.scene_keys, matrix.scene_norms, scene_q),
+                                             (alpha_l, matrix.lang_embs, matrix.lang_norms, lang_q)):
+            if alpha > 0:
+                d_lo, d_hi = l2_distance_bounds(vectors, norms, query)
+                lo += float(alpha) * d_lo
+                hi += float(alpha) * d_hi
+    kth_upper = np.partition(hi, k - 1)[k - 1]
+    candidates = np.flatnonzero(lo <= kth_upper)
+    found = brute_force_top_k(matrix.demo_ids[candidates], matrix.scene_keys[candidates],
+                              matrix.lang_embs[candidates], scene_q, lang_q, k, alpha_v, alpha_l)
+    return found
 
 
 def brute_force_top_k(

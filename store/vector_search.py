@@ -9,6 +9,13 @@ union can be in the top-k, so the result equals ``store.search.brute_force_top_k
 (same distances, same order, ties broken by demo id).  With an IVF_PQ index (``ensure_index``)
 the searches may be approximate (``nprobes``, ``refine_factor``; ``MemoryStore.index_recall``
 measures them).
+
+Exact queries on a memory M whose retrieval vectors fit ``ram_budget_bytes`` read M once per
+version of the ``demos`` table (``RetrievalCache``) and then answer from RAM with
+``store.search.screened_top_k`` (one float32 matrix-vector product per column, the same result as
+the brute force): a review or a benchmark that queries one M many times pays LanceDB's scan and
+the validation of M's ids only on the first query.  A new commit (a new table version) or another
+M reloads.  Larger memories, and ANN queries, search LanceDB as above.
 Nothing here writes a row.
 """
 
@@ -23,7 +30,8 @@ from lancedb.index import IvfPq
 from pipeline.core.errors import StoreError, ValidationError
 from store.arrow import in_list, to_numpy
 from store.schema import fixed_width
-from store.search import Retrieved, rank_by_distance, retrieval_distance, union_bound_is_exact
+from store.search import (Retrieved, RetrievalMatrix, rank_by_distance, retrieval_distance, screened_top_k,
+                          union_bound_is_exact)
 from store.tables import StoreTables
 
 #: The two retrieval columns of the ``demos`` table.
@@ -88,6 +96,38 @@ def among_vectors(tables: StoreTables, where: str | None) -> tuple[list[str], np
             to_numpy(rows["language_emb"], dims["language"]))
 
 
+class RetrievalCache:
+    """What exact retrieval keeps between queries, for one version of the ``demos`` table: whether
+    that version searches exactly by default (no ANN index), and the last M's ``RetrievalMatrix``."""
+
+    def __init__(self) -> None:
+        self.version: int | None = None
+        self.exact_default: bool | None = None
+        self.among: frozenset[str] | None = None
+        self.matrix: RetrievalMatrix | None = None
+
+    def at_version(self, version: int) -> "RetrievalCache":
+        """This cache, emptied if it held another table version."""
+        if version != self.version:
+            self.version, self.exact_default, self.among, self.matrix = version, None, None, None
+        return self
+
+
+def memory_matrix(tables: StoreTables, among: Sequence[str], cache: RetrievalCache,
+                  ram_budget_bytes: int) -> RetrievalMatrix | None:
+    """M's retrieval vectors in RAM (from ``cache`` when it holds this M at this table version),
+    or None when they would take more than ``ram_budget_bytes``."""
+    wanted = frozenset(among)
+    if cache.matrix is not None and cache.among == wanted:
+        return cache.matrix
+    dims = tables.dims()
+    if len(wanted) * 4 * (dims["agentview"] + dims["language"]) > ram_budget_bytes:
+        return None
+    _, where = among_filter(tables, wanted)
+    cache.among, cache.matrix = wanted, RetrievalMatrix.build(*among_vectors(tables, where))
+    return cache.matrix
+
+
 def column_candidates(tables: StoreTables, column: str, query: np.ndarray, c: int, where: str | None, *,
                       exact: bool, nprobes: int, refine_factor: int) -> pa.Table:
     """The top-c rows by L2 on ``column`` among the rows matching ``where`` (prefiltered)."""
@@ -116,9 +156,12 @@ def retrieve(
     n_candidates: int | None,
     nprobes: int,
     refine_factor: int,
+    ram_budget_bytes: int = 0,
+    cache: RetrievalCache | None = None,
 ) -> list[Retrieved]:
     """The k demos of ``among`` with the smallest D_R (see the module docstring).  ``exact=None``:
-    past ``index_threshold`` demos the ANN index is built once (then used); below, exact."""
+    past ``index_threshold`` demos the ANN index is built once (then used); below, exact.  With a
+    ``cache``, exact queries on an M within ``ram_budget_bytes`` are answered from RAM."""
     if k < 1:
         raise ValidationError(f"k must be >= 1; got {k}")
     dims = tables.dims()
@@ -133,12 +176,24 @@ def retrieve(
         )
     if not (np.isfinite(scene_q).all() and np.isfinite(lang_q).all()):
         raise ValidationError("retrieve: query contains NaN or inf")
+    if cache is not None:
+        cache = cache.at_version(tables.demos().version)
+    if exact is None:
+        if cache is not None and cache.exact_default is not None:
+            exact = cache.exact_default
+        else:
+            if tables.count() > index_threshold:
+                ensure_index(tables, index_threshold)
+            exact = not has_index(tables)
+            if cache is not None:
+                cache = cache.at_version(tables.demos().version)  # building an index commits
+                cache.exact_default = exact
+    if exact and cache is not None:
+        matrix = memory_matrix(tables, among, cache, ram_budget_bytes)
+        if matrix is not None:
+            return screened_top_k(matrix, scene_q, lang_q, k, alpha_v, alpha_l)
     m, where = among_filter(tables, among)
     k = min(k, m)
-    if exact is None:
-        if tables.count() > index_threshold:
-            ensure_index(tables, index_threshold)
-        exact = not has_index(tables)
     columns = [(col, q, a) for col, q, a in (("scene_key", scene_q, alpha_v), ("language_emb", lang_q, alpha_l))
                if a > 0]
     if not columns:  # both weights zero: every demo is at distance 0, order by id

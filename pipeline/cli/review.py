@@ -45,7 +45,7 @@ def add_cli(subparsers) -> argparse.ArgumentParser:
 def _cli_review(args: argparse.Namespace) -> int:
     cfg = config_from_args(args)
     torch.set_num_threads(cfg.train.num_threads)
-    store = MemoryStore.open(args.store or cfg.store.uri, index_threshold=cfg.store.index_threshold, create=False)
+    store = MemoryStore.reader(cfg.store, args.store)
     tasks = resolve_tasks(cfg.suite, args.tasks) if args.tasks is not None else None
     memory_ids = None
     if args.memory_of is not None:

@@ -127,6 +127,10 @@ class StoreConfig:
     n_memory_per_stage: int = 8
     #: Memory size (demos) above which retrieval builds an ANN index instead of brute force.
     index_threshold: int = 100_000
+    #: Exact retrieval holds M's retrieval vectors in RAM up to this many MiB and answers repeated
+    #: queries from there (``store.vector_search``); 1e5 demos of 1280 + 384 float32 take 635 MiB.
+    #: Larger memories search LanceDB on every query; 0 always does.
+    retrieval_ram_mb: int = 1024
     #: Each demo's own description is a paraphrase of its instruction (the paper used an LLM):
     #: ``pipeline.language.paraphrase`` provider name, its model directory (``local-lm`` only) and the seed
     #: that fixes every demo's paraphrase.  A data seed, not the training seed: one store serves
@@ -134,6 +138,13 @@ class StoreConfig:
     paraphraser: str = "template"
     paraphraser_model_dir: str | None = None
     description_seed: int = 0
+
+    def __post_init__(self) -> None:
+        for name in ("n_aug", "index_threshold", "retrieval_ram_mb"):
+            if getattr(self, name) < 0:
+                raise ValidationError(f"store.{name} must be >= 0; got {getattr(self, name)}")
+        if self.n_memory_per_stage < 1:
+            raise ValidationError(f"store.n_memory_per_stage must be >= 1; got {self.n_memory_per_stage}")
 
 
 # --------------------------------------------------------------------------------------------

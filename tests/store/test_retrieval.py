@@ -9,13 +9,16 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
+from pipeline.core.config import StoreConfig
 from pipeline.core.errors import StoreError, ValidationError
 from pipeline.lifelong.ingest import arrival_stream
 from store import vector_search
 from store.memory import MemoryStore
 from store.search import (
+    RetrievalMatrix,
     brute_force_top_k,
     gt_task_label,
+    l2_distance_bounds,
     l2_distances,
     median_pairwise_distance,
     rank_by_distance,
@@ -23,6 +26,7 @@ from store.search import (
     retrieval_accuracy,
     retrieval_distance,
     scale_aware_weights,
+    screened_top_k,
     union_bound_is_exact,
 )
 from tests.factories import DL, DV, make_encoded_demo
@@ -82,14 +86,88 @@ def test_metrics():
         retrieval_accuracy([], label)
 
 
+def _bounds_hold(x: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    lo, hi = l2_distance_bounds(x, np.sqrt((x.astype(np.float64) ** 2).sum(1)), q)
+    exact = l2_distances(x, q)
+    assert (lo <= exact).all() and (exact <= hi).all()
+    return lo, hi, exact
+
+
+def test_distance_bounds_contain_the_exact_distance():
+    rng = np.random.default_rng(0)
+    # Well-conditioned (spread-out rows): the interval is tight.
+    x = rng.normal(size=(500, 1280)).astype(np.float32)
+    lo, hi, exact = _bounds_hold(x, rng.normal(size=1280).astype(np.float32))
+    assert ((hi - lo) / exact).max() < 1e-3
+    # Ill-conditioned: near rows of large norm, where |x|^2 + |q|^2 - 2 x.q cancels almost
+    # entirely; the interval is wide but still holds the exact distance.
+    base = (rng.normal(size=256) * 30).astype(np.float32)
+    near = (base + rng.normal(size=(300, 256)) * 1e-3).astype(np.float32)
+    _bounds_hold(near, (base + rng.normal(size=256) * 1e-3).astype(np.float32))
+    # Extreme magnitudes and a query on a row.
+    big = (rng.normal(size=(50, 64)) * 1e15).astype(np.float32)
+    _bounds_hold(big, big[3])
+    _bounds_hold(np.zeros((4, 8), np.float32), np.zeros(8, np.float32))
+
+
+@pytest.mark.parametrize("case", ["random", "near", "ties"])
+def test_screened_top_k_equals_brute_force(case):
+    rng = np.random.default_rng(1)
+    n = 400
+    if case == "random":
+        keys, langs = rng.normal(size=(n, 64)), rng.normal(size=(n, 16))
+    elif case == "near":  # screening is loose here: many candidates, still the exact answer
+        keys = 30 * rng.normal(size=64) + 1e-3 * rng.normal(size=(n, 64))
+        langs = 10 * rng.normal(size=16) + 1e-3 * rng.normal(size=(n, 16))
+    else:  # a few distinct vectors: many exactly equal distances, broken by id
+        keys, langs = rng.normal(size=(3, 64))[np.arange(n) % 3], rng.normal(size=(2, 16))[np.arange(n) % 2]
+    ids = [f"demo-{i:04d}" for i in rng.permutation(n)]
+    matrix = RetrievalMatrix.build(ids, keys, langs)
+    for sq, lq in ((keys[5], langs[5]), (rng.normal(size=64), rng.normal(size=16))):
+        for a_v, a_l in ALPHAS:
+            for k in (1, 8, 500):
+                assert screened_top_k(matrix, sq, lq, k, a_v, a_l) == brute_force_top_k(
+                    ids, keys.astype(np.float32), langs.astype(np.float32), sq, lq, k, a_v, a_l), (case, a_v, a_l, k)
+
+
+def test_retrieval_matrix_refuses_bad_input():
+    with pytest.raises(ValidationError, match="empty"):
+        RetrievalMatrix.build([], np.zeros((0, 4)), np.zeros((0, 2)))
+    with pytest.raises(ValidationError, match="unique"):
+        RetrievalMatrix.build(["a", "a"], np.zeros((2, 4)), np.zeros((2, 2)))
+    with pytest.raises(ValidationError, match="NaN"):
+        RetrievalMatrix.build(["a"], np.full((1, 4), np.nan), np.zeros((1, 2)))
+    with pytest.raises(ValidationError, match="ids"):
+        RetrievalMatrix.build(["a", "b"], np.zeros((2, 4)), np.zeros((3, 2)))
+    matrix = RetrievalMatrix.build(["a"], np.zeros((1, 4)), np.zeros((1, 2)))
+    with pytest.raises(ValidationError, match="widths"):
+        screened_top_k(matrix, np.zeros(5), np.zeros(2), 1, 1.0, 0.5)
+    with pytest.raises(ValidationError, match="weights"):
+        screened_top_k(matrix, np.zeros(4), np.zeros(2), 1, -1.0, 0.5)
+    with pytest.raises(ValidationError, match="k must"):
+        screened_top_k(matrix, np.zeros(4), np.zeros(2), 0, 1.0, 0.5)
+
+
+def test_store_config_refuses_bad_values():
+    for field, value in (("retrieval_ram_mb", -1), ("index_threshold", -1), ("n_aug", -2),
+                         ("n_memory_per_stage", 0)):
+        with pytest.raises(ValidationError, match=field):
+            StoreConfig(**{field: value})
+
+
 # ---------------------------------------------------------------------------------------------
 # LanceDB retrieval == brute force
 # ---------------------------------------------------------------------------------------------
 
 
-def _memory(tmp_path, n: int, *, seed: int = 0, ties: bool = False, name: str = "m") -> tuple[MemoryStore, list[str]]:
+#: Exact retrieval's two paths: M's vectors held in RAM (the default budget) and LanceDB searches.
+PATHS = {"ram": StoreConfig.retrieval_ram_mb, "lancedb": 0}
+
+
+def _memory(tmp_path, n: int, *, seed: int = 0, ties: bool = False, name: str = "m",
+            ram_mb: int = StoreConfig.retrieval_ram_mb) -> tuple[MemoryStore, list[str]]:
     """A store of ``n`` demos and a memory M of about 3/4 of them (a run's seeded draw)."""
-    store = MemoryStore.open(tmp_path / name)
+    store = MemoryStore.open(tmp_path / name, retrieval_ram_mb=ram_mb)
     rng = np.random.default_rng(seed)
     # With ties, demos share a handful of distinct keys/descriptions (as repeated demos of one
     # scene and paraphrases that coincide would): many exactly equal distances.
@@ -124,9 +202,10 @@ def _reference(sq, lq, k, a_v, a_l, memory):
 ALPHAS = [(1.0, 0.5), (0.5, 1.0), (1.0, 0.1), (1.0, 0.0), (0.0, 1.0), (0.0, 0.0)]
 
 
+@pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("n", [1, 6, 40, 300])
-def test_retrieve_equals_brute_force(tmp_path, n):
-    store, m = _memory(tmp_path, n, seed=n)
+def test_retrieve_equals_brute_force(tmp_path, n, path):
+    store, m = _memory(tmp_path, n, seed=n, ram_mb=PATHS[path])
     memory = _vectors(store, m)
     rng = np.random.default_rng(n + 7)
     for trial in range(3):
@@ -140,9 +219,10 @@ def test_retrieve_equals_brute_force(tmp_path, n):
                 assert len(got) == min(k, len(m))
 
 
+@pytest.mark.parametrize("path", PATHS)
 @pytest.mark.parametrize("n", [12, 90])
-def test_retrieve_equals_brute_force_with_ties(tmp_path, n):
-    store, m = _memory(tmp_path, n, seed=3, ties=True)
+def test_retrieve_equals_brute_force_with_ties(tmp_path, n, path):
+    store, m = _memory(tmp_path, n, seed=3, ties=True, ram_mb=PATHS[path])
     rng = np.random.default_rng(5)
     memory = _vectors(store, m)
     ids, keys, langs = memory
@@ -158,7 +238,7 @@ def test_retrieve_equals_brute_force_with_ties(tmp_path, n):
 
 
 def test_small_candidate_counts_are_extended_until_exact(tmp_path, monkeypatch):
-    store, m = _memory(tmp_path, 200, seed=11)
+    store, m = _memory(tmp_path, 200, seed=11, ram_mb=0)
     memory = _vectors(store, m)
     calls = []
     original = vector_search.column_candidates
@@ -190,8 +270,9 @@ def test_vector_search_distances_are_difference_based(tmp_path):
     assert np.abs(res["_distance"].to_numpy() / exact - 1).max() < 1e-5
 
 
-def test_retrieve_errors(tmp_path):
-    store = MemoryStore.open(tmp_path / "m")
+@pytest.mark.parametrize("path", PATHS)
+def test_retrieve_errors(tmp_path, path):
+    store = MemoryStore.open(tmp_path / "m", retrieval_ram_mb=PATHS[path])
     with pytest.raises(StoreError, match="empty"):
         store.retrieve(np.zeros(DV), np.zeros(DL), among=["demo-x"])
     store.add_demo(make_encoded_demo(0))
@@ -209,8 +290,9 @@ def test_retrieve_errors(tmp_path):
     assert [r.demo_id for r in store.retrieve(np.zeros(DV), np.zeros(DL), k=8, among=m)] == store.demo_ids()
 
 
-def test_only_the_given_ids_are_retrieved(tmp_path):
-    store, m = _memory(tmp_path, 40, seed=1)
+@pytest.mark.parametrize("path", PATHS)
+def test_only_the_given_ids_are_retrieved(tmp_path, path):
+    store, m = _memory(tmp_path, 40, seed=1, ram_mb=PATHS[path])
     assert len(m) == 30
     outside = sorted(set(store.demo_ids()) - set(m))
     ids, keys, langs = _vectors(store, outside)
@@ -340,3 +422,47 @@ def test_scale_aware_weights_put_both_terms_in_units_of_their_spread():
     assert sum(int(r.demo_id[1:]) < 10 for r in scaled) > sum(int(r.demo_id[1:]) < 10 for r in paper)
     with pytest.raises(Exception, match="at least 2"):
         median_pairwise_distance(v[:1])
+
+
+def test_exact_queries_on_one_memory_read_it_once(tmp_path, monkeypatch):
+    """Held in RAM: the second query on the same M and table version reads nothing from LanceDB;
+    a new commit, or another M, reads again (and the answer stays the brute force's)."""
+    store, m = _memory(tmp_path, 30, seed=4)
+    reads = []
+    original = vector_search.among_vectors
+    monkeypatch.setattr(vector_search, "among_vectors", lambda tables, where: reads.append(where) or original(tables, where))
+    rng = np.random.default_rng(3)
+    sq, lq = rng.normal(size=DV), rng.normal(size=DL)
+    first = store.retrieve(sq, lq, k=5, among=m)
+    assert store.retrieve(sq, lq, k=5, among=list(reversed(m))) == first  # same set, any order
+    assert len(reads) == 1
+    assert first == _reference(sq, lq, 5, 1.0, 0.5, _vectors(store, m))
+    # Another run's M.
+    other = store.choose_memory(store.demo_ids(), 10, seed=99)
+    assert store.retrieve(sq, lq, k=5, among=other) == _reference(sq, lq, 5, 1.0, 0.5, _vectors(store, other))
+    assert len(reads) == 2
+    # A new demo committed: the cached M is read again, and the new demo can be found.
+    before = set(store.demo_ids())
+    new = make_encoded_demo(500, T=2, rng=np.random.default_rng(500))
+    assert store.add_demos([new]) == [True]
+    grown = store.demo_ids()
+    (new_id,) = set(grown) - before
+    got = store.retrieve(new.agentview_emb[0], new.language_emb, k=1, among=grown)
+    assert len(reads) == 3 and got[0].demo_id == new_id
+    assert got == _reference(new.agentview_emb[0], new.language_emb, 1, 1.0, 0.5, _vectors(store, grown))
+
+
+def test_memories_over_the_ram_budget_search_lancedb(tmp_path, monkeypatch):
+    store, m = _memory(tmp_path, 30, seed=6, ram_mb=0)
+    searched = []
+    original = vector_search.column_candidates
+    monkeypatch.setattr(vector_search, "column_candidates",
+                        lambda *a, **kw: searched.append(a[1]) or original(*a, **kw))
+    built = []
+    monkeypatch.setattr(vector_search, "screened_top_k", lambda *a, **kw: built.append(1))
+    rng = np.random.default_rng(8)
+    sq, lq = rng.normal(size=DV), rng.normal(size=DL)
+    assert store.retrieve(sq, lq, k=3, among=m, n_candidates=4) == _reference(sq, lq, 3, 1.0, 0.5, _vectors(store, m))
+    assert searched and not built
+    with pytest.raises(ValidationError, match="retrieval_ram_mb"):
+        MemoryStore.open(tmp_path / "x", retrieval_ram_mb=-1)

@@ -14,6 +14,7 @@ import numpy as np
 import pyarrow as pa
 import pytest
 
+from pipeline.core.config import StoreConfig
 from pipeline.core.errors import EncoderMismatchError, StoreError, ValidationError
 from store.arrow import assert_complete
 from store.memory import MemoryStore
@@ -265,6 +266,17 @@ def test_augmented_variants_round_trip(tmp_path):
 def test_open_missing_store_without_create(tmp_path):
     with pytest.raises(StoreError, match="no memory store"):
         MemoryStore.open(tmp_path / "absent", create=False)
+
+
+def test_reader_opens_any_layout_with_the_config_retrieval_settings(tmp_path):
+    MemoryStore.open(tmp_path / "f16", dtype="float16").add_demo(make_encoded_demo(0))
+    cfg = StoreConfig(uri=str(tmp_path / "f16"), dtype="float32", index_threshold=7, retrieval_ram_mb=3)
+    reader = MemoryStore.reader(cfg)  # the config's dtype is not asked of the existing store
+    assert reader.tables.dtype == "float16" and reader.index_threshold == 7
+    assert reader.retrieval_ram_bytes == 3 * 2**20
+    assert MemoryStore.reader(cfg, tmp_path / "f16").demo_ids() == reader.demo_ids()
+    with pytest.raises(StoreError, match="no memory store"):
+        MemoryStore.reader(cfg, tmp_path / "absent")
 
 
 def test_other_handles_see_new_commits(tmp_path):
