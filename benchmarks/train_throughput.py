@@ -55,6 +55,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--embedding-steps", type=int, default=30)
     parser.add_argument("--image-steps", type=int, default=3)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--profile", type=int, default=0, metavar="STEPS",
+                        help="also print torch.profiler's self-CPU table over this many embedding steps")
     args = parser.parse_args(argv)
 
     torch.set_num_threads(args.threads)
@@ -100,6 +102,11 @@ def main(argv: list[str] | None = None) -> int:
 
     policy.train()
     (w_emb, c_emb) = time_steps(embedding_step, args.embedding_steps)
+    if args.profile:
+        with torch.profiler.profile(activities=[torch.profiler.ProfilerActivity.CPU]) as prof:
+            for _ in range(args.profile):
+                embedding_step()
+        print(prof.key_averages().table(sort_by="self_cpu_time_total", row_limit=20))
     (w_img, c_img) = time_steps(image_step, args.image_steps)
     load = os.getloadavg()[0] if hasattr(os, "getloadavg") else float("nan")
     print(f"threads={args.threads} batch={args.batch_size} history={cfg.history} image_dim={encoder.dim} "

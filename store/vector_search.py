@@ -21,6 +21,7 @@ Nothing here writes a row.
 
 from __future__ import annotations
 
+import threading
 from collections.abc import Sequence
 
 import numpy as np
@@ -96,36 +97,56 @@ def among_vectors(tables: StoreTables, where: str | None) -> tuple[list[str], np
             to_numpy(rows["language_emb"], dims["language"]))
 
 
+def exact_by_default(tables: StoreTables, index_threshold: int) -> bool:
+    """Whether ``exact=None`` searches exactly: past ``index_threshold`` demos the ANN index is
+    built (once: a commit) and then used."""
+    if tables.count() > index_threshold:
+        ensure_index(tables, index_threshold)
+    return not has_index(tables)
+
+
 class RetrievalCache:
-    """What exact retrieval keeps between queries, for one version of the ``demos`` table: whether
-    that version searches exactly by default (no ANN index), and the last M's ``RetrievalMatrix``."""
+    """What exact retrieval keeps between queries for one version of the ``demos`` table: whether
+    that version searches exactly by default (no ANN index), and the last M's ``RetrievalMatrix``.
+    One lock makes it safe to share between threads (a first read of M holds it)."""
 
     def __init__(self) -> None:
-        self.version: int | None = None
-        self.exact_default: bool | None = None
-        self.among: frozenset[str] | None = None
-        self.matrix: RetrievalMatrix | None = None
+        self._lock = threading.Lock()
+        self._version: int | None = None
+        self._exact_default: bool | None = None
+        self._among: frozenset[str] | None = None
+        self._matrix: RetrievalMatrix | None = None
 
-    def at_version(self, version: int) -> "RetrievalCache":
-        """This cache, emptied if it held another table version."""
-        if version != self.version:
-            self.version, self.exact_default, self.among, self.matrix = version, None, None, None
-        return self
+    def _at(self, version: int) -> None:
+        if version != self._version:
+            self._version, self._exact_default, self._among, self._matrix = version, None, None, None
 
+    def exact_default(self, tables: StoreTables, version: int, index_threshold: int) -> bool:
+        """``exact_by_default`` once per table version."""
+        with self._lock:
+            self._at(version)
+            if self._exact_default is None:
+                exact = exact_by_default(tables, index_threshold)
+                self._at(tables.demos().version)
+                self._exact_default = exact
+            return self._exact_default
 
-def memory_matrix(tables: StoreTables, among: Sequence[str], cache: RetrievalCache,
-                  ram_budget_bytes: int) -> RetrievalMatrix | None:
-    """M's retrieval vectors in RAM (from ``cache`` when it holds this M at this table version),
-    or None when they would take more than ``ram_budget_bytes``."""
-    wanted = frozenset(among)
-    if cache.matrix is not None and cache.among == wanted:
-        return cache.matrix
-    dims = tables.dims()
-    if len(wanted) * 4 * (dims["agentview"] + dims["language"]) > ram_budget_bytes:
-        return None
-    _, where = among_filter(tables, wanted)
-    cache.among, cache.matrix = wanted, RetrievalMatrix.build(*among_vectors(tables, where))
-    return cache.matrix
+    def matrix(self, tables: StoreTables, version: int, among: Sequence[str],
+               ram_budget_bytes: int) -> RetrievalMatrix | None:
+        """M's retrieval vectors in RAM (held from the last query on this M at this table version),
+        or None when they would take more than ``ram_budget_bytes``."""
+        wanted = frozenset(among)
+        with self._lock:
+            self._at(version)
+            if self._matrix is not None and self._among == wanted:
+                return self._matrix
+            dims = tables.dims()
+            if len(wanted) * 4 * (dims["agentview"] + dims["language"]) > ram_budget_bytes:
+                return None
+            _, where = among_filter(tables, wanted)
+            matrix = RetrievalMatrix.build(*among_vectors(tables, where))
+            self._among, self._matrix = wanted, matrix
+            return matrix
 
 
 def column_candidates(tables: StoreTables, column: str, query: np.ndarray, c: int, where: str | None, *,
@@ -176,20 +197,14 @@ def retrieve(
         )
     if not (np.isfinite(scene_q).all() and np.isfinite(lang_q).all()):
         raise ValidationError("retrieve: query contains NaN or inf")
-    if cache is not None:
-        cache = cache.at_version(tables.demos().version)
+    version = tables.demos().version if cache is not None else None
     if exact is None:
-        if cache is not None and cache.exact_default is not None:
-            exact = cache.exact_default
+        if cache is not None:
+            exact = cache.exact_default(tables, version, index_threshold)
         else:
-            if tables.count() > index_threshold:
-                ensure_index(tables, index_threshold)
-            exact = not has_index(tables)
-            if cache is not None:
-                cache = cache.at_version(tables.demos().version)  # building an index commits
-                cache.exact_default = exact
+            exact = exact_by_default(tables, index_threshold)
     if exact and cache is not None:
-        matrix = memory_matrix(tables, among, cache, ram_budget_bytes)
+        matrix = cache.matrix(tables, version, among, ram_budget_bytes)
         if matrix is not None:
             return screened_top_k(matrix, scene_q, lang_q, k, alpha_v, alpha_l)
     m, where = among_filter(tables, among)

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import dataclasses
+from concurrent.futures import ThreadPoolExecutor
 
 import lancedb
 import numpy as np
@@ -466,3 +467,21 @@ def test_memories_over_the_ram_budget_search_lancedb(tmp_path, monkeypatch):
     assert searched and not built
     with pytest.raises(ValidationError, match="retrieval_ram_mb"):
         MemoryStore.open(tmp_path / "x", retrieval_ram_mb=-1)
+
+
+def test_threads_sharing_a_store_each_get_their_own_memorys_answer(tmp_path):
+    """A thread-pool task runner shares one store: queries on two Ms from two threads at once
+    each equal the brute force over their own M (the cache's state is swapped under one lock)."""
+    store, _ = _memory(tmp_path, 40, seed=12)
+    ms = [store.choose_memory(store.demo_ids(), 10, seed=s) for s in (1, 2)]
+    references = {i: _vectors(store, m) for i, m in enumerate(ms)}
+    rng = np.random.default_rng(4)
+    queries = [(rng.normal(size=DV), rng.normal(size=DL)) for _ in range(12)]
+
+    def query(job):
+        i, (sq, lq) = job
+        return store.retrieve(sq, lq, k=3, among=ms[i]) == _reference(sq, lq, 3, 1.0, 0.5, references[i])
+
+    jobs = [(j % 2, q) for j, q in enumerate(queries * 2)]
+    with ThreadPoolExecutor(max_workers=2) as pool:
+        assert all(pool.map(query, jobs))
