@@ -54,6 +54,11 @@ def l2_distances(vectors: np.ndarray, query: np.ndarray) -> np.ndarray:
     return np.sqrt(out)
 
 
+def check_retrieval_weights(alpha_v: float, alpha_l: float) -> None:
+    if alpha_v < 0 or alpha_l < 0 or not np.isfinite([alpha_v, alpha_l]).all():
+        raise ValidationError(f"retrieval weights must be finite and >= 0; got ({alpha_v}, {alpha_l})")
+
+
 def retrieval_distance(
     scene_keys: np.ndarray,
     lang_embs: np.ndarray,
@@ -71,8 +76,7 @@ def retrieval_distance(
         raise ValidationError(
             f"retrieval_distance: {len(scene_keys)} scene keys but {len(lang_embs)} language embeddings"
         )
-    if alpha_v < 0 or alpha_l < 0 or not np.isfinite([alpha_v, alpha_l]).all():
-        raise ValidationError(f"retrieval weights must be finite and >= 0; got ({alpha_v}, {alpha_l})")
+    check_retrieval_weights(alpha_v, alpha_l)
     d_v = l2_distances(scene_keys, np.asarray(scene_q, dtype=np.float32))
     d_l = l2_distances(lang_embs, np.asarray(lang_q, dtype=np.float32))
     return float(alpha_v) * d_v + float(alpha_l) * d_l, d_v, d_l
@@ -161,7 +165,8 @@ class RetrievalMatrix:
             raise ValidationError("RetrievalMatrix: demo ids are not unique")
         if not (np.isfinite(keys).all() and np.isfinite(langs).all()):
             raise ValidationError("RetrievalMatrix: vectors contain NaN or inf")
-        return cls(ids, keys, langs, _row_norms(keys), _row_norms(langs))
+        return cls(ids, keys, langs, l2_distances(keys, np.zeros(keys.shape[1], np.float32)),
+                   l2_distances(langs, np.zeros(langs.shape[1], np.float32)))
 
     def __len__(self) -> int:
         return len(self.demo_ids)
@@ -169,14 +174,6 @@ class RetrievalMatrix:
     @property
     def nbytes(self) -> int:
         return int(self.scene_keys.nbytes + self.lang_embs.nbytes + self.scene_norms.nbytes + self.lang_norms.nbytes)
-
-
-def _row_norms(vectors: np.ndarray) -> np.ndarray:
-    norms = np.empty(len(vectors), np.float64)
-    for start in range(0, len(vectors), _BLOCK_ROWS):
-        block = vectors[start:start + _BLOCK_ROWS].astype(np.float64)
-        norms[start:start + _BLOCK_ROWS] = np.einsum("ij,ij->i", block, block)
-    return np.sqrt(norms)
 
 
 def l2_distance_bounds(vectors: np.ndarray, norms: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -193,8 +190,9 @@ def l2_distance_bounds(vectors: np.ndarray, norms: np.ndarray, query: np.ndarray
     q_sq = float(q64 @ q64)
     n = vectors.shape[1]
     gamma = n * _F32_UNIT_ROUNDOFF / (1.0 - n * _F32_UNIT_ROUNDOFF)
-    d_sq = norms * norms + q_sq - 2.0 * dots
-    err = 4.0 * gamma * norms * np.sqrt(q_sq) + 1e-12 * (norms * norms + q_sq)
+    norms_sq = norms * norms
+    d_sq = norms_sq + q_sq - 2.0 * dots
+    err = 4.0 * gamma * norms * np.sqrt(q_sq) + 1e-12 * (norms_sq + q_sq)
     return np.sqrt(np.maximum(d_sq - err, 0.0)), np.sqrt(np.maximum(d_sq + err, 0.0))
 
 
@@ -221,8 +219,7 @@ def screened_top_k(
     if scene_q.shape[0] != matrix.scene_keys.shape[1] or lang_q.shape[0] != matrix.lang_embs.shape[1]:
         raise ValidationError(f"screened_top_k: query widths ({scene_q.shape[0]}, {lang_q.shape[0]}) != "
                               f"memory widths ({matrix.scene_keys.shape[1]}, {matrix.lang_embs.shape[1]})")
-    if alpha_v < 0 or alpha_l < 0 or not np.isfinite([alpha_v, alpha_l]).all():
-        raise ValidationError(f"retrieval weights must be finite and >= 0; got ({alpha_v}, {alpha_l})")
+    check_retrieval_weights(alpha_v, alpha_l)
     k = min(k, len(matrix))
     lo = np.zeros(len(matrix))
     hi = np.zeros(len(matrix))
@@ -235,9 +232,8 @@ def screened_top_k(
                 hi += float(alpha) * d_hi
     kth_upper = np.partition(hi, k - 1)[k - 1]
     candidates = np.flatnonzero(lo <= kth_upper)
-    found = brute_force_top_k(matrix.demo_ids[candidates], matrix.scene_keys[candidates],
-                              matrix.lang_embs[candidates], scene_q, lang_q, k, alpha_v, alpha_l)
-    return found
+    return brute_force_top_k(matrix.demo_ids[candidates], matrix.scene_keys[candidates],
+                             matrix.lang_embs[candidates], scene_q, lang_q, k, alpha_v, alpha_l)
 
 
 def brute_force_top_k(
