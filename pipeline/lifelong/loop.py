@@ -106,7 +106,13 @@ EXECUTION_FIELDS: tuple[tuple[str, str], ...] = (
     ("encoder", "batch_size"),
     ("demos", "n_workers"),
     ("review", "n_workers"),
+    ("store", "retrieval_ram_mb"),
 )
+
+#: Sections a lifelong run records but does not read: they configure the reviews that start
+#: from its checkpoints, so a run whose review defaults changed since it trained still resumes
+#: (and its stage checkpoints can still be evaluated).
+NOT_TRAINING_SECTIONS: tuple[str, ...] = ("review",)
 
 
 def comparable_config(cfg: RunConfig) -> dict[str, Any]:
@@ -400,8 +406,9 @@ def evaluate_stage_checkpoints(run_dir: str | Path, evaluator: Evaluator) -> lis
 def _check_resumable(state: dict[str, Any], cfg: RunConfig, stages: list[int], path: Path) -> None:
     if "lifelong" not in state:
         raise CheckpointError(f"checkpoint {path} is not a resume checkpoint")
-    ours = comparable_config(cfg)
-    theirs = _without_execution_fields(state.get("config", {}))
+    ours = {k: v for k, v in comparable_config(cfg).items() if k not in NOT_TRAINING_SECTIONS}
+    theirs = {k: v for k, v in _without_execution_fields(state.get("config", {})).items()
+              if k not in NOT_TRAINING_SECTIONS}
     if ours != theirs:
         keys = _config_differences(ours, theirs)
         raise CheckpointError(

@@ -235,8 +235,19 @@ def test_resume_accepts_other_execution_settings(store, tmp_path):
     run_lifelong(tiny_config(tmp_path / "run"), store, progress=False)
     elsewhere = tiny_config(tmp_path / "run")
     elsewhere.train.num_threads, elsewhere.review.n_workers, elsewhere.encoder.batch_size = 2, 4, 8
+    elsewhere.store.retrieval_ram_mb = 0
     resumed = run_lifelong(elsewhere, store, progress=False)
     assert resumed.resumed_from_stage == 2  # nothing left to train, and no refusal
+
+
+def test_resume_ignores_the_review_section(store, tmp_path):
+    """The review settings configure later reviews, not the lifelong run: changed review defaults
+    must not lock a finished run out of resuming or of stage evaluation."""
+    run_lifelong(tiny_config(tmp_path / "run"), store, progress=False)
+    later = tiny_config(tmp_path / "run")
+    later.review.k, later.review.low_frac = 4, 0.2
+    resumed = run_lifelong(later, store, progress=False)
+    assert resumed.resumed_from_stage == 2
 
 
 def test_resume_reads_a_checkpoint_config_of_the_flat_layout(store, tmp_path):
