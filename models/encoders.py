@@ -53,12 +53,17 @@ IMAGENET_STD: tuple[float, float, float] = (0.229, 0.224, 0.225)
 #: EfficientNet-Lite0 is run at LIBERO's camera resolution; other sizes are resized to it.
 EFFICIENTNET_INPUT_SIZE = 128
 EFFICIENTNET_DIM = 1280
+#: The bounds of EfficientNet-Lite0's pooled features (a ReLU6 head, averaged over space).
+EFFICIENTNET_OUTPUT_RANGE: tuple[float, float] = (0.0, 6.0)
 
 
 @runtime_checkable
 class ImageEncoder(Protocol):
     encoder_id: str
     dim: int
+    #: Bounds every feature lies in, by construction of the network (None: unbounded).  Quantised
+    #: store formats code values over this range (``store.codec``).
+    output_range: tuple[float, float] | None
 
     def encode(self, images: np.ndarray) -> np.ndarray: ...
 
@@ -99,11 +104,13 @@ class TorchImageEncoder:
         input_size: int | None,
         num_threads: int = 2,
         batch_size: int = 64,
+        output_range: tuple[float, float] | None = None,
     ) -> None:
         if batch_size < 1:
             raise ValueError(f"batch_size must be >= 1; got {batch_size}")
         self.encoder_id = encoder_id
         self.dim = dim
+        self.output_range = output_range
         self.features = features
         self.input_size = input_size
         self.num_threads = num_threads
@@ -231,6 +238,8 @@ def make_efficientnet_lite0(
         input_size=EFFICIENTNET_INPUT_SIZE,
         num_threads=num_threads,
         batch_size=batch_size,
+        # The head is conv + BN + ReLU6 and the features are its spatial mean: each lies in [0, 6].
+        output_range=EFFICIENTNET_OUTPUT_RANGE,
     )
 
 

@@ -2,7 +2,7 @@
 
 Rows are built here from validated numpy arrays (``fixed_size_list``) and checked once more before
 an append (``assert_complete``: LanceDB would silently fill a missing nullable column with nulls);
-vector columns are read back as (N, width) float32 (``to_numpy``, which refuses null rows).
+vector columns are read back as (N, width) arrays (``to_numpy``, which refuses null rows).
 ``sql_str`` / ``in_list`` quote values into the SQL filter strings LanceDB takes.
 """
 
@@ -32,14 +32,14 @@ def fixed_size_list(values: np.ndarray, width: int, value_type: pa.DataType) -> 
     return pa.FixedSizeListArray.from_arrays(pa.array(flat, type=value_type), width)
 
 
-def to_numpy(column: pa.ChunkedArray | pa.Array, width: int) -> np.ndarray:
-    """A fixed-size-list column -> (N, width) float32."""
+def to_numpy(column: pa.ChunkedArray | pa.Array, width: int, dtype: type = np.float32) -> np.ndarray:
+    """A fixed-size-list column -> (N, width) of ``dtype`` (float32 unless asked otherwise)."""
     if isinstance(column, pa.ChunkedArray):
         column = column.combine_chunks() if column.num_chunks else pa.array([], type=column.type)
     if column.null_count:
         raise StoreError(f"vector column has {column.null_count} null rows")
     flat = column.flatten().to_numpy(zero_copy_only=False)
-    return flat.reshape(-1, width).astype(np.float32, copy=False)
+    return flat.reshape(-1, width).astype(dtype, copy=False)
 
 
 def assert_complete(table: pa.Table, schema: pa.Schema, what: str) -> pa.Table:

@@ -16,6 +16,7 @@ import pyarrow.compute as pc
 
 from pipeline.core.errors import StoreError
 from store.arrow import in_list, to_numpy
+from store.codec import column_layout
 from store.schema import DEMOS_TABLE, FRAMES_TABLE, LOW_DIM_WIDTHS
 from store.tables import StoreTables
 from store.types import FrameArrays
@@ -67,6 +68,17 @@ def load_frames(tables: StoreTables, demo_ids: Sequence[str]) -> FrameArrays:
     def vec(name: str, width: int) -> np.ndarray:
         return to_numpy(table[name], width)[order]
 
+    def embeddings(name: str) -> np.ndarray:
+        """An embedding column of any format, decoded to float32 rows (every vector of a row)."""
+        field = tables.schema(FRAMES_TABLE).field(name)
+        layout = column_layout(field)
+        if not layout.format.quantised:
+            return vec(name, field.type.list_size)
+        width = layout.format.column_width(layout.dim)
+        raw = to_numpy(table[name], field.type.list_size, np.uint8)[order]
+        decoded = layout.format.decode(raw.reshape(-1, width), layout.dim, layout.value_range)
+        return decoded.reshape(len(raw), -1)
+
     language = {
         demo_id: emb for demo_id, emb in zip(
             demos["demo_id"].to_pylist(), to_numpy(demos["language_emb"], dims["language"]))
@@ -75,13 +87,13 @@ def load_frames(tables: StoreTables, demo_ids: Sequence[str]) -> FrameArrays:
         demo_id=ids,
         frame_index=frame_index.astype(np.int64),
         demo_length=table["demo_length"].to_numpy()[order].astype(np.int64),
-        agentview=vec("agentview_emb", dims["agentview"]),
-        eye_in_hand=vec("eye_in_hand_emb", dims["eye_in_hand"]),
+        agentview=embeddings("agentview_emb"),
+        eye_in_hand=embeddings("eye_in_hand_emb"),
         language=language,
-        agentview_aug=(vec("agentview_aug", n_aug * dims["agentview"])
-                       .reshape(-1, n_aug, dims["agentview"]) if n_aug else None),
-        eye_in_hand_aug=(vec("eye_in_hand_aug", n_aug * dims["eye_in_hand"])
-                         .reshape(-1, n_aug, dims["eye_in_hand"]) if n_aug else None),
+        agentview_aug=(embeddings("agentview_aug").reshape(-1, n_aug, dims["agentview"])
+                       if n_aug else None),
+        eye_in_hand_aug=(embeddings("eye_in_hand_aug").reshape(-1, n_aug, dims["eye_in_hand"])
+                         if n_aug else None),
         **{name: vec(name, width) for name, width in LOW_DIM_WIDTHS.items()},
     )
 

@@ -46,7 +46,8 @@ from store import frames as frame_reads
 from store import stats as _stats
 from store import vector_search
 from store.arrow import assert_complete, fixed_size_list, in_list, sql_str
-from store.schema import DEMOS_TABLE, FRAMES_TABLE, GT_TASK_COLUMN, LEGACY_MEMORY_COLUMN, LOW_DIM_WIDTHS, vector_type
+from store.codec import get_vector_format
+from store.schema import DEMOS_TABLE, FRAMES_TABLE, GT_TASK_COLUMN, LEGACY_MEMORY_COLUMN, LOW_DIM_WIDTHS
 from store.search import Retrieved, recall_at_k, retrieval_accuracy as _retrieval_accuracy
 from store.sql import run_sql
 from store.tables import StoreTables
@@ -101,7 +102,7 @@ class MemoryStore:
         """
         uri = str(uri)
         if dtype is not None:
-            vector_type(dtype)
+            get_vector_format(dtype)
         if n_aug is not None and n_aug < 0:
             raise ValidationError(f"n_aug must be >= 0; got {n_aug}")
         is_local = "://" not in uri
@@ -185,11 +186,12 @@ class MemoryStore:
     def _validate_batch(self, demos: Sequence[EncodedDemo]) -> None:
         """``validate`` for many demos: the table layout and encoder ids are read once."""
         dims = self.dims() or {}
-        n_aug, dtype = self.n_aug, self.dtype
+        n_aug, dtype, value_range = self.n_aug, self.dtype, self.tables.value_range()
         for demo in demos:
             validate_encoded_demo(demo, agentview_dim=dims.get("agentview"),
                                   eye_in_hand_dim=dims.get("eye_in_hand"),
-                                  language_dim=dims.get("language"), n_aug=n_aug, dtype=dtype)
+                                  language_dim=dims.get("language"), n_aug=n_aug, dtype=dtype,
+                                  value_range=value_range)
         first = demos[0]
         for demo in demos[1:]:
             if (demo.image_encoder_id, demo.language_encoder_id) != (first.image_encoder_id,
@@ -250,7 +252,7 @@ class MemoryStore:
             return [False] * len(demos)
         head = todo[0]
         self.tables.ensure(head.agentview_emb.shape[1], head.eye_in_hand_emb.shape[1], head.language_emb.shape[0],
-                           f"demo {head.source_file}:{head.source_demo}")
+                           f"demo {head.source_file}:{head.source_demo}", value_range=head.image_value_range)
         self._validate_batch(todo)  # widths of freshly created tables (maybe by a concurrent creator)
         write_ids = {d.content_hash: uuid.uuid4().hex for d in todo}
         # Frames of earlier crashed attempts at these demos stay invisible (other write ids) until
@@ -267,24 +269,29 @@ class MemoryStore:
 
     def _frame_table(self, demo: EncodedDemo, write_id: str) -> pa.Table:
         schema = self.tables.schema(FRAMES_TABLE)
-        vt = schema.field("agentview_emb").type.value_type
+        fmt, value_range = get_vector_format(self.dtype), self.tables.value_range()
+        vt = fmt.value_type
         T = demo.length
         dv, dw = demo.agentview_emb.shape[1], demo.eye_in_hand_emb.shape[1]
+        wv, ww = fmt.column_width(dv), fmt.column_width(dw)
+
+        def stored(values: np.ndarray, dim: int) -> np.ndarray:  # (..., dim) -> (rows, width) items
+            return fmt.encode(np.asarray(values).reshape(-1, dim), value_range)
         columns: dict[str, Any] = {
             "demo_id": pa.array([demo.demo_id] * T, pa.string()),
             "write_id": pa.array([write_id] * T, pa.string()),
             "written_at": pa.array(np.full(T, time.time()), pa.float64()),
             "frame_index": pa.array(np.arange(T, dtype=np.int64)),
             "demo_length": pa.array(np.full(T, T, dtype=np.int64)),
-            "agentview_emb": fixed_size_list(demo.agentview_emb, dv, vt),
-            "eye_in_hand_emb": fixed_size_list(demo.eye_in_hand_emb, dw, vt),
+            "agentview_emb": fixed_size_list(stored(demo.agentview_emb, dv), wv, vt),
+            "eye_in_hand_emb": fixed_size_list(stored(demo.eye_in_hand_emb, dw), ww, vt),
             "image_encoder_id": pa.array([demo.image_encoder_id] * T, pa.string()),
         }
         for name, width in LOW_DIM_WIDTHS.items():
             columns[name] = fixed_size_list(getattr(demo, name), width, pa.float32())
         if self.n_aug > 0:
-            columns["agentview_aug"] = fixed_size_list(demo.agentview_aug, self.n_aug * dv, vt)
-            columns["eye_in_hand_aug"] = fixed_size_list(demo.eye_in_hand_aug, self.n_aug * dw, vt)
+            columns["agentview_aug"] = fixed_size_list(stored(demo.agentview_aug, dv), self.n_aug * wv, vt)
+            columns["eye_in_hand_aug"] = fixed_size_list(stored(demo.eye_in_hand_aug, dw), self.n_aug * ww, vt)
         return assert_complete(pa.table(columns), schema, f"frames of {demo.demo_id}")
 
     def _write_frames(self, demos: Sequence[EncodedDemo], write_ids: dict[str, str]) -> None:

@@ -6,9 +6,11 @@ frame is visible to readers only if a ``demos`` row with the same ``demo_id`` an
 exists (see ``store.memory``).  The tables record no memory M: the lifelong run that draws M owns it.
 
 Vector widths come from the encoders, so the models are built per store by
-``frames_model(...)`` / ``demos_model(...)``.  ``StoreConfig.dtype`` ("float32" or "float16")
-applies to the frame embeddings (the bulk of the bytes); the per-demo retrieval vectors
-(``scene_key``, ``language_emb``) stay float32 so retrieval distances keep full precision.
+``frames_model(...)`` / ``demos_model(...)``; ``frames_schema`` is the Arrow schema a store's
+``frames`` table is created with.  ``StoreConfig.dtype`` (a ``store.codec`` format: float32,
+float16, u8-sqrt, u5-sqrt) applies to the frame embeddings (the bulk of the bytes); the per-demo
+retrieval vectors (``scene_key``, ``language_emb``) stay float32 so retrieval distances keep full
+precision.
 
 ``gt_task`` is the ground-truth "suite/task_name" label of a demo.  It exists ONLY for metrics
 (retrieval accuracy, per-task reports).  Training, memory selection and retrieval never read it;
@@ -24,6 +26,7 @@ import pydantic
 from lancedb.pydantic import LanceModel, Vector
 
 from pipeline.core.errors import ValidationError
+from store.codec import column_layout, column_metadata, get_vector_format
 
 FRAMES_TABLE = "frames"
 DEMOS_TABLE = "demos"
@@ -44,14 +47,6 @@ GT_TASK_COLUMN = "gt_task"
 #: members).  Nothing reads it; new stores do not have it; new rows of an old store get False.
 LEGACY_MEMORY_COLUMN = "in_memory"
 
-VECTOR_DTYPES: dict[str, pa.DataType] = {"float32": pa.float32(), "float16": pa.float16()}
-
-
-def vector_type(dtype: str) -> pa.DataType:
-    if dtype not in VECTOR_DTYPES:
-        raise ValidationError(f"store dtype must be one of {sorted(VECTOR_DTYPES)}; got {dtype!r}")
-    return VECTOR_DTYPES[dtype]
-
 
 def _vector(dim: int, value_type: pa.DataType = pa.float32()):
     if dim < 1:
@@ -66,26 +61,51 @@ def frames_model(
     """The ``frames`` row model for the given encoder widths, augmentation count and dtype.
 
     With ``n_aug > 0`` each frame also stores ``n_aug`` embeddings of augmented images per camera,
-    flattened row-major to one vector of ``n_aug * dim`` (``FrameArrays`` reshapes them back).
+    flattened row-major to one vector of ``n_aug`` stored vectors (``FrameArrays`` reshapes them
+    back).  A quantised dtype stores ``column_width(dim)`` bytes per vector; its format, width and
+    range live in the field metadata that ``frames_schema`` adds.
     """
-    vt = vector_type(dtype)
+    fmt = get_vector_format(dtype)
+    vt = fmt.value_type
+    wv, ww = fmt.column_width(agentview_dim), fmt.column_width(eye_in_hand_dim)
     fields: dict[str, tuple] = {
         "demo_id": (str, ...),
         "write_id": (str, ...),  # the add_demo attempt that wrote the frame (commit protocol)
         "written_at": (float, ...),  # unix seconds, to age out orphans of crashed writes
         "frame_index": (int, ...),
         "demo_length": (int, ...),
-        "agentview_emb": (_vector(agentview_dim, vt), ...),
-        "eye_in_hand_emb": (_vector(eye_in_hand_dim, vt), ...),
+        "agentview_emb": (_vector(wv, vt), ...),
+        "eye_in_hand_emb": (_vector(ww, vt), ...),
         **{name: (_vector(width), ...) for name, width in LOW_DIM_WIDTHS.items()},
         "image_encoder_id": (str, ...),
     }
     if n_aug > 0:
-        fields["agentview_aug"] = (_vector(n_aug * agentview_dim, vt), ...)
-        fields["eye_in_hand_aug"] = (_vector(n_aug * eye_in_hand_dim, vt), ...)
+        fields["agentview_aug"] = (_vector(n_aug * wv, vt), ...)
+        fields["eye_in_hand_aug"] = (_vector(n_aug * ww, vt), ...)
     return pydantic.create_model(
         f"FrameRow_{agentview_dim}_{eye_in_hand_dim}_{n_aug}_{dtype}", __base__=LanceModel, **fields
     )
+
+
+#: The frames columns that hold image embeddings, with the camera whose width they decode to.
+EMBEDDING_COLUMNS: dict[str, str] = {
+    "agentview_emb": "agentview", "eye_in_hand_emb": "eye_in_hand",
+    "agentview_aug": "agentview", "eye_in_hand_aug": "eye_in_hand",
+}
+
+
+def frames_schema(agentview_dim: int, eye_in_hand_dim: int, n_aug: int = 0, dtype: str = "float32",
+                  value_range: tuple[float, float] | None = None) -> pa.Schema:
+    """The Arrow schema of a new ``frames`` table: ``frames_model``'s, with each embedding column's
+    format metadata (``store.codec.column_metadata``) for a quantised dtype."""
+    fmt = get_vector_format(dtype)
+    schema = frames_model(agentview_dim, eye_in_hand_dim, n_aug, dtype).to_arrow_schema()
+    dims = {"agentview": agentview_dim, "eye_in_hand": eye_in_hand_dim}
+    for column, camera in EMBEDDING_COLUMNS.items():
+        if column in schema.names:
+            i = schema.get_field_index(column)
+            schema = schema.set(i, schema.field(i).with_metadata(column_metadata(fmt, dims[camera], value_range)))
+    return schema
 
 
 @functools.lru_cache(maxsize=None)
@@ -123,8 +143,5 @@ def fixed_width(schema: pa.Schema, column: str) -> int:
 
 
 def schema_dtype(schema: pa.Schema, column: str = "agentview_emb") -> str:
-    value_type = schema.field(column).type.value_type
-    for name, vt in VECTOR_DTYPES.items():
-        if vt == value_type:
-            return name
-    raise ValidationError(f"column {column!r} has unsupported value type {value_type}")
+    """The storage format (``store.codec`` name) of a frames embedding column."""
+    return column_layout(schema.field(column)).format.name

@@ -2,7 +2,8 @@
 
 ``StoreTables`` owns the connection, opens the ``frames`` and ``demos`` tables lazily, creates them
 from the first demo's vector widths (``ensure``), and reads the layout back from their schemas:
-widths (``dims``), frame dtype, ``n_aug``, and the encoder ids of the stored vectors.  A layout
+widths (``dims``), frame dtype (``store.codec`` format) and its value range, ``n_aug``, and the
+encoder ids of the stored vectors.  A layout
 asked for when the store was opened that contradicts the tables is an error.  Rows read by id go
 through the ``demos`` table, the commit marker (``rows``, ``ids``): a demo without its row is not
 in the store.  The writers (``store.memory``), the vector search (``store.vector_search``), the
@@ -21,7 +22,8 @@ import pyarrow as pa
 
 from pipeline.core.errors import EncoderMismatchError, StoreError
 from store.arrow import in_list
-from store.schema import DEMOS_TABLE, FRAMES_TABLE, demos_model, fixed_width, frames_model, schema_dtype
+from store.codec import column_layout
+from store.schema import DEMOS_TABLE, FRAMES_TABLE, demos_model, fixed_width, frames_schema, schema_dtype
 
 
 class StoreTables:
@@ -114,10 +116,17 @@ class StoreTables:
             return None
         fs, ds = self.schema(FRAMES_TABLE), self.schema(DEMOS_TABLE)
         return {
-            "agentview": fixed_width(fs, "agentview_emb"),
-            "eye_in_hand": fixed_width(fs, "eye_in_hand_emb"),
+            "agentview": column_layout(fs.field("agentview_emb")).dim,
+            "eye_in_hand": column_layout(fs.field("eye_in_hand_emb")).dim,
             "language": fixed_width(ds, "language_emb"),
         }
+
+    def value_range(self) -> tuple[float, float] | None:
+        """The image encoder's output range a quantised frames table was created for (None for a
+        float format or before the first ingest)."""
+        if not self.exist():
+            return None
+        return column_layout(self.schema(FRAMES_TABLE).field("agentview_emb")).value_range
 
     def check_requested_layout(self) -> None:
         if self.requested_dtype is not None and self.requested_dtype != self.dtype:
@@ -153,9 +162,11 @@ class StoreTables:
                 f"store {self.uri!r} holds language embeddings of {ids[1]!r}; got {language_encoder_id!r}"
             )
 
-    def ensure(self, agentview_dim: int, eye_in_hand_dim: int, language_dim: int, who: str) -> None:
+    def ensure(self, agentview_dim: int, eye_in_hand_dim: int, language_dim: int, who: str,
+               value_range: tuple[float, float] | None = None) -> None:
         """Create the tables for these widths; check the widths of existing ones (``who`` names
-        the demo that asks, for the error)."""
+        the demo that asks, for the error).  ``value_range``: the image encoder's output range,
+        which a quantised dtype records at creation (``store.codec``)."""
         want = {"agentview": agentview_dim, "eye_in_hand": eye_in_hand_dim, "language": language_dim}
         if self.exist():
             have = self.dims()
@@ -171,8 +182,8 @@ class StoreTables:
             self.forget()
         dtype = self.requested_dtype or "float32"
         n_aug = self.requested_n_aug or 0
-        self.db.create_table(FRAMES_TABLE, exist_ok=True, schema=frames_model(
-            agentview_dim, eye_in_hand_dim, n_aug, dtype).to_arrow_schema())
+        self.db.create_table(FRAMES_TABLE, exist_ok=True, schema=frames_schema(
+            agentview_dim, eye_in_hand_dim, n_aug, dtype, value_range))
         self.db.create_table(DEMOS_TABLE, schema=demos_model(agentview_dim, language_dim).to_arrow_schema(),
                              exist_ok=True)
         self.forget()

@@ -16,7 +16,8 @@ from typing import Any
 
 import numpy as np
 
-from pipeline.core.errors import ValidationError
+from pipeline.core.errors import EncoderMismatchError, ValidationError
+from store.codec import check_in_range, get_vector_format
 from store.schema import GT_TASK_COLUMN, LOW_DIM_WIDTHS
 
 _HEX64 = re.compile(r"^[0-9a-f]{64}$")
@@ -50,6 +51,9 @@ class EncodedDemo:
     language_encoder_id: str
     agentview_aug: np.ndarray | None = None  # (T, n_aug, Dv)
     eye_in_hand_aug: np.ndarray | None = None  # (T, n_aug, Dw)
+    #: The image encoder's declared output range (``ImageEncoder.output_range``), which a
+    #: quantised store format needs; None for an encoder without a bound.
+    image_value_range: tuple[float, float] | None = None
 
     @property
     def demo_id(self) -> str:
@@ -121,8 +125,13 @@ def validate_encoded_demo(
     language_dim: int | None = None,
     n_aug: int = 0,
     dtype: str = "float32",
+    value_range: tuple[float, float] | None = None,
 ) -> None:
-    """Raise ``ValidationError`` if ``demo`` cannot be stored as is (nothing is written)."""
+    """Raise ``ValidationError`` if ``demo`` cannot be stored as is (nothing is written).
+
+    ``value_range`` is the range a quantised table was created for (None before its creation):
+    the demo's encoder must declare the same one (``EncoderMismatchError`` otherwise), and every
+    embedding must lie inside it."""
     who = f"demo {getattr(demo, 'source_file', '?')}:{getattr(demo, 'source_demo', '?')}"
     if not isinstance(demo.content_hash, str) or not _HEX64.match(demo.content_hash):
         raise ValidationError(f"{who}: content_hash must be 64 lowercase hex chars; got {demo.content_hash!r}")
@@ -145,6 +154,18 @@ def validate_encoded_demo(
                      (T, n_aug, np.shape(demo.eye_in_hand_emb)[1]), who)
     elif demo.agentview_aug is not None or demo.eye_in_hand_aug is not None:
         raise ValidationError(f"{who}: augmented embeddings given but the store has n_aug = 0")
+    fmt = get_vector_format(dtype)
+    if fmt.quantised:
+        if demo.image_value_range is None:
+            raise ValidationError(f"{who}: store dtype {dtype!r} needs the image encoder's output range; "
+                                  f"{demo.image_encoder_id!r} declares none (use float32 or float16)")
+        if value_range is not None and tuple(map(float, demo.image_value_range)) != tuple(value_range):
+            raise EncoderMismatchError(f"{who}: image encoder output range {tuple(demo.image_value_range)} "
+                                       f"differs from the store's {tuple(value_range)}")
+        for name in ("agentview_emb", "eye_in_hand_emb", "agentview_aug", "eye_in_hand_aug"):
+            value = getattr(demo, name)
+            if value is not None:
+                check_in_range(value, dtype, demo.image_value_range, f"{who}: field {name!r}")
     if dtype == "float16":
         limit = float(np.finfo(np.float16).max)
         for name in ("agentview_emb", "eye_in_hand_emb", "agentview_aug", "eye_in_hand_aug"):

@@ -32,6 +32,7 @@ from pipeline.core.modes import (
     ModeFields,
     RetrievalDistance,
     Tokenization,
+    VectorDtype,
     WeightNorm,
     Weighting,
     plain,
@@ -116,10 +117,14 @@ class EncoderConfig:
 
 
 @dataclass
-class StoreConfig:
+class StoreConfig(ModeFields):
+    section = "store"
+
     #: LanceDB URI: a local directory or an object-store URI (s3://..., gs://...).
     uri: str = "data/memory"
-    dtype: str = "float32"  # or "float16"
+    #: Frame-embedding format (``store.codec``): float32, float16, or u8-sqrt / u5-sqrt codes over
+    #: the image encoder's output range (bytes per frame and success parity: docs/memory.md).
+    dtype: VectorDtype = VectorDtype.FLOAT32
     #: Extra augmented embedding variants per frame (translation, colour jitter); 0 = none.  The
     #: paper trains with augmentation: the ``paper`` protocol stores 4 variants (``pipeline.demos.augment``).
     n_aug: int = 0

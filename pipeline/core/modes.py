@@ -101,6 +101,16 @@ def plain(value: Any) -> Any:
 # --------------------------------------------------------------------------------------------
 
 
+class VectorDtype(Mode):
+    """How the store keeps frame embeddings (``store.codec``): floats as they are, or b-bit
+    square-root-companded codes over the image encoder's output range."""
+
+    FLOAT32 = "float32"
+    FLOAT16 = "float16"
+    U8_SQRT = "u8-sqrt"
+    U5_SQRT = "u5-sqrt"
+
+
 class Tokenization(Mode):
     """``modality``: one token per modality per step (LIBERO); ``concat``: one token per step."""
 

@@ -112,6 +112,8 @@ def encode_demo(
         language_encoder_id=language_encoder.encoder_id,
         agentview_aug=aug_av,
         eye_in_hand_aug=aug_eih,
+        # Encoders that declare no bound (test fakes, future ones) store as floats only.
+        image_value_range=getattr(image_encoder, "output_range", None),
     )
 
 

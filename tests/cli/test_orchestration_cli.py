@@ -20,11 +20,12 @@ def test_every_command_module_is_wired():
     parser, missing = build_parser()
     assert missing == [], f"modules without add_cli: {missing}"
     assert set(subcommands(parser)) == COMMANDS
-    assert set(subcommands(subcommands(parser)["memory"])) == {"sql", "stats"}
+    assert set(subcommands(subcommands(parser)["memory"])) == {"sql", "stats", "convert"}
     assert len(COMMAND_MODULES) == 6
 
 
-@pytest.mark.parametrize("argv", [[c] for c in sorted(COMMANDS)] + [["memory", "sql"], ["memory", "stats"]])
+@pytest.mark.parametrize("argv", [[c] for c in sorted(COMMANDS)] + [["memory", "sql"], ["memory", "stats"],
+                                                                   ["memory", "convert"]])
 def test_help_of_each_command_explains_its_options(argv, capsys):
     with pytest.raises(SystemExit) as exit_info:
         main([*argv, "--help"])
