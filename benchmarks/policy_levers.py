@@ -44,6 +44,7 @@ class Variant:
     overrides: dict[str, Any] = field(default_factory=dict)
     demos: str = "clean"  #: which --demos set it trains on
     n_aug: int = 0  #: augmented embedding variants per frame in its store
+    dtype: str = "float32"  #: its store's frame-embedding format (``store.codec``)
 
 
 #: Every variant pins what the defaults changed after it was measured, so that its rows in
@@ -79,6 +80,8 @@ VARIANTS: dict[str, Variant] = {
                                     {"policy": {**NORM_EE_POS, "history": 5}}),
     "norm_ee_pos_dart": Variant("the default set-up since 2026-12-16: norm_ee_pos on DART demos", {"policy": NORM_EE_POS},
                                 demos="dart"),
+    "norm_ee_pos_dart_u5": Variant("the default set-up on a u5-sqrt memory (5-bit codes, 57x smaller than raw)",
+                                   {"policy": NORM_EE_POS}, demos="dart", dtype="u5-sqrt"),
     "norm_history2": Variant("standardised inputs, history 2 (less room to copy the previous actions)",
                              {"policy": {**STANDARDIZED, "history": 2}}),
     "norm_dart": Variant("standardised inputs + DART demos", {"policy": STANDARDIZED},
@@ -126,15 +129,29 @@ def parse_demo_sets(items: list[str]) -> dict[str, Path]:
 
 
 def store_for(work: Path, demo_path: Path, demo_set: str, task: int, cfg, progress: bool = True) -> Any:
-    """The store of one (demo set, task, ``cfg.store.n_aug``), ingested from ``demo_path`` (the
-    task file ``run_one`` checked with ``demo_noise``) on first use."""
+    """The store of one (demo set, task, ``cfg.store.n_aug``, ``cfg.store.dtype``), ingested from
+    ``demo_path`` (the task file ``run_one`` checked with ``demo_noise``) on first use.  A coded
+    store is converted from the float32 one (``store.convert``: what ingesting in that format would
+    store, without encoding the images again)."""
+    import dataclasses
+
+    from models.encoders import get_image_encoder
     from pipeline.lifelong.ingest import ingest_from_config
+    from store.convert import convert_store
     from store.memory import MemoryStore
 
-    uri = work / "stores" / f"{demo_set}-aug{cfg.store.n_aug}" / f"task{task}"
-    store = MemoryStore.open(uri, n_aug=cfg.store.n_aug, index_threshold=cfg.store.index_threshold)
+    suffix = "" if cfg.store.dtype == "float32" else f"-{cfg.store.dtype}"
+    uri = work / "stores" / f"{demo_set}-aug{cfg.store.n_aug}{suffix}" / f"task{task}"
+    store = MemoryStore.open(uri, dtype=cfg.store.dtype, n_aug=cfg.store.n_aug,
+                             index_threshold=cfg.store.index_threshold)
     if not store.demo_ids():
-        ingest_from_config([demo_path], cfg, stage=0, store=store, progress=progress)
+        if suffix:
+            float_cfg = dataclasses.replace(cfg, store=dataclasses.replace(cfg.store, dtype="float32"))
+            source = store_for(work, demo_path, demo_set, task, float_cfg, progress)
+            encoder = get_image_encoder(cfg.encoder.image_encoder, num_threads=1)
+            convert_store(source, store, value_range=encoder.output_range)
+        else:
+            ingest_from_config([demo_path], cfg, stage=0, store=store, progress=progress)
     return store
 
 
@@ -154,6 +171,7 @@ def run_one(args, variant_name: str, task: int, seed: int, demo_sets: dict[str, 
     cfg.train.eval_every = 0
     cfg.train.n_epochs = args.epochs
     cfg.store.n_aug = variant.n_aug
+    cfg.store.dtype = variant.dtype
     cfg.train.num_threads = args.threads
     cfg.encoder.num_threads = args.threads
     # epochs are part of the row key, so they are part of the run dir: a 60-epoch run must not

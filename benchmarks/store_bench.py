@@ -1,7 +1,9 @@
 """Benchmarks of the embedding memory, measured side by side in one run.
 
-1. Bytes per stored frame (float32 and float16 stores) vs a raw LIBERO frame (two 128x128x3
-   uint8 images + the low-dim arrays as float64, LIBERO's HDF5 dtypes).
+1. Bytes per stored frame in every store format (``store.codec``: float32, float16, u8-sqrt,
+   u5-sqrt) vs a raw LIBERO frame (two 128x128x3 uint8 images + the low-dim arrays as float64,
+   LIBERO's HDF5 dtypes).  How well each format keeps real embeddings is
+   ``benchmarks/embedding_formats.py``.
 2. Ingest frames/s: end to end with the real EfficientNet-Lite0 + MiniLM encoders from a demo HDF5
    file, and store-write-only (embeddings precomputed).
 
@@ -28,6 +30,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.demos.hdf5 import write_demo_file  # noqa: E402
 from pipeline.demos.types import Demo  # noqa: E402
+from models.encoders import EFFICIENTNET_OUTPUT_RANGE  # noqa: E402
+from store.codec import VECTOR_FORMATS  # noqa: E402
 from store.memory import MemoryStore  # noqa: E402
 from store.schema import DEMOS_TABLE, FRAMES_TABLE, LOW_DIM_WIDTHS  # noqa: E402
 from store.types import EncodedDemo  # noqa: E402
@@ -47,12 +51,13 @@ def synthetic_demo(i: int, T: int, rng: np.random.Generator) -> EncodedDemo:
         content_hash=hashlib.sha256(f"bench {i}".encode()).hexdigest(),
         description=f"synthetic demo {i}",
         language_emb=rng.normal(size=LANGUAGE_DIM).astype(np.float32),
-        # EfficientNet features are non-negative pooled activations of magnitude ~0-3.
-        agentview_emb=np.abs(rng.normal(size=(T, IMAGE_DIM))).astype(np.float32),
-        eye_in_hand_emb=np.abs(rng.normal(size=(T, IMAGE_DIM))).astype(np.float32),
+        # EfficientNet features are non-negative pooled activations of magnitude ~0-3, inside [0, 6].
+        agentview_emb=np.clip(np.abs(rng.normal(size=(T, IMAGE_DIM))), 0, 6).astype(np.float32),
+        eye_in_hand_emb=np.clip(np.abs(rng.normal(size=(T, IMAGE_DIM))), 0, 6).astype(np.float32),
         **{name: rng.normal(size=(T, w)) for name, w in LOW_DIM_WIDTHS.items()},
         stage=0, source_file="bench", source_demo=f"demo_{i}", suite="libero_object",
         gt_task="libero_object/bench", image_encoder_id="bench-image", language_encoder_id="bench-lang",
+        image_value_range=EFFICIENTNET_OUTPUT_RANGE,
     )
 
 
@@ -65,7 +70,7 @@ def bench_bytes_and_writes(root: Path, n_demos: int, T: int) -> dict:
     rng = np.random.default_rng(0)
     demos = [synthetic_demo(i, T, rng) for i in range(n_demos)]
     out: dict = {"raw_frame_bytes": RAW_IMAGE_BYTES + RAW_LOW_DIM_BYTES, "demos": n_demos, "frames": n_demos * T}
-    for dtype in ("float32", "float16"):
+    for dtype, fmt in VECTOR_FORMATS.items():
         uri = root / f"bytes-{dtype}"
         store = MemoryStore.open(uri, dtype=dtype)
         t0 = time.perf_counter()
@@ -79,7 +84,7 @@ def bench_bytes_and_writes(root: Path, n_demos: int, T: int) -> dict:
             "write_frames_per_s": frames / seconds,
             "frame_bytes": live[FRAMES_TABLE] / frames,
             "frame_plus_demo_bytes": (live[FRAMES_TABLE] + live[DEMOS_TABLE]) / frames,
-            "vector_bytes_per_frame": 2 * IMAGE_DIM * (4 if dtype == "float32" else 2),
+            "vector_bytes_per_frame": 2 * fmt.bytes_per_vector(IMAGE_DIM),
         }
         out[dtype]["raw_over_stored"] = out["raw_frame_bytes"] / out[dtype]["frame_plus_demo_bytes"]
     return out
@@ -145,7 +150,7 @@ def main(argv: list[str] | None = None) -> int:
         b = bench_bytes_and_writes(root, args.bytes_demos, args.demo_length)
         results["bytes"] = b
         print(f"raw LIBERO frame: {b['raw_frame_bytes']} B (2 x 128x128x3 uint8 + {RAW_LOW_DIM_BYTES} B low-dim)")
-        for dtype in ("float32", "float16"):
+        for dtype in VECTOR_FORMATS:
             d = b[dtype]
             print(f"  {dtype}: {d['frame_plus_demo_bytes']:.0f} B per stored frame (frames table "
                   f"{d['frame_bytes']:.0f} B; vectors alone {d['vector_bytes_per_frame']} B) -> raw/stored "
