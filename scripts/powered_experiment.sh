@@ -66,12 +66,19 @@ for phase in $PHASES; do
             --workers "$WORKERS" --set train.num_threads=1 --episode-cache "$RUNS/review/episodes" \
             > "$LOGS/matrix.log" 2>&1 ;;
     reference)
-        # The multitask reference on the same demos and epochs (issue 17: ER must land below it),
-        # evaluated like the matrix: 10 episodes per task on the deployment init states.
+        # The multitask reference on the same demos (issue 17: ER must land below it), evaluated
+        # like the matrix: 10 episodes per task on the deployment init states, cached, so the
+        # parity arms (issue 20) pair with them.  Two of them: the same 3 epochs as one ER stage
+        # (fewer gradient steps than the whole ER run), and ER's total epochs (3 per stage x 5
+        # stages = 15), the converged reference.
         s=${SEEDS%% *}
-        log "reference: multitask on the same demos, seed $s"
+        log "reference: multitask on the same demos, seed $s, 3 and 15 epochs"
         $LL train "${P[@]}" --algorithm multitask --seed "$s" --run-dir "$RUNS/multitask/seed$s" --no-progress \
-            --evaluate-stages --workers "$WORKERS" --set train.num_threads=1 > "$LOGS/reference.log" 2>&1 ;;
+            --evaluate-stages --workers "$WORKERS" --set train.num_threads=1 --episode-cache "$RUNS/review/episodes" \
+            > "$LOGS/reference.log" 2>&1
+        $LL train "${P[@]}" --algorithm multitask --seed "$s" --run-dir "$RUNS/multitask_15ep/seed$s" --no-progress \
+            --evaluate-stages --workers "$WORKERS" --set train.num_threads=2 --set train.n_epochs=15 \
+            --episode-cache "$RUNS/review/episodes" > "$LOGS/reference_15ep.log" 2>&1 ;;
     localise)
         log "localise: review rollouts of every scenario (cached for the review) + the divergence table"
         ckpts=(); for s in $SEEDS; do ckpts+=("$RUNS/er/seed$s/checkpoints/stage_04.pt"); done
@@ -97,7 +104,22 @@ for phase in $PHASES; do
         mkdir -p results/cpu_powered/libero_object
         (cd "$RUNS" && find review -name '*.json' -not -path 'review/episodes/*' -print0 | \
             xargs -0 -r cp --parents -t "$OLDPWD/results/cpu_powered/libero_object")
-        cp -r "$RUNS/report" results/cpu_powered/libero_object/ ;;
+        cp -r "$RUNS/report" results/cpu_powered/libero_object/
+        # The lifelong success matrix of the first seed with FWT/NBT/AUC and the multitask rows.
+        s=${SEEDS%% *}
+        refs=()
+        for ref in multitask multitask_15ep; do
+            m="$RUNS/$ref/seed$s/success_matrix.json"
+            [ -f "$m" ] && refs+=(--reference "$ref=$m")
+        done
+        $LL report "${P[@]}" --lifelong --run-dir "$RUNS/er/seed$s" "${refs[@]}" > "$LOGS/report_lifelong.log" 2>&1
+        mkdir -p results/cpu_powered/libero_object/lifelong
+        cp "$RUNS/er/seed$s/report/lifelong.md" "$RUNS/er/seed$s/report/lifelong.csv" results/cpu_powered/libero_object/lifelong/
+        cp "$RUNS/er/seed$s/success_matrix.json" "results/cpu_powered/libero_object/lifelong/er_seed${s}_success_matrix.json"
+        for ref in multitask multitask_15ep; do
+            m="$RUNS/$ref/seed$s/success_matrix.json"
+            [ -f "$m" ] && cp "$m" "results/cpu_powered/libero_object/lifelong/${ref}_seed${s}_success_matrix.json"
+        done ;;
     *) echo "unknown phase $phase (demos ingest train matrix reference localise adapt review report)" >&2; exit 2 ;;
     esac
 done
