@@ -34,6 +34,7 @@ from pipeline.core.config import RunConfig
 from pipeline.core.errors import CheckpointError, EncoderMismatchError, ValidationError
 from pipeline.lifelong.checkpoint import load_policy
 from pipeline.sim.envs import LiberoEnv
+from store.codec import get_vector_format
 
 
 @dataclass
@@ -124,8 +125,21 @@ def load_policy_source(source: PolicySource):
 
 
 #: What a rollout worker needs of a checkpoint's meta: the encoder ids (checked against the
-#: rollout encoder) and the algorithm name; not e.g. EWC's Fisher or PackNet's masks.
-WORKER_META_KEYS: tuple[str, ...] = ("image_encoder_id", "language_encoder_id", "algorithm")
+#: rollout encoder), the algorithm name, and the memory's embedding format the policy was trained
+#: on (``embedding_input_coder``); not e.g. EWC's Fisher or PackNet's masks.
+WORKER_META_KEYS: tuple[str, ...] = ("image_encoder_id", "language_encoder_id", "algorithm",
+                                     "embedding_format", "embedding_value_range")
+
+
+def embedding_input_coder(meta: dict[str, Any]) -> Callable[[np.ndarray], np.ndarray] | None:
+    """What a policy trained on a coded memory does to its live image embeddings: the same code
+    and decode (``store.codec``), so it sees at rollout the values it was trained on.  None for a
+    float memory (or a checkpoint from before formats were recorded)."""
+    name = meta.get("embedding_format")
+    if name is None or not get_vector_format(name).quantised:
+        return None
+    fmt, value_range = get_vector_format(name), tuple(meta["embedding_value_range"])
+    return lambda emb: fmt.decode(fmt.encode(emb, value_range), emb.shape[-1], value_range)
 
 
 def worker_meta(meta: dict[str, Any]) -> dict[str, Any]:
@@ -254,6 +268,7 @@ def run_episode_in_process(
     check_encoder_ids(
         encoder.encoder_id, checkpoint_image_encoder_id(meta), job.image_encoder_id, f"{job.suite} task {job.task}"
     )
+    coder = embedding_input_coder(meta)
     env = state.get_env(job.suite, job.task, cfg)
     runner = PolicyRunner(
         policy,
@@ -272,6 +287,8 @@ def run_episode_in_process(
     steps = 0
     while steps < cap:
         agentview, eye_in_hand = encode_observation(encoder, obs)
+        if coder is not None:
+            agentview, eye_in_hand = coder(np.stack([agentview, eye_in_hand]))
         embeddings.append(agentview)
         wrist_embeddings.append(eye_in_hand)
         sim_states.append(env.get_sim_state())

@@ -20,7 +20,8 @@ import numpy as np
 
 from pipeline.core.errors import CheckpointError
 from pipeline.lifelong.checkpoint import param_digest
-from pipeline.lifelong.episode import EpisodeJob, EpisodeResult, PolicySource, load_policy_source
+from pipeline.lifelong.episode import (EpisodeJob, EpisodeResult, PolicySource, embedding_input_coder,
+                                       load_policy_source)
 
 #: Config sections and fields that decide an episode's outcome besides the policy and the init
 #: state (the rollout loop reads nothing else of the config).
@@ -54,7 +55,11 @@ class EpisodeCache:
 
     def _policy_digest(self, source: PolicySource) -> str:
         if source.key not in self._digests:
-            self._digests[source.key] = param_digest(load_policy_source(source)[0])
+            policy, meta = load_policy_source(source)
+            digest = param_digest(policy)
+            if embedding_input_coder(meta) is not None:  # coded inputs are other episodes (float keys unchanged)
+                digest += f"/{meta['embedding_format']}/{meta['embedding_value_range']}"
+            self._digests[source.key] = digest
         return self._digests[source.key]
 
     def key(self, job: EpisodeJob) -> str:

@@ -115,6 +115,17 @@ EXECUTION_FIELDS: tuple[tuple[str, str], ...] = (
 NOT_TRAINING_SECTIONS: tuple[str, ...] = ("review",)
 
 
+def store_embedding_format(store) -> dict[str, Any]:
+    """The checkpoint meta that records the memory's frame-embedding format (a coded format's
+    rollouts code their live embeddings the same way: ``episode.embedding_input_coder``)."""
+    tables = getattr(store, "tables", None)
+    if tables is None:  # a store stand-in without the LanceDB layout (tests)
+        return {}
+    value_range = tables.value_range()
+    return {"embedding_format": str(tables.dtype),
+            "embedding_value_range": None if value_range is None else list(value_range)}
+
+
 def comparable_config(cfg: RunConfig) -> dict[str, Any]:
     """The config a resumed run must share with the checkpoint (paths and execution settings
     may change)."""
@@ -246,6 +257,7 @@ def run_lifelong(
     encoder_meta = {
         "image_encoder_id": getattr(store, "image_encoder_id", None),
         "language_encoder_id": getattr(store, "language_encoder_id", None),
+        **store_embedding_format(store),
     }
     write_provenance(run_dir, cfg, {**encoder_meta, "algorithm": cfg.train.algorithm, "stages": stages})
 

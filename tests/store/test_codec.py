@@ -238,3 +238,24 @@ def test_convert_cli(tmp_path, capsys) -> None:
     assert MemoryStore.open(out, create=False).demo_ids() == src.demo_ids()
     assert lifelong(["memory", "convert", "--store", src.uri, "--out", str(out), "--dtype", "float16"]) == 1
     assert "u5-sqrt" in capsys.readouterr().err  # the destination holds another format: one line
+
+
+# -- a policy trained on a coded memory codes its live inputs ----------------------------------
+
+
+def test_policy_trained_on_a_coded_memory_codes_its_rollout_inputs(tmp_path) -> None:
+    from pipeline.lifelong.episode import embedding_input_coder
+    from pipeline.lifelong.loop import store_embedding_format
+
+    coded = MemoryStore.open(tmp_path / "u5", dtype="u5-sqrt")
+    coded.add_demos([bounded_demo(0)])
+    meta = store_embedding_format(coded)
+    assert meta == {"embedding_format": "u5-sqrt", "embedding_value_range": [0.0, 6.0]}
+    coder = embedding_input_coder(meta)
+    live = np.random.default_rng(3).uniform(0, 6, size=(2, DV)).astype(np.float32)
+    fmt = get_vector_format("u5-sqrt")
+    np.testing.assert_array_equal(coder(live), fmt.decode(fmt.encode(live, RANGE), DV, RANGE))
+    plain = MemoryStore.open(tmp_path / "f32")
+    plain.add_demos([bounded_demo(1)])
+    assert embedding_input_coder(store_embedding_format(plain)) is None
+    assert embedding_input_coder({}) is None  # checkpoints from before formats were recorded
