@@ -27,7 +27,7 @@ import json
 import os
 import sys
 import time
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any, Callable
 
@@ -133,8 +133,6 @@ def store_for(work: Path, demo_path: Path, demo_set: str, task: int, cfg, progre
     ``demo_path`` (the task file ``run_one`` checked with ``demo_noise``) on first use.  A coded
     store is converted from the float32 one (``store.convert``: what ingesting in that format would
     store, without encoding the images again)."""
-    import dataclasses
-
     from models.encoders import get_image_encoder
     from pipeline.lifelong.ingest import ingest_from_config
     from store.convert import convert_store
@@ -146,7 +144,7 @@ def store_for(work: Path, demo_path: Path, demo_set: str, task: int, cfg, progre
                              index_threshold=cfg.store.index_threshold)
     if not store.demo_ids():
         if suffix:
-            float_cfg = dataclasses.replace(cfg, store=dataclasses.replace(cfg.store, dtype="float32"))
+            float_cfg = replace(cfg, store=replace(cfg.store, dtype="float32"))
             source = store_for(work, demo_path, demo_set, task, float_cfg, progress)
             encoder = get_image_encoder(cfg.encoder.image_encoder, num_threads=1)
             convert_store(source, store, value_range=encoder.output_range)

@@ -30,7 +30,6 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from pipeline.demos.hdf5 import write_demo_file  # noqa: E402
 from pipeline.demos.types import Demo  # noqa: E402
-from models.encoders import EFFICIENTNET_OUTPUT_RANGE  # noqa: E402
 from store.codec import VECTOR_FORMATS  # noqa: E402
 from store.memory import MemoryStore  # noqa: E402
 from store.schema import DEMOS_TABLE, FRAMES_TABLE, LOW_DIM_WIDTHS  # noqa: E402
@@ -40,6 +39,10 @@ IMAGE_DIM, LANGUAGE_DIM = 1280, 384
 RAW_IMAGE_BYTES = 2 * 128 * 128 * 3
 RAW_LOW_DIM_BYTES = 8 * sum(LOW_DIM_WIDTHS.values())  # float64 joint, gripper, ee_pos, ee_ori, actions
 MEAN_DEMO_LENGTH = 150
+#: The bound of the synthetic embeddings, declared as their encoder's output range so that the
+#: coded formats can hold them (EfficientNet-Lite0's is the same [0, 6]; the real encoders stay an
+#: optional import here).
+SYNTHETIC_RANGE: tuple[float, float] = (0.0, 6.0)
 
 
 def _du(path: Path) -> int:
@@ -52,12 +55,12 @@ def synthetic_demo(i: int, T: int, rng: np.random.Generator) -> EncodedDemo:
         description=f"synthetic demo {i}",
         language_emb=rng.normal(size=LANGUAGE_DIM).astype(np.float32),
         # EfficientNet features are non-negative pooled activations of magnitude ~0-3, inside [0, 6].
-        agentview_emb=np.clip(np.abs(rng.normal(size=(T, IMAGE_DIM))), 0, 6).astype(np.float32),
-        eye_in_hand_emb=np.clip(np.abs(rng.normal(size=(T, IMAGE_DIM))), 0, 6).astype(np.float32),
+        agentview_emb=np.clip(np.abs(rng.normal(size=(T, IMAGE_DIM))), *SYNTHETIC_RANGE).astype(np.float32),
+        eye_in_hand_emb=np.clip(np.abs(rng.normal(size=(T, IMAGE_DIM))), *SYNTHETIC_RANGE).astype(np.float32),
         **{name: rng.normal(size=(T, w)) for name, w in LOW_DIM_WIDTHS.items()},
         stage=0, source_file="bench", source_demo=f"demo_{i}", suite="libero_object",
         gt_task="libero_object/bench", image_encoder_id="bench-image", language_encoder_id="bench-lang",
-        image_value_range=EFFICIENTNET_OUTPUT_RANGE,
+        image_value_range=SYNTHETIC_RANGE,
     )
 
 

@@ -136,9 +136,10 @@ def embedding_input_coder(meta: dict[str, Any]) -> Callable[[np.ndarray], np.nda
     and decode (``store.codec``), so it sees at rollout the values it was trained on.  None for a
     float memory (or a checkpoint from before formats were recorded)."""
     name = meta.get("embedding_format")
-    if name is None or not get_vector_format(name).quantised:
+    fmt = None if name is None else get_vector_format(name)
+    if fmt is None or not fmt.quantised:
         return None
-    fmt, value_range = get_vector_format(name), tuple(meta["embedding_value_range"])
+    value_range = tuple(meta["embedding_value_range"])
     return lambda emb: fmt.decode(fmt.encode(emb, value_range), emb.shape[-1], value_range)
 
 
@@ -243,11 +244,15 @@ def episode_rng(seed: int, suite: str, task: int, init_state_index: int, episode
     return np.random.default_rng([seed, salt, init_state_index, episode_index])
 
 
-def encode_observation(encoder, obs) -> tuple[np.ndarray, np.ndarray]:
-    """Both cameras of one observation through the image encoder, in one batch."""
+def encode_observation(encoder, obs, coder: Callable[[np.ndarray], np.ndarray] | None = None,
+                       ) -> tuple[np.ndarray, np.ndarray]:
+    """Both cameras of one observation through the image encoder, in one batch, then through
+    ``coder`` (``embedding_input_coder``: a policy trained on a coded memory) when given."""
     if obs.agentview_rgb is None or obs.eye_in_hand_rgb is None:
         raise ValidationError("rollouts need camera observations; the env was built without cameras")
     emb = encoder.encode(np.stack([obs.agentview_rgb, obs.eye_in_hand_rgb]))
+    if coder is not None:
+        emb = coder(emb)
     return emb[0], emb[1]
 
 
@@ -286,9 +291,7 @@ def run_episode_in_process(
     success = False
     steps = 0
     while steps < cap:
-        agentview, eye_in_hand = encode_observation(encoder, obs)
-        if coder is not None:
-            agentview, eye_in_hand = coder(np.stack([agentview, eye_in_hand]))
+        agentview, eye_in_hand = encode_observation(encoder, obs, coder)
         embeddings.append(agentview)
         wrist_embeddings.append(eye_in_hand)
         sim_states.append(env.get_sim_state())

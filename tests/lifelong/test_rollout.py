@@ -16,6 +16,8 @@ from pipeline.lifelong.episode import (
     PolicySource,
     check_encoder_ids,
     checkpoint_image_encoder_id,
+    embedding_input_coder,
+    encode_observation,
     episode_rng,
     run_episode_in_process,
     save_policy_module,
@@ -187,3 +189,29 @@ def test_episode_cache_runs_each_episode_once_and_reuses_deterministic_ones(monk
     assert cache.key(episode_jobs(PolicySource.from_path(other), "libero_object", 0, [30], lang, cfg)[0]) != base_key
     other_env = tiny_cfg(step_cap=7)
     assert cache.key(episode_jobs(source, "libero_object", 0, [30], lang, other_env)[0]) != base_key
+    # A policy trained on a coded memory codes its live inputs: other episodes than the same
+    # weights on float inputs; a float memory's recorded format leaves the key as it was.
+    coded_meta = {"embedding_format": "u5-sqrt", "embedding_value_range": [0.0, 6.0]}
+    coded = save_policy_module(tiny_policy(cfg, dim=5, seed=0), coded_meta, tmp_path)
+    assert cache.key(episode_jobs(coded, "libero_object", 0, [30], lang, cfg)[0]) != base_key
+    floats = save_policy_module(tiny_policy(cfg, dim=5, seed=0),
+                                {"embedding_format": "float32", "embedding_value_range": None}, tmp_path)
+    assert cache.key(episode_jobs(floats, "libero_object", 0, [30], lang, cfg)[0]) == base_key
+
+
+def test_encode_observation_codes_live_embeddings_for_a_coded_policy():
+    class Encoder:
+        def encode(self, images):  # one embedding per image, inside EfficientNet-Lite0's [0, 6]
+            return images.reshape(len(images), -1)[:, :8].astype(np.float32) / 50.0
+
+    class Obs:
+        agentview_rgb = np.full((4, 4, 3), 7, np.uint8)
+        eye_in_hand_rgb = np.full((4, 4, 3), 211, np.uint8)
+
+    plain_av, plain_wrist = encode_observation(Encoder(), Obs())
+    coder = embedding_input_coder({"embedding_format": "u5-sqrt", "embedding_value_range": [0.0, 6.0]})
+    av, wrist = encode_observation(Encoder(), Obs(), coder)
+    expected = coder(np.stack([plain_av, plain_wrist]))
+    np.testing.assert_array_equal(av, expected[0])
+    np.testing.assert_array_equal(wrist, expected[1])
+    assert not np.array_equal(av, plain_av)  # 0.14 is not a 5-bit sqrt level of [0, 6]
