@@ -89,13 +89,14 @@ def play(pool: RolloutPool, checkpoint: str, cfg, tasks: list[int], episodes: in
     return out
 
 
-def summarise(setups: dict[str, dict]) -> str:
+def summarise(setups: dict[str, dict], reference: str = "float32", other: str = "coded") -> str:
+    """Markdown table: per set-up and task, each arm's successes and the paired ``other - reference``."""
     rows, pooled_f, pooled_c = [], [], []
     for name, setup in setups.items():
-        for task in sorted(setup["float32"], key=int):
-            inits = sorted(setup["float32"][task], key=int)
-            f = [setup["float32"][task][i] for i in inits]
-            c = [setup["coded"][task][i] for i in inits]
+        for task in sorted(setup[reference], key=int):
+            inits = sorted(setup[reference][task], key=int)
+            f = [setup[reference][task][i] for i in inits]
+            c = [setup[other][task][i] for i in inits]
             pooled_f += f
             pooled_c += c
             d = paired_difference(c, f)
@@ -108,8 +109,8 @@ def summarise(setups: dict[str, dict]) -> str:
     rows.append(["**pooled**", "", f"{sum(pooled_f)}/{n} ({100 * fl:.0f}-{100 * fh:.0f} %)",
                  f"{sum(pooled_c)}/{n} ({100 * cl:.0f}-{100 * ch:.0f} %)",
                  f"**{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]** "
-                 f"(discordant {d['b']} coded only, {d['c']} float32 only)"])
-    return markdown_table(["set-up", "task", "float32", "coded", "coded - float32, points (95 %)"], rows)
+                 f"(discordant {d['b']} {other} only, {d['c']} {reference} only)"])
+    return markdown_table(["set-up", "task", reference, other, f"{other} - {reference}, points (95 %)"], rows)
 
 
 def main(argv: list[str] | None = None) -> int:

@@ -4,10 +4,14 @@
 
 For one task per suite, the same open-loop action sequence is stepped under each setting:
 ``bare`` (no renderer at all), ``default`` (the model's own MSAA, shadows, reflections),
-``msaa0`` (no multisampling: ``EnvConfig.render_msaa_samples`` = 0), ``msaa0-noshadow-norefl``.
+``msaa0`` (no multisampling: ``EnvConfig.render_msaa_samples`` = 0), ``msaa0-noshadow-norefl``,
+``msaa0-lowpoly`` (``EnvConfig.render_profile = "lowpoly"``: visual meshes simplified).
 Physics is identical in all of them (checked: same final sim state), so the images of a setting
-can be compared pixel by pixel with the default's: mean absolute difference (0-255 scale) over
-both cameras and all steps, and the largest per-image mean.  One process, one env at a time.
+can be compared pixel by pixel with the ``--reference`` setting's (default ``default``): mean
+absolute difference (0-255 scale) over both cameras and all steps, and the largest per-image mean.
+One process, one env at a time.
+
+    .venv/bin/python benchmarks/render_settings.py --steps 40 --settings bare msaa0 msaa0-lowpoly --reference msaa0
 """
 
 from __future__ import annotations
@@ -28,6 +32,8 @@ SETTINGS: dict[str, dict] = {
     "default": dict(cameras=True, msaa_samples=None, shadows=True, reflections=True),
     "msaa0": dict(cameras=True, msaa_samples=0, shadows=True, reflections=True),
     "msaa0-noshadow-norefl": dict(cameras=True, msaa_samples=0, shadows=False, reflections=False),
+    # the lowpoly render profile (pipeline.sim.render_profile) on the project's MSAA setting
+    "msaa0-lowpoly": dict(cameras=True, msaa_samples=0, shadows=True, reflections=True, render_profile="lowpoly"),
 }
 TASKS = [("libero_spatial", 0), ("libero_object", 0), ("libero_goal", 0), ("libero_different_scenes", 10)]
 
@@ -67,15 +73,18 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--out", default=None, help="write the markdown table here")
+    ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
+    ap.add_argument("--reference", default="default", choices=list(SETTINGS), help="the setting others are compared with")
     args = ap.parse_args(argv)
+    settings = list(dict.fromkeys(["bare", args.reference] + args.settings))
     actions = action_sequence(args.steps)
     lines = [
-        "| task | setting | MSAA samples | ms/step | x bare | x default | mean abs px diff vs default | worst image |",
+        f"| task | setting | MSAA samples | ms/step | x bare | x {args.reference} | mean abs px diff vs {args.reference} | worst image |",
         "|---|---|---|---|---|---|---|---|",
     ]
     for suite, task in TASKS:
-        res = {s: measure(suite, task, s, actions) for s in SETTINGS}
-        ref = res["default"]
+        res = {s: measure(suite, task, s, actions) for s in settings}
+        ref = res[args.reference]
         for s, r in res.items():
             assert np.allclose(r["state"], ref["state"]), f"{suite}/{task}: physics differs under {s}"
             if r["images"] is not None:
@@ -87,7 +96,7 @@ def main(argv: list[str] | None = None) -> int:
                 f"| {suite}/{task} | {s} | {r['msaa'] if r['msaa'] is not None else '-'} | {r['ms']:.1f} | "
                 f"{r['ms'] / res['bare']['ms']:.1f} | {r['ms'] / ref['ms']:.2f} | {mean} | {worst} |"
             )
-        print("\n".join(lines[-len(SETTINGS):]), flush=True)
+        print("\n".join(lines[-len(settings):]), flush=True)
     table = "\n".join(lines)
     print(table)
     if args.out:

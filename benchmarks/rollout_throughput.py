@@ -1,6 +1,8 @@
-"""Rollout throughput: env-steps/s with policy + encoder in the loop vs bare sim + render, 1 vs 2 workers.
+"""Rollout throughput: env-steps/s with policy + encoder in the loop vs bare sim + render, 1 vs 2
+workers, for each render profile (``EnvConfig.render_profile``) side by side.
 
-    MUJOCO_GL=egl .venv/bin/python benchmarks/rollout_throughput.py [--suite libero_object] [--steps 60]
+    MUJOCO_GL=egl .venv/bin/python benchmarks/rollout_throughput.py [--suite libero_object] [--steps 60] \
+        [--render-profiles full lowpoly]
 
 Three measurements in one run, all with both 128x128 cameras rendered every step and the same
 number of steps per episode (the policy is the paper's architecture with random weights, so
@@ -10,8 +12,9 @@ episodes never end early; reset time is included in every figure):
 2. closed loop, 1 worker in-process: + EfficientNet-Lite0 on both cameras + BC transformer;
 3. closed loop, 2 worker processes (spawn), warm pool (env and models already loaded).
 
-Prints steps/s and the ratios loop/bare and 2-workers/1-worker.  On a shared machine the numbers
-move with the load; the script prints the 1-minute load average next to them.
+Prints steps/s and the ratios loop/bare, 2-workers/1-worker and each profile against the first.
+On a shared machine the numbers move with the load; the script prints the 1-minute load average
+next to them.
 """
 
 from __future__ import annotations
@@ -33,8 +36,9 @@ import torch  # noqa: E402
 from models.encoders import get_image_encoder  # noqa: E402
 from models.policy import BCTransformerPolicy  # noqa: E402
 from pipeline.core.config import RunConfig  # noqa: E402
+from pipeline.core.modes import RenderProfile  # noqa: E402
 from pipeline.lifelong.checkpoint import save_checkpoint  # noqa: E402
-from pipeline.lifelong.episode import PolicySource  # noqa: E402
+from pipeline.lifelong.episode import PolicySource, rollout_image_source_id  # noqa: E402
 from pipeline.lifelong.rollout import RolloutPool, run_episodes  # noqa: E402
 from pipeline.sim.envs import LiberoEnv  # noqa: E402
 
@@ -42,7 +46,7 @@ from pipeline.sim.envs import LiberoEnv  # noqa: E402
 def bare_steps_per_s(suite: str, task: int, inits: list[int], steps: int, cfg) -> float:
     rng = np.random.default_rng(0)
     with LiberoEnv(suite, task, camera_size=cfg.env.camera_size, msaa_samples=cfg.env.render_msaa_samples,
-                   settle_steps=cfg.env.settle_steps) as env:  # fmt: skip
+                   settle_steps=cfg.env.settle_steps, render_profile=cfg.env.render_profile) as env:  # fmt: skip
         env.reset(inits[0])  # warm-up (first reset builds GL buffers)
         start = time.perf_counter()
         for i in inits:
@@ -61,43 +65,59 @@ def loop_steps_per_s(source, suite: str, task: int, inits: list[int], cfg, pool,
     return sum(r.length for r in results) / (time.perf_counter() - start)
 
 
+def measure_profile(source, args, cfg, encoder_id: str) -> dict[str, tuple[float, float]]:
+    """name -> (steps/s, 1-min load average) of the three measurements under ``cfg``'s profile."""
+    inits = cfg.env.deploy_init_states[: args.episodes]
+    source_id = rollout_image_source_id(encoder_id, cfg)
+    out = {"bare sim + render (1 process)": (bare_steps_per_s(args.suite, args.task, inits, args.steps, cfg),
+                                             os.getloadavg()[0])}
+    for workers in (1, 2):
+        with RolloutPool(workers, num_threads=1) as pool:
+            value = loop_steps_per_s(source[source_id], args.suite, args.task, inits, cfg, pool, source_id)
+        out[f"closed loop: encoder + policy, {workers} worker{'s' if workers > 1 else ''}"] = (value, os.getloadavg()[0])
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--suite", default="libero_object")
     parser.add_argument("--task", type=int, default=0)
     parser.add_argument("--steps", type=int, default=60, help="steps per episode")
     parser.add_argument("--episodes", type=int, default=4, help="episodes per measurement")
+    parser.add_argument("--render-profiles", nargs="+", default=[p.value for p in RenderProfile],
+                        choices=RenderProfile.values())
     args = parser.parse_args(argv)
 
     torch.set_num_threads(1)
     cfg = RunConfig(suite=args.suite)
     cfg.env.step_caps = {s: args.steps for s in cfg.env.step_caps}
-    inits = cfg.env.deploy_init_states[: args.episodes]
     encoder = get_image_encoder(cfg.encoder.image_encoder, num_threads=1)
     torch.manual_seed(0)
     policy = BCTransformerPolicy(cfg.policy, agentview_dim=encoder.dim, eye_in_hand_dim=encoder.dim).eval()
+    results: dict[str, dict[str, tuple[float, float]]] = {}
     with tempfile.TemporaryDirectory() as tmp:
-        ckpt = save_checkpoint(Path(tmp) / "policy.pt", policy, image_encoder_id=encoder.encoder_id, algorithm="er")
-        source = PolicySource.from_path(ckpt)
+        # one checkpoint per profile (same weights): a rollout refuses a checkpoint of another profile
+        source = {}
+        for profile in args.render_profiles:
+            cfg.env.render_profile = profile
+            source_id = rollout_image_source_id(encoder.encoder_id, cfg)
+            ckpt = save_checkpoint(Path(tmp) / f"policy-{profile}.pt", policy, image_encoder_id=source_id, algorithm="er")
+            source[source_id] = PolicySource.from_path(ckpt)
         print(f"{args.suite} task {args.task}: {args.episodes} episodes x {args.steps} steps, "
               f"{cfg.env.camera_size}px, msaa {cfg.env.render_msaa_samples}, cpu cores {os.cpu_count()}")  # fmt: skip
-        bare = bare_steps_per_s(args.suite, args.task, inits, args.steps, cfg)
-        load_bare = os.getloadavg()[0]
-        with RolloutPool(1, num_threads=1) as pool:
-            one = loop_steps_per_s(source, args.suite, args.task, inits, cfg, pool, encoder.encoder_id)
-        load_one = os.getloadavg()[0]
-        with RolloutPool(2, num_threads=1) as pool:
-            two = loop_steps_per_s(source, args.suite, args.task, inits, cfg, pool, encoder.encoder_id)
-        load_two = os.getloadavg()[0]
-    print(f"{'setting':<42} {'steps/s':>8} {'ms/step':>8} {'load1':>6}")
-    for name, value, load in (
-        ("bare sim + render (1 process)", bare, load_bare),
-        ("closed loop: encoder + policy, 1 worker", one, load_one),
-        ("closed loop: encoder + policy, 2 workers", two, load_two),
-    ):
-        print(f"{name:<42} {value:8.2f} {1000 / value:8.1f} {load:6.1f}")
-    print(f"ratio closed loop / bare (1 worker): {one / bare:.2f}")
-    print(f"ratio 2 workers / 1 worker:          {two / one:.2f}")
+        for profile in args.render_profiles:
+            cfg.env.render_profile = profile
+            results[profile] = measure_profile(source, args, cfg, encoder.encoder_id)
+    first = args.render_profiles[0]
+    print(f"{'profile':<8} {'setting':<42} {'steps/s':>8} {'ms/step':>8} {'load1':>6} {'x ' + first:>9}")
+    for profile, rows in results.items():
+        for name, (value, load) in rows.items():
+            ratio = value / results[first][name][0]
+            print(f"{profile:<8} {name:<42} {value:8.2f} {1000 / value:8.1f} {load:6.1f} {ratio:9.2f}")
+    for profile, rows in results.items():
+        values = [v for v, _ in rows.values()]
+        print(f"{profile}: ratio closed loop / bare (1 worker) {values[1] / values[0]:.2f}, "
+              f"2 workers / 1 worker {values[2] / values[1]:.2f}")
     return 0
 
 

@@ -104,7 +104,7 @@ def cpu_powered(suite: str, root: str | Path = ".") -> RunConfig:
 
 
 def _tiny(cfg: RunConfig) -> RunConfig:
-    """Counts shared by smoke and quickstart: a small policy, no evaluation during training."""
+    """The smoke test's counts: a small policy, no evaluation during training."""
     cfg.seeds = [1]
     cfg.seed = 1
     cfg.demos.n_workers = 1
@@ -141,13 +141,25 @@ def smoke(suite: str, root: str | Path = ".") -> RunConfig:
 
 @PROTOCOLS.register("quickstart")
 def quickstart(suite: str = "libero_object", root: str | Path = ".") -> RunConfig:
-    cfg = _tiny(_base("quickstart", suite, root))
+    """The README's main job: the whole system working in about 15 minutes on 2 cores.
+
+    Two tasks learnt one after the other with ER at the paper's policy size, then a review of both
+    with before/after tests.  Counts are what fits the budget (docs/orchestration.md,
+    "Protocols"): enough for the base policy to solve episodes, far too few to measure the
+    review's effect (that is the ``cpu_powered`` protocol's job).
+    """
+    cfg = _base("quickstart", suite, root)
     cfg.tasks = [0, 1]
-    cfg.demos.n_demos_per_task = 3
-    cfg.train.n_epochs = 3
-    cfg.review.n_review_rollouts = 2
-    cfg.review.n_test_episodes = 2
-    cfg.review.adapt_epochs = 3
+    cfg.seeds = [1]
+    cfg.seed = 1
+    cfg.demos.n_demos_per_task = 10
+    cfg.demos.n_workers = 2
+    cfg.train.n_epochs = 6
+    cfg.train.eval_every = 0
+    cfg.review.n_review_rollouts = 3
+    cfg.review.max_failed_rollouts = 3
+    cfg.review.n_test_episodes = 4
+    cfg.review.test_base = True
     return cfg
 
 

@@ -12,6 +12,7 @@ from models.encoders import get_image_encoder
 from pipeline.core.errors import EncoderMismatchError, LifelongError
 from pipeline.core.modes import VectorDtype
 from pipeline.protocols import add_config_arguments, add_store_argument, config_from_args
+from pipeline.sim.render_profile import split_embedding_source_id
 from store.codec import get_vector_format
 from store.convert import convert_store
 from store.memory import MemoryStore
@@ -47,7 +48,7 @@ def _encoder_range(args: argparse.Namespace, src: MemoryStore) -> tuple[float, f
     cfg = config_from_args(args)
     encoder = get_image_encoder(cfg.encoder.image_encoder, checkpoint=cfg.encoder.image_checkpoint, num_threads=1)
     stored = src.image_encoder_id
-    if stored is not None and stored != encoder.encoder_id:
+    if stored is not None and split_embedding_source_id(stored)[0] != encoder.encoder_id:
         raise EncoderMismatchError(f"store {src.uri!r} holds embeddings of {stored!r}, the config's image "
                                    f"encoder is {encoder.encoder_id!r}: pass --value-range LO HI")
     return encoder.output_range

@@ -30,6 +30,7 @@ from pipeline.core.modes import (
     Inference,
     InputNormalization,
     ModeFields,
+    RenderProfile,
     RetrievalDistance,
     Tokenization,
     VectorDtype,
@@ -56,11 +57,19 @@ LIBERO_EVAL_MAX_STEPS = 600
 
 
 @dataclass
-class EnvConfig:
+class EnvConfig(ModeFields):
+    section = "env"
+
     camera_size: int = 128
     #: Multisample anti-aliasing samples of the offscreen renderer.  0 renders ~25% faster on the
     #: CPU (benchmarks/render_settings.py); images stay faithful at 128x128.
     render_msaa_samples: int = 0
+    #: What the cameras draw (``pipeline.sim.render_profile``): "full" = the package's meshes;
+    #: "lowpoly" = visual-only meshes simplified to 4,000 triangles each, ~2x the rendered steps
+    #: per second (docs/experts.md, "Render profiles").  Recorded with every demo, store and
+    #: checkpoint; frames of two profiles are never mixed.  The default stays "full" until success
+    #: parity is measured (issue 20).
+    render_profile: RenderProfile = RenderProfile.FULL
     #: Zero-action steps after ``set_init_state``: LIBERO's init states are off equilibrium and
     #: objects settle within ~4 steps.  Used identically for demos and rollouts.
     settle_steps: int = 10

@@ -97,6 +97,19 @@ def plain(value: Any) -> Any:
 
 
 # --------------------------------------------------------------------------------------------
+# Simulation (``EnvConfig``)
+# --------------------------------------------------------------------------------------------
+
+
+class RenderProfile(Mode):
+    """What the offscreen cameras draw (``pipeline.sim.render_profile``): the package's meshes, or
+    visual-only meshes simplified to a triangle budget (pixels only; physics is the same)."""
+
+    FULL = "full"
+    LOWPOLY = "lowpoly"
+
+
+# --------------------------------------------------------------------------------------------
 # Policy (``PolicyConfig``)
 # --------------------------------------------------------------------------------------------
 

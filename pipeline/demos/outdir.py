@@ -32,6 +32,7 @@ from pipeline.core.errors import DemoFileError
 from pipeline.demos.hdf5 import DemoFileReader, default_file_mode, merge_demo_files, read_demo_file_meta, read_demo_index
 from pipeline.demos.types import DemoFileMeta, DemoIndexEntry
 from pipeline.sim.envs import CAMERA_NAMES
+from pipeline.sim.render_profile import profile_of_generation, render_profile_id
 from pipeline.sim.suites import TaskInfo
 
 log = logging.getLogger(__name__)
@@ -72,6 +73,7 @@ def generation_settings(cfg: RunConfig, suite: str) -> dict[str, Any]:
         "waypoint_jitter_m": d.waypoint_jitter_m,
         "camera_size": e.camera_size,
         "render_msaa_samples": e.render_msaa_samples,
+        "render_profile": render_profile_id(e.render_profile),
         "settle_steps": e.settle_steps,
         "step_cap": e.step_cap(suite),
     }
@@ -92,6 +94,7 @@ def task_file_meta(task: TaskInfo, cfg: RunConfig) -> DemoFileMeta:
         "camera_heights": cfg.env.camera_size,
         "camera_widths": cfg.env.camera_size,
         "render_msaa_samples": cfg.env.render_msaa_samples,
+        "render_profile": render_profile_id(cfg.env.render_profile),
         "settle_steps": cfg.env.settle_steps,
     }
     return DemoFileMeta(
@@ -133,6 +136,7 @@ class TaskState:
 
 
 def _check_generation(where: Path, found: dict[str, Any], wanted: dict[str, Any]) -> None:
+    found = {**found, "render_profile": profile_of_generation(found)}  # files from before profiles: "full"
     diff = {k: (found.get(k), v) for k, v in wanted.items() if found.get(k) != v}
     if diff:
         details = ", ".join(f"{k}: file has {a!r}, asked {b!r}" for k, (a, b) in sorted(diff.items()))

@@ -192,6 +192,7 @@ class DemoRecorder:
             camera_size=self.cfg.env.camera_size,
             msaa_samples=self.cfg.env.render_msaa_samples,
             settle_steps=self.cfg.env.settle_steps,
+            render_profile=self.cfg.env.render_profile,
         )
 
     @property

@@ -34,6 +34,7 @@ from pipeline.core.config import RunConfig
 from pipeline.core.errors import CheckpointError, EncoderMismatchError, ValidationError
 from pipeline.lifelong.checkpoint import load_policy
 from pipeline.sim.envs import LiberoEnv
+from pipeline.sim.render_profile import embedding_source_id, render_profile_id, split_embedding_source_id
 from store.codec import get_vector_format
 
 
@@ -162,12 +163,23 @@ def save_policy_module(policy, meta: dict[str, Any], directory: str | os.PathLik
     return PolicySource(kind="module", path=str(path), key=f"module:{digest}")
 
 
+def rollout_image_source_id(encoder_id: str, cfg: RunConfig) -> str:
+    """What a rollout's image embeddings are: the encoder's id with the render profile of ``cfg``."""
+    return embedding_source_id(encoder_id, render_profile_id(cfg.env.render_profile))
+
+
 def check_encoder_ids(encoder_id: str, checkpoint_id: str | None, store_id: str | None, what: str) -> None:
-    """Refuse to roll out a policy whose embeddings came from another image encoder."""
+    """Refuse to roll out a policy whose embeddings came from another image encoder or render
+    profile (``encoder_id`` as ``rollout_image_source_id`` gives it)."""
     for other, whose in ((checkpoint_id, "checkpoint"), (store_id, "memory store")):
         if other is not None and other != encoder_id:
+            hint = ""
+            (enc, profile), (other_enc, other_profile) = split_embedding_source_id(encoder_id), split_embedding_source_id(other)
+            if enc == other_enc:
+                hint = (f" (its frames were drawn with render profile {other_profile!r}, the rollout's with "
+                        f"{profile!r}: set env.render_profile to match)")
             raise EncoderMismatchError(
-                f"{what}: the rollout image encoder is {encoder_id!r} but the {whose} was made with {other!r}"
+                f"{what}: the rollout image embeddings are {encoder_id!r} but the {whose} was made with {other!r}{hint}"
             )
 
 
@@ -206,7 +218,8 @@ class WorkerState:
         return self.policy, self.meta
 
     def get_env(self, suite: str, task: int, cfg: RunConfig):
-        key = (suite, task, cfg.env.camera_size, cfg.env.render_msaa_samples, cfg.env.settle_steps)
+        key = (suite, task, cfg.env.camera_size, cfg.env.render_msaa_samples, cfg.env.render_profile,
+               cfg.env.settle_steps)
         if key != self.env_key:
             if self.env is not None:
                 self.env.close()
@@ -217,6 +230,7 @@ class WorkerState:
                 camera_size=cfg.env.camera_size,
                 msaa_samples=cfg.env.render_msaa_samples,
                 settle_steps=cfg.env.settle_steps,
+                render_profile=cfg.env.render_profile,
             )
             self.env_key = key
         return self.env
@@ -270,9 +284,8 @@ def run_episode_in_process(
     start = time.perf_counter()
     encoder = state.encoder(cfg)
     policy, meta = state.get_policy(job.policy)
-    check_encoder_ids(
-        encoder.encoder_id, checkpoint_image_encoder_id(meta), job.image_encoder_id, f"{job.suite} task {job.task}"
-    )
+    check_encoder_ids(rollout_image_source_id(encoder.encoder_id, cfg), checkpoint_image_encoder_id(meta),
+                      job.image_encoder_id, f"{job.suite} task {job.task}")
     coder = embedding_input_coder(meta)
     env = state.get_env(job.suite, job.task, cfg)
     runner = PolicyRunner(

@@ -70,6 +70,9 @@ class EpisodeCache:
             node: Any = cfg
             for name in path:
                 node = node[name]
+            if path == ("env",) and node.get("render_profile", "full") == "full":
+                # episodes cached before render profiles existed were all "full": keep their keys
+                node = {k: v for k, v in node.items() if k != "render_profile"}
             parts.append([".".join(path), node])
         if cfg["policy"]["inference"] != "mode":
             parts += [cfg["seed"], job.episode_index]

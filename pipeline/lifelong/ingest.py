@@ -29,8 +29,9 @@ from models.encoders import get_image_encoder, get_language_encoder
 from pipeline.core.config import RunConfig
 from pipeline.core.errors import EncoderMismatchError, IngestError, ValidationError, one_line
 from pipeline.demos.augment import augment_images
-from pipeline.demos.hdf5 import iter_demo_file
+from pipeline.demos.hdf5 import iter_demo_file, read_demo_file_meta
 from pipeline.language.paraphrase import demo_description, get_paraphraser
+from pipeline.sim.render_profile import embedding_source_id, profile_of_generation
 from store.memory import MemoryStore
 from store.search import gt_task_label
 from store.types import EncodedDemo, demo_id_from_hash
@@ -80,8 +81,13 @@ def encode_demo(
     paraphraser: Any = "template",
     n_aug: int = 0,
     augmenter: Augmenter | None = None,
+    render_profile: str = "full",
 ) -> EncodedDemo:
-    """One demo's embeddings and description, ready for ``MemoryStore.add_demo``."""
+    """One demo's embeddings and description, ready for ``MemoryStore.add_demo``.
+
+    ``render_profile``: the id of the profile the demo's frames were drawn with (its file's
+    generation settings), folded into the stored image-embedding id (``embedding_source_id``).
+    """
     description = demo_description(demo.language, content_hash, seed, paraphraser)
     agentview = image_encoder.encode(demo.agentview_rgb)
     eye_in_hand = image_encoder.encode(demo.eye_in_hand_rgb)
@@ -108,7 +114,7 @@ def encode_demo(
         source_demo=str(demo.key or "?"),
         suite=demo.suite,
         gt_task=gt_task_label(demo.suite, demo.task_name),
-        image_encoder_id=image_encoder.encoder_id,
+        image_encoder_id=embedding_source_id(image_encoder.encoder_id, render_profile),
         language_encoder_id=language_encoder.encoder_id,
         agentview_aug=aug_av,
         eye_in_hand_aug=aug_eih,
@@ -146,8 +152,9 @@ class IngestReport:
                 f"write {self.write_seconds:.1f} s)")
 
 
-def _check_encoders_against_store(store: MemoryStore, image_encoder: Any, language_encoder: Any) -> None:
-    store.check_encoders(image_encoder.encoder_id, language_encoder.encoder_id)
+def _check_encoders_against_store(store: MemoryStore, image_encoder: Any, language_encoder: Any,
+                                  render_profile: str = "full") -> None:
+    store.check_encoders(embedding_source_id(image_encoder.encoder_id, render_profile), language_encoder.encoder_id)
     dims = store.dims()
     if dims is not None:
         if int(image_encoder.dim) != dims["agentview"]:
@@ -164,6 +171,18 @@ def _check_encoders_against_store(store: MemoryStore, image_encoder: Any, langua
 
 def _iter_demos(path: str):
     return iter_demo_file(path)
+
+
+def render_profile_of_files(paths: Sequence[str | os.PathLike]) -> str:
+    """The one render profile id the demo files of ``paths`` were drawn with (``full`` for files
+    that record none, such as LIBERO's own).  ``ValidationError`` if they differ: frames of two
+    profiles never go into one call (the store refuses to mix them anyway)."""
+    found = {str(p): profile_of_generation(read_demo_file_meta(p).generation) for p in paths}
+    profiles = sorted(set(found.values()))
+    if len(profiles) > 1:
+        listing = ", ".join(f"{Path(p).name}: {v}" for p, v in found.items())
+        raise ValidationError(f"demo files rendered with different profiles ({listing}); ingest them into separate stores")
+    return profiles[0] if profiles else "full"
 
 
 def validate_demo_files(paths: Sequence[str | os.PathLike]) -> dict[str, int]:
@@ -204,10 +223,11 @@ def ingest_demo_files(
     """
     if not isinstance(stage, (int, np.integer)) or stage < 0:
         raise ValidationError(f"stage must be an int >= 0; got {stage!r}")
-    _check_encoders_against_store(store, image_encoder, language_encoder)
+    profile = render_profile_of_files(paths)
+    _check_encoders_against_store(store, image_encoder, language_encoder, profile)
     store.clean_orphans()
     report = IngestReport(files=[str(p) for p in paths], stage=int(stage),
-                          image_encoder_id=image_encoder.encoder_id,
+                          image_encoder_id=embedding_source_id(image_encoder.encoder_id, profile),
                           language_encoder_id=language_encoder.encoder_id)
     start = time.perf_counter()
     # Every demo of every file is read and validated before anything is encoded or written: a bad
@@ -248,7 +268,7 @@ def ingest_demo_files(
                 pending.append(encode_demo(
                     demo, content_hash, image_encoder, language_encoder, stage=stage, seed=seed,
                     source_file=str(path), paraphraser=paraphraser, n_aug=store.n_aug,
-                    augmenter=augmenter))
+                    augmenter=augmenter, render_profile=profile))
                 report.encode_seconds += time.perf_counter() - t0
                 present.add(content_hash)
                 if len(pending) >= write_batch:

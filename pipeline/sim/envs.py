@@ -6,6 +6,8 @@ with the settings this project uses everywhere:
 - 128x128 ``agentview`` and ``robot0_eye_in_hand`` cameras (``cameras=False`` builds the env without
   an offscreen renderer: ~10x faster steps, for experts that plan from privileged state; their
   observations are rendered later by replaying recorded sim states through ``set_sim_state``).
+- the render profile (``pipeline.sim.render_profile``: the package's meshes, or visual-only meshes
+  simplified to a triangle budget, ~2x faster on the CPU; pixels only, physics is the same);
 - MSAA samples of the offscreen renderer (``mujoco`` model ``vis.quality.offsamples``), shadows and
   reflections are configurable (``benchmarks/render_settings.py`` measures what they cost).
 - ``reset(i)`` = LIBERO's own evaluation recipe (``env.reset()`` then ``set_init_state``) followed
@@ -36,6 +38,8 @@ import mujoco
 import numpy as np
 
 from pipeline.core.errors import ValidationError
+from pipeline.core.modes import RenderProfile, parse_mode
+from pipeline.sim.render_profile import LOWPOLY_MAX_FACES, upload_lowpoly_meshes
 from pipeline.sim.suites import TaskInfo, get_init_state, get_task
 
 #: Camera names of LIBERO's datasets, in the order (agentview, eye-in-hand).
@@ -161,8 +165,10 @@ class LiberoEnv:
         settle_steps: int = 10,
         shadows: bool = True,
         reflections: bool = True,
+        render_profile: RenderProfile | str = RenderProfile.FULL,
     ) -> None:
         self.task: TaskInfo = get_task(suite, task)
+        self.render_profile = parse_mode(RenderProfile, render_profile, "render_profile")
         if camera_size <= 0:
             raise ValueError(f"camera_size must be positive; got {camera_size}")
         if msaa_samples is not None and msaa_samples < 0:
@@ -187,8 +193,13 @@ class LiberoEnv:
             else:
                 self.raw = ControlEnv(has_offscreen_renderer=False, use_camera_obs=False, **kwargs)
         self._closed = False
+        #: What the lowpoly profile replaced (meshes, triangles before and after); None under "full".
+        self.lowpoly_meshes: dict[str, int] | None = None
         if cameras:
             self._configure_renderer(msaa_samples, shadows, reflections)
+            if self.render_profile is RenderProfile.LOWPOLY:
+                self.lowpoly_meshes = upload_lowpoly_meshes(
+                    self.raw.env.sim.model._model, self._render_context().con, LOWPOLY_MAX_FACES)
             _register_atexit_close()
         self._set_observables_enabled(False)
         _OPEN_ENVS.add(self)
