@@ -1,19 +1,24 @@
-"""Does a trained policy's success depend on the render profile it is rolled out under? (issue 20 item 3)
+"""Does success depend on the render profile? (issue 20 item 3)  Two comparisons on the same
+deployment init states, each paired against a policy trained and rolled out under ``full``:
 
-One checkpoint, trained on frames of the ``full`` profile, plays the same deployment init states
-twice: once rendered ``full`` (what it was trained on) and once rendered ``lowpoly``
-(``pipeline.sim.render_profile``).  Inference is the policy's mode, so an episode is a function of
-its init state and its pixels: a pair differs only by the profile.  This is the profile's parity
-without retraining noise (two trainings on the same data already differ by 15-20 points here,
-docs/memory.md): if a policy cannot tell the profiles apart, frames of either serve it alike.
+1. **cross-profile rollout**: that same checkpoint rolled out under ``lowpoly``
+   (``pipeline.sim.render_profile``).  Inference is the policy's mode, so a pair differs only by
+   the pixels: does a policy trained on one profile tolerate the other?  The pipeline refuses
+   such a rollout; this benchmark alone makes it, on a copy of the checkpoint relabelled with the
+   lowpoly image id (``<work>/relabelled/``).
+2. **retrained** (``--lowpoly-store``): the same set-up trained, with the same config and seed, on
+   a store of the same demo trajectories rendered under ``lowpoly`` (``lifelong generate`` with
+   ``--set env.render_profile='"lowpoly"'`` and the same generation seed records the same states),
+   rolled out under ``lowpoly``.  This is the profile's parity for a pipeline that records its own
+   demos; its pairs also carry training-run variance (two trainings on one data set already
+   differ by 15-20 points here, docs/memory.md).
 
-The pipeline refuses such a cross-profile rollout; this benchmark alone makes it, on a copy of the
-checkpoint relabelled with the lowpoly image id (``<work>/relabelled/``).  Episodes go through an
-episode cache, so the ``full`` arm reuses what the powered experiment already played and reruns
-play nothing again.
+Episodes go through an episode cache, so the ``full`` arm reuses what the powered experiment
+already played and reruns play nothing again.
 
     .venv/bin/python benchmarks/render_parity.py --protocol cpu_powered --suite libero_object \\
         --store data/cpu_powered/memory --run-dir runs/cpu_powered/libero_object/multitask/seed1 \\
+        --lowpoly-store data/render_parity/memory \\
         --episode-cache runs/cpu_powered/libero_object/review/episodes \\
         --json results/cpu_powered/libero_object/render_parity.json
 """
@@ -21,6 +26,7 @@ play nothing again.
 from __future__ import annotations
 
 import argparse
+import copy
 import json
 import logging
 import os
@@ -62,6 +68,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--suite", default="libero_object")
     parser.add_argument("--store", default="data/cpu_powered/memory", help="the store the run trained on")
     parser.add_argument("--run-dir", type=Path, required=True, help="a finished multitask run on --store")
+    parser.add_argument("--lowpoly-store", default=None,
+                        help="a store of the same demos rendered under lowpoly: also train and play the retrained arm")
     parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--episodes", type=int, default=10, help="per task and arm")
     parser.add_argument("--workers", type=int, default=2)
@@ -77,34 +85,45 @@ def main(argv: list[str] | None = None) -> int:
     cfg.train.num_threads = 2
     store = MemoryStore.open(args.store, create=False, clean=False)
     encoder_id, profile = split_embedding_source_id(store.image_encoder_id)
-    if profile != "full":
+    if profile != RenderProfile.FULL.value:
         parser.error(f"{args.store} holds frames of render profile {profile!r}; this compares a full-profile policy")
     checkpoint = train_arm(cfg, store, args.run_dir)  # a finished run with this config resumes at once
     tasks = list(cfg.tasks)[:len(store.stages())]
+    low = copy.deepcopy(cfg)
+    low.env.render_profile = RenderProfile.LOWPOLY
+    low_id = rollout_image_source_id(encoder_id, low)
+    retrained = None
+    if args.lowpoly_store is not None:
+        low_store = MemoryStore.open(args.lowpoly_store, create=False, clean=False)
+        if low_store.image_encoder_id != low_id:
+            parser.error(f"{args.lowpoly_store} holds {low_store.image_encoder_id!r}; expected {low_id!r}")
+        retrained = train_arm(low, low_store, args.work / "lowpoly" / "multitask" / f"seed{args.seed}")
+    arms_to_play = [("full", checkpoint, cfg, store.image_encoder_id),
+                    ("lowpoly rollout", relabelled(checkpoint, low_id, args.work), low, low_id)]
+    if retrained is not None:
+        arms_to_play.append(("lowpoly retrained", retrained, low, low_id))
     pool = RolloutPool(args.workers, cache=EpisodeCache(args.episode_cache or args.work / "episodes"))
     arms = {}
     try:
-        for profile in RenderProfile:
-            cfg.env.render_profile = profile
-            image_id = rollout_image_source_id(encoder_id, cfg)
-            ckpt = checkpoint if profile is RenderProfile.FULL else relabelled(checkpoint, image_id, args.work)
+        for name, ckpt, arm_cfg, image_id in arms_to_play:
             t0 = time.perf_counter()
-            arms[profile.value] = play(pool, ckpt, cfg, tasks, args.episodes, image_id)
-            logger.info("%s: %d/%d successes (%.0f s of episodes)", profile.value,
-                        sum(sum(v.values()) for v in arms[profile.value].values()),
-                        sum(len(v) for v in arms[profile.value].values()), time.perf_counter() - t0)
+            result = play(pool, ckpt, arm_cfg, tasks, args.episodes, image_id)
+            arms[name] = {str(t): {str(i): s for i, s in v.items()} for t, v in result.items()}
+            logger.info("%s: %d/%d successes (%.0f s of episodes)", name, sum(sum(v.values()) for v in result.values()),
+                        sum(len(v) for v in result.values()), time.perf_counter() - t0)
     finally:
         pool.close()
-    setups = {"multitask": {arm: {str(t): {str(i): s for i, s in v.items()} for t, v in result.items()}
-                            for arm, result in arms.items()}}
     if args.json:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps({"protocol": args.protocol, "suite": args.suite, "store": args.store,
-                                         "run_dir": str(args.run_dir), "checkpoint": checkpoint, "seed": args.seed,
-                                         "episodes_per_task": args.episodes, "image_encoder_id": encoder_id,
-                                         "setups": setups}, indent=2) + "\n")
-    print(f"render profiles full vs lowpoly; protocol {args.protocol} on {args.suite}, {checkpoint}")
-    print(summarise(setups, reference="full", other="lowpoly"))
+                                         "lowpoly_store": args.lowpoly_store, "run_dir": str(args.run_dir),
+                                         "checkpoint": checkpoint, "retrained_checkpoint": retrained,
+                                         "seed": args.seed, "episodes_per_task": args.episodes,
+                                         "image_encoder_id": encoder_id, "arms": arms}, indent=2) + "\n")
+    print(f"render profiles; protocol {args.protocol} on {args.suite}, full-profile checkpoint {checkpoint}")
+    for other in [name for name in arms if name != "full"]:
+        print(f"\n{other} vs full:")
+        print(summarise({"multitask": arms}, reference="full", other=other))
     return 0
 
 

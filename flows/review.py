@@ -10,6 +10,7 @@ review code under ``<base run dir>/review/...``; the flow then writes the report
 
 from __future__ import annotations
 
+import os
 import re
 from pathlib import Path
 from typing import Any
@@ -137,9 +138,8 @@ def review_flow(
     cfg.run_dir = run_dir
     scenario_tasks = resolve_tasks(cfg.suite, tasks) if tasks is not None else task_indices(cfg)
     runner = make_task_runner(task_runner, max_workers=max_workers, address=dask_address)
-    if len(scenario_tasks) > 1:
-        # Scenarios already run in parallel; each one's rollouts stay in its own process.
-        cfg.review.n_workers = 1
+    if runner is not None:
+        share_cores(cfg, len(scenario_tasks), max_workers)
     logger.info("reviewing %s scenarios %s with %s (%s)", suite, scenario_tasks, ckpt, task_runner)
     mapper = on_runner(review_scenarios, runner)
     rows = mapper(ckpt, cfg.to_dict(), scenario_tasks, sweep, inline=runner is None, resume=resume)
@@ -153,6 +153,20 @@ def review_flow(
     publish_table(key, table, description=f"review of {suite} ({protocol}, seed {seed}): one row per scenario")
     publish_report(key + "-report", report_files, title=f"Review of {suite} ({protocol}, seed {seed}), base `{ckpt}`")
     return {"checkpoint": ckpt, "run_dir": run_dir, "results": rows, "report_files": report_files}
+
+
+def share_cores(cfg, n_scenarios: int, max_workers: int | None, cores: int | None = None) -> None:
+    """Settings for ``n_scenarios`` reviewed in parallel processes (at most ``max_workers``, else
+    one per core): each scenario's rollouts stay in its own process (``review.n_workers = 1``) and
+    its adaptation gets its share of the cores as torch threads.  Two 2-thread torch processes on
+    2 cores spend most of their time in OpenMP spin waits (docs/policy.md).  One scenario keeps
+    the config's settings."""
+    if n_scenarios <= 1:
+        return
+    cores = cores or os.cpu_count() or 1
+    parallel = min(n_scenarios, max_workers or cores)
+    cfg.review.n_workers = 1
+    cfg.train.num_threads = max(1, min(cfg.train.num_threads, cores // parallel))
 
 
 def write_report_files(run_dir: str, cfg) -> list[str]:

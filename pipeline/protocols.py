@@ -3,8 +3,9 @@
 ``get_protocol(name, suite, root=...)`` builds a protocol's config; ``resolve_config`` is the one
 way the CLI and the flows build a run's config (a protocol or a config file, then ``--set``
 overrides, task names resolved to indices).  Contract of every protocol: it sets only *counts*
-(tasks, demos, epochs, episodes, seeds, workers, a smaller policy for the tiny ones) and where a
-run writes (``data/<protocol>/...`` and ``runs/<protocol>/<suite>``, so protocols never share demo
+(tasks, demos, epochs, episodes, seeds, workers, a smaller policy for the tiny ones, the render
+settings of the ones that must be quick: smoke's 64 px cameras, quickstart's ``lowpoly`` profile)
+and where a run writes (``data/<protocol>/...`` and ``runs/<protocol>/<suite>``, so protocols never share demo
 files or a memory); every other field keeps its default in ``pipeline.core.config``.
 
 ``paper``
@@ -20,7 +21,8 @@ files or a memory); every other field keeps its default in ``pipeline.core.confi
     Every code path in minutes (CI, flow tests): 1 task, 2 demos, 1 epoch of a 1-layer policy,
     1 episode each, 64x64 cameras.  Its numbers mean nothing.
 ``quickstart``
-    The whole pipeline end to end in minutes: 2 tasks, 3 demos, 3 epochs, a review of both.
+    The README's main job, ~15 minutes on 2 cores: 2 tasks x 10 demos, 6 epochs of ER at the
+    paper's policy size, a review of both with before/after tests (``lowpoly`` rendering).
 
 Budgets, measured costs and what each protocol's counts can resolve statistically are in
 docs/orchestration.md ("Protocols").
@@ -37,6 +39,7 @@ from typing import Any, Callable
 from pipeline.core.algorithm_config import upgrade_layout
 from pipeline.core.config import RunConfig
 from pipeline.core.errors import UnknownNameError
+from pipeline.core.modes import RenderProfile
 from pipeline.core.registry import Registry
 from pipeline.sim.suites import SUITES, check_suite, resolve_tasks
 
@@ -143,22 +146,25 @@ def smoke(suite: str, root: str | Path = ".") -> RunConfig:
 def quickstart(suite: str = "libero_object", root: str | Path = ".") -> RunConfig:
     """The README's main job: the whole system working in about 15 minutes on 2 cores.
 
-    Two tasks learnt one after the other with ER at the paper's policy size, then a review of both
-    with before/after tests.  Counts are what fits the budget (docs/orchestration.md,
-    "Protocols"): enough for the base policy to solve episodes, far too few to measure the
-    review's effect (that is the ``cpu_powered`` protocol's job).
+    Two tasks learnt one after the other with ER at the paper's policy size (10 DART demos each,
+    6 epochs per stage), then a review of both with 3 review rollouts and 5 + 5 paired test
+    episodes each.  Rendered with the ``lowpoly`` profile (its demos too), which doubles the
+    rendered steps per second; its parity with ``full`` is in docs/experts.md.  The counts are
+    what fits the budget (docs/orchestration.md, "Protocols"): enough for the base policy to
+    solve episodes, far too few to measure the review's effect (``cpu_powered`` does that).
     """
     cfg = _base("quickstart", suite, root)
     cfg.tasks = [0, 1]
     cfg.seeds = [1]
     cfg.seed = 1
+    cfg.env.render_profile = RenderProfile.LOWPOLY
     cfg.demos.n_demos_per_task = 10
     cfg.demos.n_workers = 2
     cfg.train.n_epochs = 6
     cfg.train.eval_every = 0
     cfg.review.n_review_rollouts = 3
     cfg.review.max_failed_rollouts = 3
-    cfg.review.n_test_episodes = 4
+    cfg.review.n_test_episodes = 5
     cfg.review.test_base = True
     return cfg
 

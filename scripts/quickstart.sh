@@ -2,7 +2,7 @@
 # One command on a fresh machine: install, start a local Prefect server, serve the deployments,
 # run `lifelong/quickstart` to completion and say where the results and the UI are.
 #
-#   bash scripts/quickstart.sh                  # the tiny embedded default (minutes on a CPU)
+#   bash scripts/quickstart.sh                  # the embedded default (~15 minutes on 2 cores, setup aside)
 #   bash scripts/quickstart.sh --param protocol=smoke   # extra args go to `python -m flows.watch` (--param K=V, --params JSON)
 #
 # Environment: LIFELONG_PREFECT_HOME (default .prefect inside the project), LIFELONG_PREFECT_PORT

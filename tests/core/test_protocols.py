@@ -55,6 +55,17 @@ def test_cpu_powered_is_sized_for_the_power_calculation():
     assert cfg.seeds == [1, 21, 42] and cfg.store.n_memory_per_stage == 8 and cfg.demos.dart_noise_std > 0
 
 
+def test_quickstart_trains_the_papers_policy_and_reviews_with_paired_tests():
+    """The main job must show a working policy: the paper's architecture (not the smoke test's
+    1-layer one), more than a handful of demos, and base + adapted tests on the same init states."""
+    cfg = get_protocol("quickstart", "libero_object")
+    assert cfg.policy == RunConfig().policy
+    assert cfg.demos.n_demos_per_task >= 10 and cfg.demos.dart_noise_std > 0 and len(cfg.tasks) == 2
+    assert cfg.review.test_base and cfg.review.n_test_episodes >= cfg.review.n_review_rollouts
+    # its demos, memory and rollouts share one render profile: they are all made by this config
+    assert cfg.env.render_profile == "lowpoly"
+
+
 def test_protocols_write_to_separate_places():
     dirs = {name: get_protocol(name, "libero_object", root="/x") for name in protocol_names()}
     assert {"paper", "cpu", "smoke", "quickstart"} <= set(dirs)

@@ -23,7 +23,8 @@ from flows.common import read_base_pointer
 from flows.ingest import ingest_flow
 from flows.lifelong import lifelong_flow
 from flows.monitor import monitor_flow
-from flows.review import review_flow
+from flows.review import review_flow, share_cores
+from pipeline.core.config import RunConfig
 
 SUITE = "libero_object"
 TASKS = [0, 1]
@@ -443,3 +444,15 @@ def test_a_libero_90_task_by_name_from_demos_to_review_through_the_cli_and_the_f
     (row,) = result["results"]
     assert row["task"] == info.index and row["task_name"] == name and row["suite"] == suite and not row["resumed"]
     assert Path(row["result_dir"]).is_relative_to(run_dir)
+
+
+def test_scenarios_reviewed_in_parallel_share_the_cores():
+    cfg = RunConfig()
+    cfg.train.num_threads, cfg.review.n_workers = 2, 0
+    share_cores(cfg, 1, None, cores=2)  # one scenario: its rollouts may use every core
+    assert (cfg.train.num_threads, cfg.review.n_workers) == (2, 0)
+    share_cores(cfg, 2, None, cores=2)
+    assert (cfg.train.num_threads, cfg.review.n_workers) == (1, 1)
+    cfg.train.num_threads = 4
+    share_cores(cfg, 3, 2, cores=8)  # two processes at a time on 8 cores: 4 threads each
+    assert cfg.train.num_threads == 4

@@ -268,6 +268,20 @@ def test_resume_reads_a_checkpoint_config_of_the_flat_layout(store, tmp_path):
         run_lifelong(other, store, progress=False)
 
 
+def test_a_run_recorded_before_render_profiles_resumes_as_full_and_not_as_lowpoly(store, tmp_path):
+    cfg = tiny_config(tmp_path / "run")
+    run_lifelong(cfg, store, progress=False)
+    path = tmp_path / "run" / "checkpoints" / "resume.pt"
+    state = torch.load(path, weights_only=True)
+    del state["config"]["env"]["render_profile"]
+    torch.save(state, path)
+    assert run_lifelong(tiny_config(tmp_path / "run"), store, progress=False).resumed_from_stage == 2
+    other = tiny_config(tmp_path / "run")
+    other.env.render_profile = "lowpoly"
+    with pytest.raises(CheckpointError, match=r"differs in: env.render_profile"):
+        run_lifelong(other, store, progress=False)
+
+
 def test_training_never_reads_the_task_labels(store_template, tmp_path):
     scrambled_path = tmp_path / "scrambled"
     build_store(scrambled_path, gt_tasks=("task_b_but_called_z", "task_a_but_called_y"))
