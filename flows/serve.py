@@ -8,7 +8,7 @@ Deployments (``prefect deployment run FLOW/DEPLOYMENT``):
 - ``lifelong/<suite>`` for the four suites: the full lifelong phase (protocol ``paper`` by default;
   ``--param protocol=cpu`` or ``smoke`` selects another), ER, the protocol's seeds.
 - ``lifelong/quickstart``: the embedded default (protocol ``quickstart``: two libero_object tasks,
-  10 DART demos each, 6 epochs of ER, then a review of both), ~15 minutes on 2 cores.
+  10 DART demos each, 10 epochs of ER, then a review of both), ~15 minutes on 2 cores.
 - ``review/<suite>``: review + test of the suite's deployment scenarios against the recorded base
   checkpoint, on a cron schedule (default weekly, Sunday 04:00 UTC, *inactive* unless
   ``--schedules-active``: a scheduled review of a suite that was never trained would only fail).
@@ -64,7 +64,7 @@ def build_deployments(
                     **runner_params},
         tags=["lifelong", "libero_object", "quickstart"],
         description="The main job end to end in ~15 minutes on 2 cores: 2 libero_object tasks x 10 DART demos, "
-                    "6 epochs of ER, a review of both with before/after tests.",
+                    "10 epochs of ER, a review of both with before/after tests.",
     ))
     for suite in suites:
         deployments.append(review_flow.to_deployment(

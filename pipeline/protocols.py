@@ -21,7 +21,7 @@ files or a memory); every other field keeps its default in ``pipeline.core.confi
     Every code path in minutes (CI, flow tests): 1 task, 2 demos, 1 epoch of a 1-layer policy,
     1 episode each, 64x64 cameras.  Its numbers mean nothing.
 ``quickstart``
-    The README's main job, ~15 minutes on 2 cores: 2 tasks x 10 demos, 6 epochs of ER at the
+    The README's main job, ~15 minutes on 2 cores: 2 tasks x 10 demos, 10 epochs of ER at the
     paper's policy size, a review of both with before/after tests (``lowpoly`` rendering).
 
 Budgets, measured costs and what each protocol's counts can resolve statistically are in
@@ -147,7 +147,7 @@ def quickstart(suite: str = "libero_object", root: str | Path = ".") -> RunConfi
     """The README's main job: the whole system working in about 15 minutes on 2 cores.
 
     Two tasks learnt one after the other with ER at the paper's policy size (10 DART demos each,
-    6 epochs per stage), then a review of both with 3 review rollouts and 5 + 5 paired test
+    10 epochs per stage), then a review of both with 3 review rollouts and 5 + 5 paired test
     episodes each.  Rendered with the ``lowpoly`` profile (its demos too), which doubles the
     rendered steps per second; its parity with ``full`` is in docs/experts.md.  The counts are
     what fits the budget (docs/orchestration.md, "Protocols"): enough for the base policy to
@@ -160,7 +160,7 @@ def quickstart(suite: str = "libero_object", root: str | Path = ".") -> RunConfi
     cfg.env.render_profile = RenderProfile.LOWPOLY
     cfg.demos.n_demos_per_task = 10
     cfg.demos.n_workers = 2
-    cfg.train.n_epochs = 6
+    cfg.train.n_epochs = 10
     cfg.train.eval_every = 0
     cfg.review.n_review_rollouts = 3
     cfg.review.max_failed_rollouts = 3

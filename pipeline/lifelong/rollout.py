@@ -67,12 +67,17 @@ class RolloutPool:
     """Worker processes that keep encoder, policy and env alive across calls.
 
     ``n_workers=1`` runs every episode in this process (no pool).  Use as a context manager or
-    call ``close()``.
+    call ``close()``.  ``num_threads``: torch threads per episode; by default 1 in each worker
+    process, and in-process the caller's own torch thread count when the pool is made (a review
+    scenario that shares the cores with others has set it to its share: several 2-thread torch
+    processes on 2 cores spend their time in OpenMP spin waits).
     """
 
     def __init__(self, n_workers: int = 0, num_threads: int | None = None, cache: EpisodeCache | None = None) -> None:
         self.n_workers = n_workers if n_workers > 0 else (os.cpu_count() or 1)
-        self.num_threads = num_threads if num_threads is not None else (2 if self.n_workers == 1 else 1)
+        if num_threads is None:
+            num_threads = torch.get_num_threads() if self.n_workers == 1 else 1
+        self.num_threads = num_threads
         self.cache = cache
         self._pool = None
 
