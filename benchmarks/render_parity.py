@@ -27,6 +27,7 @@ from __future__ import annotations
 
 import argparse
 import copy
+import hashlib
 import json
 import logging
 import os
@@ -53,7 +54,8 @@ logger = logging.getLogger("benchmarks.render_parity")
 
 def relabelled(checkpoint: str, image_id: str, work: Path) -> str:
     """A copy of ``checkpoint`` whose recorded image id is ``image_id`` (same weights)."""
-    out = work / "relabelled" / f"{Path(checkpoint).stem}-{image_id.rsplit(':', 1)[-1]}.pt"
+    digest = hashlib.sha256(Path(checkpoint).read_bytes()).hexdigest()[:12]  # other weights, other copy
+    out = work / "relabelled" / f"{Path(checkpoint).stem}-{digest}-{image_id.rsplit(':', 1)[-1]}.pt"
     if not out.is_file():
         payload = torch.load(checkpoint, map_location="cpu", weights_only=False)
         payload["image_encoder_id"] = image_id

@@ -74,7 +74,8 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--steps", type=int, default=40)
     ap.add_argument("--out", default=None, help="write the markdown table here")
     ap.add_argument("--settings", nargs="+", default=list(SETTINGS), choices=list(SETTINGS))
-    ap.add_argument("--reference", default="default", choices=list(SETTINGS), help="the setting others are compared with")
+    ap.add_argument("--reference", default="default", choices=[s for s in SETTINGS if SETTINGS[s]["cameras"]],
+                    help="the setting others are compared with (one with cameras)")
     args = ap.parse_args(argv)
     settings = list(dict.fromkeys(["bare", args.reference] + args.settings))
     actions = action_sequence(args.steps)

@@ -67,8 +67,9 @@ class EnvConfig(ModeFields):
     #: What the cameras draw (``pipeline.sim.render_profile``): "full" = the package's meshes;
     #: "lowpoly" = visual-only meshes simplified to 4,000 triangles each, ~2x the rendered steps
     #: per second (docs/experts.md, "Render profiles").  Recorded with every demo, store and
-    #: checkpoint; frames of two profiles are never mixed.  The default stays "full" until success
-    #: parity is measured (issue 20).
+    #: checkpoint; frames of two profiles are never mixed.  Default "full": LIBERO's own rendering,
+    #: that of official LIBERO demo files and of every run measured before profiles existed (a
+    #: lowpoly-trained policy was measured no worse, on one training per arm).
     render_profile: RenderProfile = RenderProfile.FULL
     #: Zero-action steps after ``set_init_state``: LIBERO's init states are off equilibrium and
     #: objects settle within ~4 steps.  Used identically for demos and rollouts.

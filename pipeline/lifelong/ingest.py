@@ -215,8 +215,9 @@ def ingest_demo_files(
 
     Idempotent: a demo whose content hash is stored is skipped without encoding.  ``seed`` fixes
     each demo's paraphrased description (with its content hash); ``paraphraser`` is a
-    ``pipeline.language.paraphrase`` provider name or object.  Encoders are checked against the store
-    before anything is read; every demo of every file is read and validated before anything is
+    ``pipeline.language.paraphrase`` provider name or object.  The files' render profile is read
+    first (one per call); encoders and profile are checked against the store before any demo is
+    read; every demo of every file is read and validated before anything is
     encoded or written (one bad demo anywhere in ``paths`` writes nothing).  ``validated``: the
     demo counts ``validate_demo_files`` returned for these paths, from a caller that validated them
     already (the files are then not read an extra time here).

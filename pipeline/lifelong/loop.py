@@ -35,11 +35,12 @@ from tqdm.auto import tqdm
 from models.policy import NORMALIZED_INPUTS, BCTransformerPolicy
 from pipeline.core.algorithm_config import upgrade_layout
 from pipeline.core.config import RunConfig, TrainConfig
-from pipeline.core.errors import CheckpointError, StoreError
+from pipeline.core.errors import CheckpointError, EncoderMismatchError, StoreError
 from pipeline.core.provenance import write_provenance
 from pipeline.lifelong.algos import ALGORITHMS, Algorithm, make_algorithm
 from pipeline.lifelong.checkpoint import load_checkpoint, load_policy, load_policy_state, save_checkpoint
 from pipeline.lifelong.data import WindowDataset
+from pipeline.sim.render_profile import render_profile_id, split_embedding_source_id
 from pipeline.sim.suites import list_tasks
 
 #: One INFO line per epoch and per evaluation (``flows.common.forward_logs`` sends them to the
@@ -241,6 +242,18 @@ def _dataset(store, demo_ids: list[str], cfg: RunConfig) -> WindowDataset:
     return WindowDataset.for_policy(store.load_frames(demo_ids), cfg.policy)
 
 
+def check_render_profile(cfg: RunConfig, image_source_id: str | None, whose: str) -> None:
+    """Refuse, before any work, a config whose render profile is not the one the frames of
+    ``image_source_id`` (a store's or checkpoint's image id) were drawn with: its rollouts would
+    be refused only after training or at review."""
+    if image_source_id is None:
+        return
+    theirs, ours = split_embedding_source_id(image_source_id)[1], render_profile_id(cfg.env.render_profile)
+    if theirs != ours:
+        raise EncoderMismatchError(f"{whose} holds frames drawn with render profile {theirs!r}, the config renders "
+                                   f"{ours!r}: set env.render_profile to match")
+
+
 def run_lifelong(
     cfg: RunConfig,
     store,
@@ -256,6 +269,7 @@ def run_lifelong(
     ``<run_dir>/checkpoints/resume.pt`` if it exists (CheckpointError if it was made by another
     config); otherwise start fresh.
     """
+    check_render_profile(cfg, getattr(store, "image_encoder_id", None), f"store {getattr(store, 'uri', '?')!r}")
     torch.set_num_threads(cfg.train.num_threads)
     run_dir = Path(cfg.run_dir)
     ckpt_dir = run_dir / "checkpoints"

@@ -26,6 +26,7 @@ from pipeline.core.config import ADAPT_STARTS, ReviewConfig, RunConfig
 from pipeline.core.errors import ValidationError
 from pipeline.lifelong.checkpoint import load_policy, param_digest
 from pipeline.review.results import ReviewResult, Scenario, make_scenario
+from pipeline.sim.render_profile import render_profile_id, split_embedding_source_id
 
 #: The EDC features of the paper's reading (raw pooled agentview embeddings): method names mark
 #: the others (``ER-RWLA-eye_in_hand``), so a table never needs today's defaults to label a row.
@@ -149,6 +150,8 @@ def finished_results(run_dir: str | os.PathLike, variants: Sequence[RunConfig], 
         same = (data.get("start_digest") == digest and data.get("test_init_states") == list(scenario.test_init_states)
                 and data.get("review_init_states") == list(scenario.review_init_states)
                 and len(data.get("retrieved_ids") or []) == v.review.k
+                # the profile its episodes were drawn with (results of before profiles: "full")
+                and split_embedding_source_id(data.get("image_encoder_id") or "")[1] == render_profile_id(v.env.render_profile)
                 and all(data.get(name) == getattr(v.review, name) for name in _RESULT_SETTINGS))  # fmt: skip
         if not same:
             return None

@@ -13,7 +13,8 @@ checkpoint trained on another profile, exactly as they refuse another encoder).
   ``LOWPOLY_MAX_FACES`` triangles is drawn from a quadric-edge-collapse simplification of it to
   that many triangles.  LIBERO's visual meshes hold ~240-310k triangles per scene (a scanned
   basket alone 66k) for 128x128 cameras, and on the CPU renderer (Mesa llvmpipe) the geometry,
-  not the pixels, is what a rendered step costs (benchmarks/render_profiles.py; docs/experts.md).
+  not the pixels, is what a rendered step costs (benchmarks/rollout_throughput.py,
+  benchmarks/render_settings.py; docs/experts.md, "Render profiles").
 
 Only the GPU-side copy of a mesh changes: the simplified triangles are uploaded into the render
 context, and the model's own arrays are put back at once.
@@ -108,6 +109,8 @@ def simplify_triangles(
     welded = weld.reshape(-1)[faces]
     proper = (welded[:, 0] != welded[:, 1]) & (welded[:, 1] != welded[:, 2]) & (welded[:, 0] != welded[:, 2])
     source = np.nonzero(proper)[0]
+    if len(source) <= max_faces:  # welding alone left no more than the budget
+        return None
     points = vertices[first]
     _, _, collapses = fast_simplification.simplify(
         points, welded[source].astype(np.int32), target_count=max_faces, return_collapses=True)

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import copy
 import dataclasses
 import hashlib
 import json
@@ -658,6 +659,12 @@ def test_finished_results_find_every_variants_json_from_the_same_weights_and_set
     assert finished_results(tmp_path, arms, meta, "other weights", scenario, "rula") is None
     changed = [dataclasses.replace(a, review=dataclasses.replace(a.review, retrieval_distance="paper")) for a in arms]
     assert finished_results(tmp_path, changed, meta, "abc", scenario, "rula") is None
+    # results of full-profile episodes (these record no image id: from before profiles) are not
+    # a lowpoly review's
+    lowpoly = [copy.deepcopy(a) for a in arms]
+    for a in lowpoly:
+        a.env.render_profile = "lowpoly"
+    assert finished_results(tmp_path, lowpoly, meta, "abc", scenario, "rula") is None
     with pytest.raises(Exception, match="method and the seed"):
         variant_dir(tmp_path, cfg.review, "rula")
 

@@ -18,7 +18,8 @@ from pipeline.demos.outdir import _check_generation, generation_settings
 from pipeline.lifelong.checkpoint import save_checkpoint
 from pipeline.lifelong.episode import PolicySource, check_encoder_ids, rollout_image_source_id
 from pipeline.lifelong.episode_cache import EpisodeCache
-from pipeline.lifelong.ingest import encode_demo, render_profile_of_files
+from pipeline.lifelong.ingest import encode_demo, ingest_demo_files, render_profile_of_files
+from pipeline.lifelong.loop import run_lifelong
 from pipeline.lifelong.rollout import episode_jobs
 from pipeline.sim.render_profile import (
     LOWPOLY_MAX_FACES,
@@ -143,9 +144,17 @@ def test_ingest_folds_the_profile_into_the_image_id_and_the_store_refuses_to_mix
                           source_file=str(low), render_profile="lowpoly-4000")
     assert encoded.image_encoder_id == embedding_source_id(ENCODER, "lowpoly-4000")
     store = MemoryStore.open(tmp_path / "memory")
-    store.add_demos([encoded])
-    with pytest.raises(EncoderMismatchError):
-        store.check_encoders(ENCODER, "lang-test")  # a full-profile demo into a lowpoly store
+    ingest_demo_files([low], store, FakeImageEncoder(), FakeLanguageEncoder(), stage=0, progress=False)
+    assert store.image_encoder_id == embedding_source_id(ENCODER, "lowpoly-4000")
+    with pytest.raises(EncoderMismatchError, match=r"\+render:lowpoly-4000"):  # full frames into a lowpoly store
+        ingest_demo_files([legacy], store, FakeImageEncoder(), FakeLanguageEncoder(), stage=1, progress=False)
+    assert store.stats()["demos"] == 2
+    # training refuses before any work when the config renders another profile than the store's frames
+    cfg = tiny_cfg()
+    cfg.run_dir = str(tmp_path / "run")
+    with pytest.raises(EncoderMismatchError, match="render profile 'lowpoly-4000'.*env.render_profile"):
+        run_lifelong(cfg, store, progress=False)
+    assert not (tmp_path / "run" / "checkpoints").exists()
 
 
 def test_rollouts_refuse_a_checkpoint_of_another_profile_and_say_so():
@@ -186,13 +195,15 @@ def test_lowpoly_draws_fewer_triangles_changes_pixels_only_and_restores_the_mode
             obs = [env.reset(0)] + [env.step(a) for a in actions]
             m = env.sim.model._model
             runs[profile] = dict(states=env.get_sim_state(), obs=obs, faces=m.mesh_face.copy(),
-                                 facenum=m.mesh_facenum.copy(), verts=m.mesh_vert.copy(), lowpoly=env.lowpoly_meshes)
+                                 facenum=m.mesh_facenum.copy(), verts=m.mesh_vert.copy(),
+                                 normals=m.mesh_facenormal.copy(), texcoords=m.mesh_facetexcoord.copy(),
+                                 lowpoly=env.lowpoly_meshes)
     full, low = runs["full"], runs["lowpoly"]
     assert full["lowpoly"] is None
     assert low["lowpoly"]["meshes"] > 5 and low["lowpoly"]["faces_after"] < low["lowpoly"]["faces_before"] / 3
     # physics and the model's own arrays are untouched
     assert np.array_equal(full["states"], low["states"])
-    assert all(np.array_equal(full[k], low[k]) for k in ("faces", "facenum", "verts"))
+    assert all(np.array_equal(full[k], low[k]) for k in ("faces", "facenum", "verts", "normals", "texcoords"))
     # the same scene, drawn with fewer triangles: close but not identical pixels
     diffs = [np.abs(a.agentview_rgb.astype(int) - b.agentview_rgb.astype(int)).mean()
              for a, b in zip(full["obs"], low["obs"])]
