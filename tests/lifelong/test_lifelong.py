@@ -16,7 +16,7 @@ import torch
 
 from pipeline.cli.app import main
 from pipeline.core.config import PolicyConfig, RunConfig, TrainConfig
-from pipeline.core.errors import CheckpointError
+from pipeline.core.errors import CheckpointError, EncoderMismatchError
 from pipeline.lifelong.algos.packnet import PackNetConfig
 from pipeline.lifelong.checkpoint import load_checkpoint, load_policy
 from pipeline.lifelong.data import WindowDataset, synthetic_frame_arrays
@@ -268,7 +268,7 @@ def test_resume_reads_a_checkpoint_config_of_the_flat_layout(store, tmp_path):
         run_lifelong(other, store, progress=False)
 
 
-def test_a_run_recorded_before_render_profiles_resumes_as_full_and_not_as_lowpoly(store, tmp_path):
+def test_a_run_recorded_before_render_profiles_resumes_as_full_and_a_lowpoly_config_is_refused(store, tmp_path):
     cfg = tiny_config(tmp_path / "run")
     run_lifelong(cfg, store, progress=False)
     path = tmp_path / "run" / "checkpoints" / "resume.pt"
@@ -278,7 +278,8 @@ def test_a_run_recorded_before_render_profiles_resumes_as_full_and_not_as_lowpol
     assert run_lifelong(tiny_config(tmp_path / "run"), store, progress=False).resumed_from_stage == 2
     other = tiny_config(tmp_path / "run")
     other.env.render_profile = "lowpoly"
-    with pytest.raises(CheckpointError, match=r"differs in: env.render_profile"):
+    # the store's frames are full-profile: refused before the resume checkpoint is even read
+    with pytest.raises(EncoderMismatchError, match=r"render profile 'full'.*'lowpoly-4000'"):
         run_lifelong(other, store, progress=False)
 
 
