@@ -113,13 +113,30 @@ def summarise(setups: dict[str, dict], reference: str = "float32", other: str = 
     return markdown_table(["set-up", "task", reference, other, f"{other} - {reference}, points (95 %)"], rows)
 
 
-def main(argv: list[str] | None = None) -> int:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_parity_arguments(parser: argparse.ArgumentParser, store_help: str) -> None:
+    """The arguments every parity benchmark shares (protocol, store, seed, workers, cache, output)."""
     parser.add_argument("--protocol", default="cpu_powered")
     parser.add_argument("--suite", default="libero_object")
-    parser.add_argument("--store", default="data/cpu_powered/memory", help="the float32 store")
-    parser.add_argument("--dtype", default="u5-sqrt")
+    parser.add_argument("--store", default="data/cpu_powered/memory", help=store_help)
     parser.add_argument("--seed", type=int, default=1)
+    parser.add_argument("--workers", type=int, default=2)
+    parser.add_argument("--episode-cache", type=Path, default=None, help="default: <work>/episodes")
+    parser.add_argument("--json", type=Path, default=None)
+
+
+def multitask_config(args: argparse.Namespace):
+    """The protocol's config as a parity arm trains it: the multitask algorithm, 2 torch threads."""
+    cfg = get_protocol(args.protocol, args.suite)
+    cfg.seed = args.seed
+    cfg.train.algorithm = "multitask"
+    cfg.train.num_threads = 2
+    return cfg
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_parity_arguments(parser, store_help="the float32 store")
+    parser.add_argument("--dtype", default="u5-sqrt")
     parser.add_argument("--work", type=Path, default=Path("runs/parity"))
     parser.add_argument("--float-run-dir", type=Path, default=None,
                         help="the float32 multitask arm's run dir (default: <work>/float32/multitask/seed<seed>)")
@@ -128,16 +145,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--single-epochs", type=int, default=None)
     parser.add_argument("--episodes", type=int, default=10, help="per task and arm (multitask)")
     parser.add_argument("--single-episodes", type=int, default=20)
-    parser.add_argument("--workers", type=int, default=2)
-    parser.add_argument("--episode-cache", type=Path, default=None, help="default: <work>/episodes")
-    parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
 
-    cfg = get_protocol(args.protocol, args.suite)
-    cfg.seed = args.seed
-    cfg.train.algorithm = "multitask"
-    cfg.train.num_threads = 2
+    cfg = multitask_config(args)
     src = MemoryStore.open(args.store, create=False, clean=False)
     if src.dtype != "float32":
         parser.error(f"{args.store} holds {src.dtype}; the reference arm needs a float32 store")

@@ -40,12 +40,11 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 import torch  # noqa: E402
 
-from format_parity import play, summarise, train_arm  # noqa: E402
+from format_parity import add_parity_arguments, multitask_config, play, summarise, train_arm  # noqa: E402
 from pipeline.core.modes import RenderProfile  # noqa: E402
 from pipeline.lifelong.episode import rollout_image_source_id  # noqa: E402
 from pipeline.lifelong.episode_cache import EpisodeCache  # noqa: E402
 from pipeline.lifelong.rollout import RolloutPool  # noqa: E402
-from pipeline.protocols import get_protocol  # noqa: E402
 from pipeline.sim.render_profile import split_embedding_source_id  # noqa: E402
 from store.memory import MemoryStore  # noqa: E402
 
@@ -66,25 +65,16 @@ def relabelled(checkpoint: str, image_id: str, work: Path) -> str:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--protocol", default="cpu_powered")
-    parser.add_argument("--suite", default="libero_object")
-    parser.add_argument("--store", default="data/cpu_powered/memory", help="the store the run trained on")
+    add_parity_arguments(parser, store_help="the store the run trained on")
     parser.add_argument("--run-dir", type=Path, required=True, help="a finished multitask run on --store")
     parser.add_argument("--lowpoly-store", default=None,
                         help="a store of the same demos rendered under lowpoly: also train and play the retrained arm")
-    parser.add_argument("--seed", type=int, default=1)
     parser.add_argument("--episodes", type=int, default=10, help="per task and arm")
-    parser.add_argument("--workers", type=int, default=2)
     parser.add_argument("--work", type=Path, default=Path("runs/render_parity"))
-    parser.add_argument("--episode-cache", type=Path, default=None, help="default: <work>/episodes")
-    parser.add_argument("--json", type=Path, default=None)
     args = parser.parse_args(argv)
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
 
-    cfg = get_protocol(args.protocol, args.suite)
-    cfg.seed = args.seed
-    cfg.train.algorithm = "multitask"
-    cfg.train.num_threads = 2
+    cfg = multitask_config(args)
     store = MemoryStore.open(args.store, create=False, clean=False)
     encoder_id, profile = split_embedding_source_id(store.image_encoder_id)
     if profile != RenderProfile.FULL.value:

@@ -355,6 +355,35 @@ class ReviewConfig(ModeFields):
 
 
 # --------------------------------------------------------------------------------------------
+# Fields added after configs were recorded
+# --------------------------------------------------------------------------------------------
+
+#: (section, field) -> the value every config recorded before the field existed ran with.  A
+#: recorded config without the field reads as one with that value (``fill_fields_added_later``),
+#: and keys that hash a config leave the field out while it has that value
+#: (``without_fields_at_their_earlier_value``), so nothing recorded before is re-keyed.
+FIELDS_ADDED_LATER: dict[tuple[str, str], Any] = {
+    ("env", "render_profile"): "full",
+}
+
+
+def fill_fields_added_later(data: dict[str, Any]) -> dict[str, Any]:
+    """``data`` (a config dict, sections as dicts; changed in place) with every field of
+    ``FIELDS_ADDED_LATER`` it lacks set to its earlier value."""
+    for (section, name), value in FIELDS_ADDED_LATER.items():
+        if isinstance(data.get(section), dict):
+            data[section].setdefault(name, value)
+    return data
+
+
+def without_fields_at_their_earlier_value(section: str, values: dict[str, Any]) -> dict[str, Any]:
+    """A copy of one section's dict without the fields of ``FIELDS_ADDED_LATER`` that still hold
+    their earlier value (what a hash of the section must not see)."""
+    return {k: v for k, v in values.items()
+            if (section, k) not in FIELDS_ADDED_LATER or v != FIELDS_ADDED_LATER[(section, k)]}
+
+
+# --------------------------------------------------------------------------------------------
 # The run
 # --------------------------------------------------------------------------------------------
 

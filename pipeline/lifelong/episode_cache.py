@@ -18,6 +18,7 @@ from typing import Any
 
 import numpy as np
 
+from pipeline.core.config import without_fields_at_their_earlier_value
 from pipeline.core.errors import CheckpointError
 from pipeline.lifelong.checkpoint import param_digest
 from pipeline.lifelong.episode import (EpisodeJob, EpisodeResult, PolicySource, embedding_input_coder,
@@ -70,9 +71,8 @@ class EpisodeCache:
             node: Any = cfg
             for name in path:
                 node = node[name]
-            if path == ("env",) and node.get("render_profile", "full") == "full":
-                # episodes cached before render profiles existed were all "full": keep their keys
-                node = {k: v for k, v in node.items() if k != "render_profile"}
+            if len(path) == 1:  # a whole section: episodes cached before a field was added keep their keys
+                node = without_fields_at_their_earlier_value(path[0], node)
             parts.append([".".join(path), node])
         if cfg["policy"]["inference"] != "mode":
             parts += [cfg["seed"], job.episode_index]

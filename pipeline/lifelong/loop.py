@@ -34,7 +34,7 @@ from tqdm.auto import tqdm
 
 from models.policy import NORMALIZED_INPUTS, BCTransformerPolicy
 from pipeline.core.algorithm_config import upgrade_layout
-from pipeline.core.config import RunConfig, TrainConfig
+from pipeline.core.config import RunConfig, TrainConfig, fill_fields_added_later
 from pipeline.core.errors import CheckpointError, EncoderMismatchError, StoreError
 from pipeline.core.provenance import write_provenance
 from pipeline.lifelong.algos import ALGORITHMS, Algorithm, make_algorithm
@@ -110,12 +110,6 @@ EXECUTION_FIELDS: tuple[tuple[str, str], ...] = (
     ("store", "retrieval_ram_mb"),
 )
 
-#: (section, field) -> value: fields added after runs were recorded, with the value every run
-#: recorded before them had (a config without the field resumes as one with that value).
-FIELDS_ADDED_LATER: dict[tuple[str, str], Any] = {
-    ("env", "render_profile"): "full",
-}
-
 #: Sections a lifelong run records but does not read: they configure the reviews that start
 #: from its checkpoints, so a run whose review defaults changed since it trained still resumes
 #: (and its stage checkpoints can still be evaluated).
@@ -148,10 +142,7 @@ def _without_execution_fields(data: dict[str, Any]) -> dict[str, Any]:
     data.get("store", {}).pop("uri", None)
     for section, name in EXECUTION_FIELDS:
         data.get(section, {}).pop(name, None)
-    for (section, name), value in FIELDS_ADDED_LATER.items():
-        if isinstance(data.get(section), dict):
-            data[section].setdefault(name, value)
-    return data
+    return fill_fields_added_later(data)
 
 
 def _config_differences(ours: dict[str, Any], theirs: dict[str, Any]) -> list[str]:
