@@ -25,6 +25,7 @@ from __future__ import annotations
 import hashlib
 from dataclasses import dataclass
 
+import fast_simplification
 import mujoco
 import numpy as np
 
@@ -96,9 +97,6 @@ def simplify_triangles(
     with moved corners: it keeps that triangle's normal and texcoord indices, corner by corner.
     Deterministic: the same mesh gives the same triangles.
     """
-    # fast_simplification (C++, pip wheel) is only needed where a lowpoly env is built.
-    import fast_simplification
-
     if max_faces < 4:
         raise ValidationError(f"max_faces must be >= 4; got {max_faces}")
     vertices = np.asarray(vertices, np.float64)

@@ -8,6 +8,7 @@ import dataclasses
 
 import numpy as np
 import pytest
+import torch
 
 from pipeline.core.config import RunConfig
 from pipeline.core.errors import DemoFileError, EncoderMismatchError, ValidationError
@@ -20,7 +21,8 @@ from pipeline.lifelong.episode import PolicySource, check_encoder_ids, rollout_i
 from pipeline.lifelong.episode_cache import EpisodeCache
 from pipeline.lifelong.ingest import encode_demo, ingest_demo_files, render_profile_of_files
 from pipeline.lifelong.loop import run_lifelong
-from pipeline.lifelong.rollout import episode_jobs
+from pipeline.lifelong.rollout import RolloutPool, episode_jobs
+from pipeline.sim.envs import LiberoEnv
 from pipeline.sim.render_profile import (
     LOWPOLY_MAX_FACES,
     embedding_source_id,
@@ -183,10 +185,20 @@ def test_episode_cache_keys_of_full_profile_episodes_are_the_keys_from_before_pr
     assert cache.key(episode_jobs(source, SUITE, 0, [30], lang, cfg)[0]) != cache.key(job)
 
 
+def test_an_in_process_rollout_pool_runs_on_the_callers_threads_and_workers_on_one():
+    previous = torch.get_num_threads()
+    try:
+        torch.set_num_threads(1)  # e.g. a review scenario given its share of 2 cores
+        assert RolloutPool(1).num_threads == 1
+        torch.set_num_threads(2)
+        assert RolloutPool(1).num_threads == 2
+        assert RolloutPool(2).num_threads == 1 and RolloutPool(1, num_threads=3).num_threads == 3
+    finally:
+        torch.set_num_threads(previous)
+
+
 @pytest.mark.sim
 def test_lowpoly_draws_fewer_triangles_changes_pixels_only_and_restores_the_model():
-    from pipeline.sim.envs import LiberoEnv
-
     rng = np.random.default_rng(0)
     actions = np.concatenate([0.3 * rng.standard_normal((6, 6)), -np.ones((6, 1))], axis=1)
     runs = {}

@@ -11,6 +11,8 @@ import pytest
 from pipeline.core.config import StoreConfig
 from pipeline.core.errors import EncoderMismatchError, StoreError, ValidationError
 from pipeline.cli.app import main as lifelong
+from pipeline.lifelong.episode import embedding_input_coder
+from pipeline.lifelong.loop import store_embedding_format
 from store.codec import VECTOR_FORMATS, column_layout, get_vector_format, pack_codes, unpack_codes
 from store.convert import convert_store
 from store.memory import MemoryStore
@@ -244,8 +246,6 @@ def test_convert_cli(tmp_path, capsys) -> None:
 
 
 def test_policy_trained_on_a_coded_memory_codes_its_rollout_inputs(tmp_path) -> None:
-    from pipeline.lifelong.episode import embedding_input_coder
-    from pipeline.lifelong.loop import store_embedding_format
 
     coded = MemoryStore.open(tmp_path / "u5", dtype="u5-sqrt")
     coded.add_demos([bounded_demo(0)])
