@@ -72,9 +72,12 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=10, help="per task and arm")
     parser.add_argument("--work", type=Path, default=Path("runs/render_parity"))
     args = parser.parse_args(argv)
+    if len(args.seeds) != 1:
+        parser.error("render_parity trains one seed per run; give one --seeds value")
+    args.seed = args.seeds[0]
     logging.basicConfig(level=logging.INFO, format="%(asctime)s %(name)s: %(message)s", datefmt="%H:%M:%S")
 
-    cfg = multitask_config(args)
+    cfg = multitask_config(args, args.seed)
     store = MemoryStore.open(args.store, create=False, clean=False)
     encoder_id, profile = split_embedding_source_id(store.image_encoder_id)
     if profile != RenderProfile.FULL.value:

@@ -47,6 +47,15 @@ def render_profile_id(profile: RenderProfile | str) -> str:
     return f"lowpoly-{LOWPOLY_MAX_FACES}"
 
 
+def profile_from_id(profile_id: str) -> RenderProfile:
+    """The profile whose recorded name is ``profile_id`` (the inverse of ``render_profile_id``)."""
+    for profile in RenderProfile:
+        if render_profile_id(profile) == profile_id:
+            return profile
+    known = ", ".join(render_profile_id(p) for p in RenderProfile)
+    raise ValidationError(f"no render profile is recorded as {profile_id!r} (this version knows {known})")
+
+
 def embedding_source_id(image_encoder_id: str, profile_id: str) -> str:
     """The id of "frames drawn under ``profile_id``, embedded by ``image_encoder_id``".
 

@@ -26,6 +26,7 @@ from pipeline.sim.envs import LiberoEnv
 from pipeline.sim.render_profile import (
     LOWPOLY_MAX_FACES,
     embedding_source_id,
+    profile_from_id,
     profile_of_generation,
     render_profile_id,
     simplify_triangles,
@@ -97,6 +98,9 @@ def test_profile_ids():
     assert split_embedding_source_id(ENCODER) == (ENCODER, "full")
     assert profile_of_generation({}) == "full"
     assert profile_of_generation({"render_profile": "lowpoly-4000"}) == "lowpoly-4000"
+    assert all(profile_from_id(render_profile_id(p)) is p for p in RenderProfile)
+    with pytest.raises(ValidationError, match="lowpoly-2000"):  # another budget is another profile
+        profile_from_id("lowpoly-2000")
     with pytest.raises(ValidationError, match="env.render_profile"):
         RunConfig().env.render_profile = "wireframe"
 
