@@ -148,12 +148,9 @@ def bench_size(root: Path, real: dict, n: int, args: argparse.Namespace) -> dict
     floor, reference, truth = ([], []), ([], []), []
     key_sq, lang_sq = np.einsum("ij,ij->i", keys, keys), np.einsum("ij,ij->i", langs, langs)
     for sq, lq in queries:
-        _, w, c = timed(numpy_floor_top_k, keys, key_sq, langs, lang_sq, sq, lq, k, a_v, a_l)
-        floor[0].append(w), floor[1].append(c)
         ref, w, c = timed(brute_force_top_k, ids, keys, langs, sq, lq, k, a_v, a_l)
         reference[0].append(w), reference[1].append(c)
         truth.append(ref)
-    out["numpy_float32_floor"] = summary(*floor)
     out["numpy_reference_brute_force"] = summary(*reference)
 
     # The default RAM budget, or what this memory needs if more (recorded).
@@ -164,12 +161,20 @@ def bench_size(root: Path, real: dict, n: int, args: argparse.Namespace) -> dict
     if first != truth[0]:
         raise AssertionError(f"exact retrieval (RAM) differs from brute force at n={n}")
     out["exact_first_query"] = {"wall_ms": w * 1e3, "cpu_ms": c * 1e3}
+    # The floor and the exact path take turns on each query, in alternating order, so neither
+    # finds M's vectors in the caches more often than the other.
     warm = ([], [])
     for q, (sq, lq) in enumerate(queries):
-        got, w, c = timed(store.retrieve, sq, lq, k, a_v, a_l, among=ids, exact=True)
-        if got != truth[q]:
-            raise AssertionError(f"exact retrieval (RAM) differs from brute force at n={n}, query {q}")
-        warm[0].append(w), warm[1].append(c)
+        for which in ((0, 1) if q % 2 == 0 else (1, 0)):
+            if which == 0:
+                _, w, c = timed(numpy_floor_top_k, keys, key_sq, langs, lang_sq, sq, lq, k, a_v, a_l)
+                floor[0].append(w), floor[1].append(c)
+                continue
+            got, w, c = timed(store.retrieve, sq, lq, k, a_v, a_l, among=ids, exact=True)
+            if got != truth[q]:
+                raise AssertionError(f"exact retrieval (RAM) differs from brute force at n={n}, query {q}")
+            warm[0].append(w), warm[1].append(c)
+    out["numpy_float32_floor"] = summary(*floor)
     out["exact_ram"] = summary(*warm) | {"equals_brute_force": True}
 
     lance = MemoryStore.open(uri, create=False, clean=False, index_threshold=10**9, retrieval_ram_mb=0)

@@ -10,12 +10,15 @@ union can be in the top-k, so the result equals ``store.search.brute_force_top_k
 the searches may be approximate (``nprobes``, ``refine_factor``; ``MemoryStore.index_recall``
 measures them).
 
-Exact queries on a memory M whose retrieval vectors fit ``ram_budget_bytes`` read M once per
-version of the ``demos`` table (``RetrievalCache``) and then answer from RAM with
-``store.search.screened_top_k`` (one float32 matrix-vector product per column, the same result as
-the brute force): a review or a benchmark that queries one M many times pays LanceDB's scan and
-the validation of M's ids only on the first query.  A new commit (a new table version) or another
-M reloads.  Larger memories, and ANN queries, search LanceDB as above.
+Exact queries on a memory M whose retrieval vectors fit ``ram_budget_bytes`` read M once
+(``RetrievalCache``) and then answer from RAM with ``store.search.screened_top_k`` (one float32
+matrix-vector product per column, the same result as the brute force): a review or a benchmark
+that queries one M many times pays LanceDB's scan and the validation of M's ids only on the first
+query.  A held M answers later queries without asking LanceDB for the table version: the store
+only ever inserts ``demos`` rows (never updates or deletes one), so the rows of M's ids, once read,
+are M's rows at every later version.  For the same reason a held M stays exact when ``exact=None``
+and a later commit took the table past ``index_threshold``.  Another M reloads.  Larger memories,
+and ANN queries, search LanceDB as above.
 Nothing here writes a row.
 """
 
@@ -106,20 +109,33 @@ def exact_by_default(tables: StoreTables, index_threshold: int) -> bool:
 
 
 class RetrievalCache:
-    """What exact retrieval keeps between queries for one version of the ``demos`` table: whether
-    that version searches exactly by default (no ANN index), and the last M's ``RetrievalMatrix``.
-    One lock makes it safe to share between threads (a first read of M holds it)."""
+    """What exact retrieval keeps between queries: whether a version of the ``demos`` table
+    searches exactly by default (no ANN index), and the last M's ``RetrievalMatrix`` (valid at
+    every later version, see the module docstring).  One lock makes it safe to share between
+    threads (a first read of M holds it)."""
 
     def __init__(self) -> None:
         self._lock = threading.Lock()
         self._version: int | None = None
         self._exact_default: bool | None = None
         self._among: frozenset[str] | None = None
+        self._among_list: list[str] | None = None
         self._matrix: RetrievalMatrix | None = None
 
     def _at(self, version: int) -> None:
         if version != self._version:
-            self._version, self._exact_default, self._among, self._matrix = version, None, None, None
+            self._version, self._exact_default = version, None
+
+    def held(self, among: Sequence[str]) -> RetrievalMatrix | None:
+        """The matrix of M if ``among`` names the M held, else None.  The same list of ids in the
+        same order (a run passes its M on every query) compares element by element, without
+        hashing them all; any other sequence of the same ids compares as a set."""
+        with self._lock:
+            if self._matrix is None:
+                return None
+            if (isinstance(among, list) and among == self._among_list) or frozenset(among) == self._among:
+                return self._matrix
+            return None
 
     def exact_default(self, tables: StoreTables, version: int, index_threshold: int) -> bool:
         """``exact_by_default`` once per table version."""
@@ -131,13 +147,11 @@ class RetrievalCache:
                 self._exact_default = exact
             return self._exact_default
 
-    def matrix(self, tables: StoreTables, version: int, among: Sequence[str],
-               ram_budget_bytes: int) -> RetrievalMatrix | None:
-        """M's retrieval vectors in RAM (held from the last query on this M at this table version),
-        or None when they would take more than ``ram_budget_bytes``."""
+    def matrix(self, tables: StoreTables, among: Sequence[str], ram_budget_bytes: int) -> RetrievalMatrix | None:
+        """M's retrieval vectors in RAM (held from the last query on this M, else read now), or
+        None when they would take more than ``ram_budget_bytes``."""
         wanted = frozenset(among)
         with self._lock:
-            self._at(version)
             if self._matrix is not None and self._among == wanted:
                 return self._matrix
             dims = tables.dims()
@@ -145,7 +159,7 @@ class RetrievalCache:
                 return None
             _, where = among_filter(tables, wanted)
             matrix = RetrievalMatrix.build(*among_vectors(tables, where))
-            self._among, self._matrix = wanted, matrix
+            self._among, self._among_list, self._matrix = wanted, list(among), matrix
             return matrix
 
 
@@ -197,6 +211,10 @@ def retrieve(
         )
     if not (np.isfinite(scene_q).all() and np.isfinite(lang_q).all()):
         raise ValidationError("retrieve: query contains NaN or inf")
+    if exact is not False and cache is not None:
+        held = cache.held(among)
+        if held is not None:
+            return screened_top_k(held, scene_q, lang_q, k, alpha_v, alpha_l)
     version = tables.demos().version if cache is not None else None
     if exact is None:
         if cache is not None:
@@ -204,7 +222,7 @@ def retrieve(
         else:
             exact = exact_by_default(tables, index_threshold)
     if exact and cache is not None:
-        matrix = cache.matrix(tables, version, among, ram_budget_bytes)
+        matrix = cache.matrix(tables, among, ram_budget_bytes)
         if matrix is not None:
             return screened_top_k(matrix, scene_q, lang_q, k, alpha_v, alpha_l)
     m, where = among_filter(tables, among)

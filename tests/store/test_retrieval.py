@@ -426,8 +426,8 @@ def test_scale_aware_weights_put_both_terms_in_units_of_their_spread():
 
 
 def test_exact_queries_on_one_memory_read_it_once(tmp_path, monkeypatch):
-    """Held in RAM: the second query on the same M and table version reads nothing from LanceDB;
-    a new commit, or another M, reads again (and the answer stays the brute force's)."""
+    """Held in RAM: the second query on the same M reads nothing from LanceDB, also after a new
+    commit; another M reads again (and the answer stays the brute force's)."""
     store, m = _memory(tmp_path, 30, seed=4)
     reads = []
     original = vector_search.among_vectors
@@ -442,10 +442,13 @@ def test_exact_queries_on_one_memory_read_it_once(tmp_path, monkeypatch):
     other = store.choose_memory(store.demo_ids(), 10, seed=99)
     assert store.retrieve(sq, lq, k=5, among=other) == _reference(sq, lq, 5, 1.0, 0.5, _vectors(store, other))
     assert len(reads) == 2
-    # A new demo committed: the cached M is read again, and the new demo can be found.
+    # A new demo committed: demos rows are only ever inserted, so the held M is still M's rows
+    # and is answered without a read; an M that includes the new demo is read, and finds it.
     before = set(store.demo_ids())
     new = make_encoded_demo(500, T=2, rng=np.random.default_rng(500))
     assert store.add_demos([new]) == [True]
+    assert store.retrieve(sq, lq, k=5, among=other) == _reference(sq, lq, 5, 1.0, 0.5, _vectors(store, other))
+    assert len(reads) == 2
     grown = store.demo_ids()
     (new_id,) = set(grown) - before
     got = store.retrieve(new.agentview_emb[0], new.language_emb, k=1, among=grown)
