@@ -144,12 +144,25 @@ def _as_seeds(setup: dict, seed: Any) -> dict:
             **{k: v for k, v in setup.items() if k not in arm_keys}}
 
 
+#: What a results file's seeds must share to be pooled (files before render profiles were full).
+SETTINGS_THAT_POOL = ("protocol", "suite", "store", "dtype", "render_profile")
+
+
+def _settings_mismatch(recorded: dict, current: dict) -> list[str]:
+    """The pooled settings on which a results file and this run differ ('name: recorded != now')."""
+    defaults = {"render_profile": "full"}
+    return [f"{key}: {recorded.get(key, defaults.get(key))!r} != {current[key]!r}" for key in SETTINGS_THAT_POOL
+            if recorded and recorded.get(key, defaults.get(key)) != current[key]]
+
+
 def _flat(arm: dict) -> tuple[list[bool], list[tuple[str, str]]]:
     keys = [(t, i) for t in sorted(arm, key=int) for i in sorted(arm[t], key=int)]
     return [bool(arm[t][i]) for t, i in keys], keys
 
 
 def _diff_cell(d: dict) -> str:
+    if d["low"] != d["low"]:  # nan: one seed has no interval over seeds
+        return f"{100 * d['diff']:+.1f} [n/a]"
     return f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]"
 
 
@@ -221,6 +234,8 @@ def main(argv: list[str] | None = None) -> int:
               f"store {recorded['store']}")
         print(summarise_seeds(setups))
         return 0
+    if len(args.seeds) > 1 and args.float_run_dir is not None and "{seed}" not in args.float_run_dir:
+        parser.error("--float-run-dir must contain '{seed}' when several --seeds train")
     src = MemoryStore.open(args.store, create=False, clean=False)
     if src.dtype != "float32":
         parser.error(f"{args.store} holds {src.dtype}; the reference arm needs a float32 store")
@@ -235,10 +250,16 @@ def main(argv: list[str] | None = None) -> int:
     pool = RolloutPool(args.workers, cache=EpisodeCache(args.episode_cache or args.work / "episodes"))
     stages = src.stages()
     tasks = list(base_cfg.tasks)[:len(stages)]
+    if args.episodes > len(base_cfg.env.deploy_init_states) or args.single_episodes > len(base_cfg.env.deploy_init_states):
+        parser.error(f"at most {len(base_cfg.env.deploy_init_states)} episodes per task: pairs are keyed by "
+                     "deployment init state")
     results: dict[str, Any] = json.loads(args.json.read_text()) if args.json and args.json.is_file() else {}
+    current = {"protocol": args.protocol, "suite": args.suite, "store": args.store, "dtype": args.dtype,
+               "render_profile": profile}
+    if mismatch := _settings_mismatch(results, current):
+        parser.error(f"{args.json} holds seeds of another set-up ({'; '.join(mismatch)}); give another --json")
     old_seed = results.pop("seed", None)
-    results.update({"protocol": args.protocol, "suite": args.suite, "store": args.store, "dtype": args.dtype,
-                    "render_profile": profile, "image_encoder_id": src.image_encoder_id})
+    results.update({**current, "image_encoder_id": src.image_encoder_id})
     setups = results.setdefault("setups", {})
     for key in list(setups):
         setups[key] = _as_seeds(setups[key], old_seed)
@@ -262,6 +283,11 @@ def main(argv: list[str] | None = None) -> int:
                     setup_cfg.train.n_epochs = args.single_epochs or base_cfg.train.n_epochs * len(stages)
                     key = f"single{stage}-epochs{setup_cfg.train.n_epochs}"
                     name = f"single (stage {stage}, {setup_cfg.train.n_epochs} epochs)"
+                before = setups.get(name, {})
+                for field, value in (("n_epochs", setup_cfg.train.n_epochs), ("episodes_per_task", episodes)):
+                    if before.get(field, value) != value:
+                        parser.error(f"{args.json}: the {name} seeds so far have {field} {before[field]}, "
+                                     f"this run {value}; give another --json")
                 coded_store = coded_copy(src, args.work / "stores" / args.dtype / ("all" if ids is None else f"stage{stage}"),
                                          args.dtype, ids, encoder.output_range)
                 float_dir = args.work / "float32" / key / f"seed{seed}"

@@ -14,7 +14,8 @@ over both).  Printed side by side:
 - **levers**, each against the floor in the same run: the floor on 1 thread (two 1-thread
   trainings side by side, as a sweep of seeds or arms can run them), the floor without dropout
   on the attention probabilities (LIBERO's attention has none; this policy's has: a change of the
-  model, measured, not adopted), and AdamW's fused step against its for-loop step;
+  model, measured, not adopted; without it SDPA also takes its fused CPU kernel, which refuses
+  dropout, so the figure is both changes), and AdamW's fused step against its for-loop step;
 - **projection** for one paper-protocol stage (``--epochs`` over ``--demos`` demos of the mean
   demo length of ``--store``, or ``--demo-length``): minutes at the loop's, the floor's and the
   sgemm peak's rate, and the FLOP rate a ``--target-minutes`` stage needs.
@@ -84,7 +85,7 @@ def _one_thread_floor(job: tuple[int, int, int, int], barrier) -> float:
         policy.loss(batch).backward()
 
     step()
-    barrier.wait()
+    barrier.wait(timeout=600)  # a worker that failed to start must not hang the others
     return per_call_seconds(step, steps, warmup=0)
 
 

@@ -14,11 +14,12 @@ Exact queries on a memory M whose retrieval vectors fit ``ram_budget_bytes`` rea
 (``RetrievalCache``) and then answer from RAM with ``store.search.screened_top_k`` (one float32
 matrix-vector product per column, the same result as the brute force): a review or a benchmark
 that queries one M many times pays LanceDB's scan and the validation of M's ids only on the first
-query.  A held M answers later queries without asking LanceDB for the table version: the store
-only ever inserts ``demos`` rows (never updates or deletes one), so the rows of M's ids, once read,
-are M's rows at every later version.  For the same reason a held M stays exact when ``exact=None``
-and a later commit took the table past ``index_threshold``.  Another M reloads.  Larger memories,
-and ANN queries, search LanceDB as above.
+query.  A held M stays valid at every later table version: the store only ever inserts
+``demos`` rows (never updates or deletes one), so the rows of M's ids, once read, are M's rows
+at every later version.  So an ``exact=True`` query on a held M answers without asking LanceDB
+for the table version (a round trip through LanceDB's event loop, ~0.4 ms); the default
+``exact=None`` still asks, because an index built since switches it to the ANN search.  Another
+M reloads.  Larger memories, and ANN queries, search LanceDB as above.
 Nothing here writes a row.
 """
 
@@ -211,7 +212,9 @@ def retrieve(
         )
     if not (np.isfinite(scene_q).all() and np.isfinite(lang_q).all()):
         raise ValidationError("retrieve: query contains NaN or inf")
-    if exact is not False and cache is not None:
+    if not isinstance(among, (list, tuple)):
+        among = list(among)  # read more than once below
+    if exact is True and cache is not None:
         held = cache.held(among)
         if held is not None:
             return screened_top_k(held, scene_q, lang_q, k, alpha_v, alpha_l)
@@ -222,7 +225,9 @@ def retrieve(
         else:
             exact = exact_by_default(tables, index_threshold)
     if exact and cache is not None:
-        matrix = cache.matrix(tables, among, ram_budget_bytes)
+        matrix = cache.held(among)
+        if matrix is None:
+            matrix = cache.matrix(tables, among, ram_budget_bytes)
         if matrix is not None:
             return screened_top_k(matrix, scene_q, lang_q, k, alpha_v, alpha_l)
     m, where = among_filter(tables, among)

@@ -320,7 +320,7 @@ def test_two_runs_share_one_store_with_their_own_memories(tmp_path):
     assert store.tables.demos().version == versions
 
 
-def test_ann_index_recall(tmp_path):
+def test_ann_index_recall(tmp_path, monkeypatch):
     store = MemoryStore.open(tmp_path / "ann", index_threshold=300)
     rng = np.random.default_rng(0)
     centres = rng.normal(size=(10, DV)).astype(np.float32) * 3
@@ -338,12 +338,18 @@ def test_ann_index_recall(tmp_path):
     queries = rng.normal(size=(4, DV)).astype(np.float32) * 3
     recall = store.index_recall(queries, rng.normal(size=(4, DL)), k=8, alpha_v=1.0, alpha_l=0.5, among=m)
     assert 0.5 <= recall <= 1.0
-    # The default switches to the index once it exists; distances stay exact re-ranked values.
+    # The default switches to the index once it exists, even for an M that index_recall's exact
+    # queries left in RAM; distances stay exact re-ranked values.
+    screened = []
+    original = vector_search.screened_top_k
+    monkeypatch.setattr(vector_search, "screened_top_k", lambda *a, **kw: screened.append(1) or original(*a, **kw))
     got = store.retrieve(queries[0], np.zeros(DL), k=8, among=m)
+    assert not screened
     ref = {r.demo_id: r.distance for r in _reference(queries[0], np.zeros(DL), 400, 1.0, 0.5, memory)}
     assert all(ref[r.demo_id] == r.distance for r in got)
     assert store.retrieve(queries[0], np.zeros(DL), k=8, exact=True, among=m) == _reference(
         queries[0], np.zeros(DL), 8, 1.0, 0.5, memory)
+    assert screened  # an explicit exact query on the held M is answered from RAM
 
 
 # ---------------------------------------------------------------------------------------------
