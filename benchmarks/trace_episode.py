@@ -38,12 +38,17 @@ def main(argv: list[str] | None = None) -> int:
 
     from pipeline.core.config import RunConfig
     from pipeline.sim.experts.goals import goal_of
+    from pipeline.sim.render_profile import profile_from_id, split_embedding_source_id
     from pipeline.lifelong.episode import PolicySource, run_episode_in_process
     from pipeline.lifelong.rollout import assert_deploy_init_states, describe_language, episode_jobs
     from pipeline.sim.suites import get_task
 
     torch.set_num_threads(1)
     cfg = RunConfig(suite=args.suite)
+    # render under the profile the checkpoint's frames were drawn with (rollouts refuse another)
+    image_id = torch.load(args.checkpoint, map_location="cpu", weights_only=False).get("image_encoder_id")
+    if image_id is not None:
+        cfg.env.render_profile = profile_from_id(split_embedding_source_id(image_id)[1])
     if args.steps:
         cfg.env.step_caps[args.suite] = args.steps
     assert_deploy_init_states([args.init], cfg, f"{args.suite}/{args.task}")
