@@ -23,7 +23,7 @@ from pipeline.sim.experts.geometry import (
     width_along,
     yaw_of_finger_axis,
 )
-from pipeline.sim.experts.goals import GoalPredicate, parse_goal
+from pipeline.sim.experts.goals import GoalPredicate, achievement_order, parse_goal
 from pipeline.sim.experts.primitives import pose_action
 from pipeline.sim.suites import get_task
 
@@ -90,6 +90,28 @@ def test_parse_goal_reads_bddl_predicates():
 
 
 @pytest.mark.sim
+def test_achievement_order_moves_a_base_before_stacking_on_it_and_keeps_bddl_order_otherwise():
+    bodies = {"bowl_1": "bowl_1", "bowl_2": "bowl_2", "tray_region": "tray", "drawer_region": "cabinet",
+              "cabinet_top_side": "cabinet", "butter": "butter", "stove": "stove", "stove_region": "stove",
+              "pan": "pan", "nowhere": None, "cup": "cup"}
+    P = GoalPredicate
+    # stack-then-carry in the BDDL: the base goes into the tray first, then the other bowl onto it
+    stack = [P("on", ("bowl_1", "bowl_2")), P("in", ("bowl_2", "tray_region"))]
+    assert achievement_order(stack, bodies.get) == [1, 0]
+    # a drawer is opened before something goes in, and closed after
+    assert achievement_order([P("in", ("butter", "drawer_region")), P("open", ("drawer_region",))], bodies.get) == [1, 0]
+    assert achievement_order([P("close", ("drawer_region",)), P("in", ("butter", "drawer_region"))], bodies.get) == [1, 0]
+    # placing on the cabinet's top is independent of closing its drawer: the BDDL order stands
+    top = [P("close", ("drawer_region",)), P("on", ("bowl_1", "cabinet_top_side"))]
+    assert achievement_order(top, bodies.get) == [0, 1]
+    assert achievement_order([P("turnon", ("stove",)), P("on", ("pan", "stove_region"))], bodies.get) == [0, 1]
+    # regions without a body never link two predicates
+    assert achievement_order([P("on", ("cup", "nowhere")), P("in", ("bowl_1", "nowhere"))], bodies.get) == [0, 1]
+    # a cycle of constraints leaves the BDDL order
+    cycle = [P("on", ("bowl_1", "bowl_2")), P("on", ("bowl_2", "bowl_1"))]
+    assert achievement_order(cycle, bodies.get) == [0, 1]
+
+
 def test_dispatch_picks_pick_place_for_on_and_in_goals():
     with LiberoEnv("libero_goal", 6, cameras=False) as env:  # cream cheese in the bowl: (On ...)
         assert entry_for(env, GoalPredicate("on", ("cream_cheese_1", "akita_black_bowl_1"))).name == "pick_place"
@@ -143,6 +165,23 @@ def test_pick_place_expert_puts_cream_cheese_in_basket():
 def test_pick_place_expert_on_other_kinds(suite, task, init):
     expert, success, _ = _run(suite, task, init)
     assert expert.succeeded and success, f"{suite}/{task} init {init}"
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_stack_then_carry_goal_puts_the_base_in_the_tray_first():
+    """libero_90's "stack the left bowl on the right bowl and place them in the tray": its BDDL
+    lists the stacking first, which would leave a stack to carry; the expert moves the base
+    bowl into the tray first and then stacks the other bowl on it."""
+    with LiberoEnv("libero_90", "LIVING_ROOM_SCENE4_stack_the_left_bowl_on_the_right_bowl_and_place_them_in_the_tray",
+                   cameras=False) as env:
+        env.reset(0)
+        expert = make_expert(env, np.random.default_rng(0), DemoConfig())
+        assert [str(p) for p, _ in expert.parts] == ["(in akita_black_bowl_2 wooden_tray_1_contain_region)",
+                                                     "(on akita_black_bowl_1 akita_black_bowl_2)"]
+        while not expert.finished:
+            env.step(expert.act())
+        assert expert.succeeded and env.success()
 
 
 @pytest.mark.slow

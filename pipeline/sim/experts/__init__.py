@@ -5,7 +5,8 @@ Dispatch is on goal predicates, never on task names.  Every expert module regist
 every goal predicate the claiming entry with the highest priority wins (so a specialised expert,
 e.g. "put the bowl in the drawer", outranks the generic pick-and-place).  A goal with several
 predicates (e.g. moka pot on the stove *and* stove on) becomes a ``SequenceExpert`` that runs one
-expert per predicate in the BDDL's order.
+expert per predicate, in the BDDL's order unless one part would undo or block another
+(``goals.achievement_order``).
 
 The ``Expert`` protocol (all experts are ``ScriptedExpert`` subclasses):
     ``act() -> (7,)`` the next clean action from privileged sim state; ``finished``.
@@ -25,7 +26,8 @@ import numpy as np
 from pipeline.core.config import DEFAULT_STEP_CAPS, DemoConfig
 from pipeline.core.errors import UnknownNameError
 from pipeline.sim.experts import drawer, hinge, pick_place, push
-from pipeline.sim.experts.goals import GoalPredicate, goal_holds, goal_of, predicate_holds
+from pipeline.sim.experts.goals import (GoalPredicate, achievement_order, describe_target, goal_holds, goal_of,
+                                        predicate_holds)
 from pipeline.sim.experts.primitives import ExpertContext, ScriptedExpert
 from pipeline.sim.experts.registry import EXPERTS, ExpertEntry
 
@@ -53,7 +55,8 @@ def entry_for(env, pred: GoalPredicate) -> ExpertEntry:
 
 
 class SequenceExpert(ScriptedExpert):
-    """One expert per goal predicate, in order; a predicate that already holds is skipped."""
+    """One expert per goal predicate, in the order given (``make_expert``: ``achievement_order``);
+    a predicate that already holds is skipped."""
 
     #: post-success steps of intermediate predicates (release and back off before the next one)
     intermediate_post_steps = 10
@@ -88,7 +91,8 @@ def make_expert(env, rng: np.random.Generator, cfg: DemoConfig | None = None, *,
     cfg = cfg or DemoConfig()
     preds = goal_of(env)
     budget = int(max_steps if max_steps is not None else DEFAULT_STEP_CAPS.get(env.task.suite, 400))
-    parts = [(p, entry_for(env, p)) for p in preds]
+    order = achievement_order(preds, lambda name: describe_target(env, name).body)
+    parts = [(preds[i], entry_for(env, preds[i])) for i in order]
     ctx = ExpertContext.create(env, rng, cfg)
     if len(parts) == 1:
         pred, entry = parts[0]

@@ -12,6 +12,7 @@ from __future__ import annotations
 import contextlib
 import functools
 import io
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 
 import numpy as np
@@ -38,6 +39,47 @@ class GoalPredicate:
 
     def __str__(self) -> str:
         return f"({self.name} {' '.join(self.args)})"
+
+
+#: Predicates that move their subject onto or into their target.
+PLACEMENTS = frozenset({"on", "in", "stack"})
+
+
+def achievement_order(preds: Sequence[GoalPredicate], body_of: Callable[[str], str]) -> list[int]:
+    """The order in which to bring a several-predicate goal about, as indices into ``preds``.
+
+    One predicate must come before another when doing them the other way round undoes or blocks
+    the first:
+
+    - a placement that moves the body another placement puts something on comes first (put the
+      bowl in the tray, then stack the other bowl on it; stacking first would carry a stack);
+    - ``open R`` comes before putting something ``in R``, and putting something ``in R`` before
+      ``close R``.
+
+    ``body_of(name)`` is the body a predicate argument belongs to (an object is its own body, a
+    region the body it is part of).  Otherwise the BDDL order stands (a stable topological
+    order); a cycle of such constraints also leaves the BDDL order.
+    """
+    n = len(preds)
+    after: dict[int, set[int]] = {i: set() for i in range(n)}  # after[i]: what must precede i
+    for i, a in enumerate(preds):
+        for j, b in enumerate(preds):
+            if i == j:
+                continue
+            onto = body_of(a.target) if a.name in PLACEMENTS else None
+            if onto is not None and b.name in PLACEMENTS and onto == body_of(b.subject):
+                after[i].add(j)  # b moves what a places onto
+            elif a.name == "in" and b.name == "open" and a.target == b.subject:
+                after[i].add(j)
+            elif a.name == "close" and b.name == "in" and b.target == a.subject:
+                after[i].add(j)
+    order: list[int] = []
+    while len(order) < n:
+        ready = [i for i in range(n) if i not in order and after[i] <= set(order)]
+        if not ready:
+            return list(range(n))
+        order.append(ready[0])
+    return order
 
 
 def _to_predicates(goal_state: list, source: str) -> tuple[GoalPredicate, ...]:
