@@ -168,6 +168,7 @@ def test_pick_place_expert_on_other_kinds(suite, task, init):
 
 
 @pytest.mark.slow
+@pytest.mark.ci
 @pytest.mark.sim
 def test_stack_then_carry_goal_puts_the_base_in_the_tray_first():
     """libero_90's "stack the left bowl on the right bowl and place them in the tray": its BDDL
