@@ -127,17 +127,6 @@ class RetrievalCache:
         if version != self._version:
             self._version, self._exact_default = version, None
 
-    def held(self, among: Sequence[str]) -> RetrievalMatrix | None:
-        """The matrix of M if ``among`` names the M held, else None.  The same list of ids in the
-        same order (a run passes its M on every query) compares element by element, without
-        hashing them all; any other sequence of the same ids compares as a set."""
-        with self._lock:
-            if self._matrix is None:
-                return None
-            if (isinstance(among, list) and among == self._among_list) or frozenset(among) == self._among:
-                return self._matrix
-            return None
-
     def exact_default(self, tables: StoreTables, version: int, index_threshold: int) -> bool:
         """``exact_by_default`` once per table version."""
         with self._lock:
@@ -150,9 +139,13 @@ class RetrievalCache:
 
     def matrix(self, tables: StoreTables, among: Sequence[str], ram_budget_bytes: int) -> RetrievalMatrix | None:
         """M's retrieval vectors in RAM (held from the last query on this M, else read now), or
-        None when they would take more than ``ram_budget_bytes``."""
-        wanted = frozenset(among)
+        None when they would take more than ``ram_budget_bytes``.  The same list of ids in the
+        same order (a run passes its M on every query) is recognised element by element, without
+        hashing them all; any other sequence of the same ids compares as a set."""
         with self._lock:
+            if self._matrix is not None and isinstance(among, list) and among == self._among_list:
+                return self._matrix
+            wanted = frozenset(among)
             if self._matrix is not None and self._among == wanted:
                 return self._matrix
             dims = tables.dims()
@@ -214,20 +207,13 @@ def retrieve(
         raise ValidationError("retrieve: query contains NaN or inf")
     if not isinstance(among, (list, tuple)):
         among = list(among)  # read more than once below
-    if exact is True and cache is not None:
-        held = cache.held(among)
-        if held is not None:
-            return screened_top_k(held, scene_q, lang_q, k, alpha_v, alpha_l)
-    version = tables.demos().version if cache is not None else None
-    if exact is None:
+    if exact is None:  # only the default needs the table version (an index built since switches it)
         if cache is not None:
-            exact = cache.exact_default(tables, version, index_threshold)
+            exact = cache.exact_default(tables, tables.demos().version, index_threshold)
         else:
             exact = exact_by_default(tables, index_threshold)
     if exact and cache is not None:
-        matrix = cache.held(among)
-        if matrix is None:
-            matrix = cache.matrix(tables, among, ram_budget_bytes)
+        matrix = cache.matrix(tables, among, ram_budget_bytes)
         if matrix is not None:
             return screened_top_k(matrix, scene_q, lang_q, k, alpha_v, alpha_l)
     m, where = among_filter(tables, among)
