@@ -22,6 +22,14 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 os.environ.setdefault("MUJOCO_GL", "egl")
 
 import numpy as np  # noqa: E402
+import torch  # noqa: E402
+
+from pipeline.core.config import RunConfig  # noqa: E402
+from pipeline.lifelong.episode import PolicySource, run_episode_in_process  # noqa: E402
+from pipeline.lifelong.rollout import assert_deploy_init_states, describe_language, episode_jobs  # noqa: E402
+from pipeline.sim.experts.goals import goal_of  # noqa: E402
+from pipeline.sim.render_profile import profile_from_id, split_embedding_source_id  # noqa: E402
+from pipeline.sim.suites import get_task  # noqa: E402
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -33,15 +41,6 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--every", type=int, default=5)
     ap.add_argument("--steps", type=int, default=None, help="stop after this many steps (default: the step cap)")
     args = ap.parse_args(argv)
-
-    import torch
-
-    from pipeline.core.config import RunConfig
-    from pipeline.sim.experts.goals import goal_of
-    from pipeline.sim.render_profile import profile_from_id, split_embedding_source_id
-    from pipeline.lifelong.episode import PolicySource, run_episode_in_process
-    from pipeline.lifelong.rollout import assert_deploy_init_states, describe_language, episode_jobs
-    from pipeline.sim.suites import get_task
 
     torch.set_num_threads(1)
     cfg = RunConfig(suite=args.suite)
