@@ -7,14 +7,16 @@ The default suite runs the geometry tests and one real-sim episode (turn on the 
 from __future__ import annotations
 
 import math
+from types import SimpleNamespace
 
+import mujoco
 import numpy as np
 import pytest
 
 from pipeline.core.config import DemoConfig, EnvConfig
 from pipeline.sim.envs import LiberoEnv
 from pipeline.sim.experts import make_expert
-from pipeline.sim.experts.articulation import articulation, beyond, joint_qpos
+from pipeline.sim.experts.articulation import Articulation, articulation, beyond, coast_stop, joint_qpos
 from pipeline.sim.experts.geometry import (
     TIP_BELOW_GRIP,
     grip_for_tip,
@@ -179,3 +181,45 @@ def test_dispatch_follows_goal_predicates():
             assert type(make_expert(env, np.random.default_rng(0), DemoConfig())).__name__ == name
         finally:
             env.close()
+
+
+def test_coast_stop_predicts_where_a_damped_hinge_comes_to_rest():
+    """A heavy damped wheel (LIBERO's stove knob is 1 kg m^2 with damping 1) set spinning
+    coasts ``qvel * inertia / damping`` further; the prediction matches the simulated rest."""
+    xml = """<mujoco><option timestep="0.002"/><worldbody><body name="wheel">
+      <joint name="axle" type="hinge" axis="0 0 1" damping="1"/>
+      <geom type="cylinder" size="0.05 0.01" mass="3"/>
+      <inertial pos="0 0 0" mass="3" diaginertia="1 1 1"/></body></worldbody></mujoco>"""
+    model = mujoco.MjModel.from_xml_string(xml)
+    data = mujoco.MjData(model)
+    env = SimpleNamespace(sim=SimpleNamespace(model=SimpleNamespace(_model=model), data=SimpleNamespace(_data=data)))
+    art = Articulation("wheel", "axle", 0, 0, "hinge", 1, 1.0, 0.5, 2.0, 0.0, -0.1)
+    data.qvel[0] = -0.6
+    mujoco.mj_forward(model, data)
+    predicted = coast_stop(env, art)
+    assert predicted == pytest.approx(-0.6, rel=1e-6)  # inertia 1 / damping 1: tau = 1 s
+    for _ in range(10_000):  # 20 s: twenty time constants
+        mujoco.mj_step(model, data)
+    assert float(data.qpos[0]) == pytest.approx(predicted, abs=0.01)
+
+
+@pytest.mark.slow
+@pytest.mark.ci
+@pytest.mark.sim
+def test_the_stove_stays_off_after_the_hand_leaves():
+    """LIBERO's "off" window is the last 5 mrad before the knob's joint limit, and the knob is a
+    heavy damped wheel: pushed until it is off, it coasted on, bounced off the limit and came to
+    rest on again (0 of 10 init states).  The push now stops where the knob will coast into the
+    window, the hand waits for it to rest and leaves the face sideways first; the knob must still
+    be off after a long post-success phase."""
+    env = LiberoEnv("libero_90", "KITCHEN_SCENE8_turn_off_the_stove", cameras=False)
+    try:
+        env.reset(0)
+        expert = make_expert(env, np.random.default_rng(0), DemoConfig(post_success_steps=40), max_steps=600)
+        while not expert.finished:
+            env.step(expert.act())
+        art = articulation(env, "flat_stove_1", "turnoff")
+        assert expert.succeeded and env.success()
+        assert joint_qpos(env, art) < art.rest_threshold
+    finally:
+        env.close()

@@ -24,7 +24,10 @@ from pipeline.sim.experts.geometry import (
     yaw_of_finger_axis,
 )
 from pipeline.sim.experts.goals import GoalPredicate, achievement_order, parse_goal
+from pipeline.sim.experts.articulation import articulation, joint_qpos
+from pipeline.sim.experts.grasp import pinched_extent
 from pipeline.sim.experts.primitives import pose_action
+from pipeline.sim.experts.scene import body_pos
 from pipeline.sim.suites import get_task
 
 # ----------------------------------------------------------------------------- pure maths
@@ -205,3 +208,71 @@ def test_book_goes_into_the_caddy_front_compartment(suite, task, init):
     footprint centred on the compartment, and lowered in."""
     expert, success, _ = _run(suite, task, init)
     assert expert.succeeded and success, f"{suite}/{task} init {init}"
+
+
+def test_pinched_extent_sees_what_the_fingers_close_on():
+    """A wall of a box-built body is a thin piece, but fingers placed on it close on the body
+    beside it; a handle's bar beside the body is what they close on alone."""
+    unit = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+
+    def box(centre, half):
+        return unit * np.asarray(half) + np.asarray(centre)
+
+    body = box([0.0, 0.0, 0.05], [0.04, 0.04, 0.05])  # an 8 cm body
+    wall = box([0.0, -0.035, 0.05], [0.04, 0.005, 0.05])  # one of its walls, 1 cm thick
+    handle = box([0.0, -0.08, 0.08], [0.0065, 0.025, 0.01])  # a 1.3 cm bar sticking out along -y
+    corners = np.stack([body, wall, handle])
+    across_y = np.array([1.0, 0.0, 0.0])  # finger axis along x
+    lo, hi, mask = pinched_extent(corners, np.array([0.0, -0.09, 0.08]), across_y)
+    assert hi - lo == pytest.approx(0.013) and mask.tolist() == [False, False, True]
+    lo, hi, mask = pinched_extent(corners, np.array([0.0, -0.035, 0.08]), across_y)
+    assert hi - lo == pytest.approx(0.08) and mask[:2].all()  # on the wall: the body is pinched too
+    lo, hi, mask = pinched_extent(corners, np.array([0.3, 0.0, 0.08]), across_y)
+    assert lo > hi and not mask.any()  # nothing between the fingers
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_moka_pot_is_carried_by_its_handle_and_left_on_the_stove():
+    """A moka pot is wider than the hand everywhere but at its handle, which is several collision
+    pieces in a row; the grasp goes there (not onto a wall of the body, where the fingers would
+    land on the pot), and the release waits for the fingers to open before the hand rises (the
+    goal holds while the grip relaxes; rising then lifted the pot off the stove)."""
+    expert, success, _ = _run("libero_90", "KITCHEN_SCENE3_put_the_moka_pot_on_the_stove", 0)
+    assert expert.succeeded and success
+
+
+@pytest.mark.sim
+def test_an_in_drawer_part_brings_the_drawer_open_part_about():
+    """"Open the top drawer and put the bowl in it": the drawer-then-place expert opens the
+    drawer itself (moving the bowl out of the way first when the opened drawer would block it),
+    so the sequence runs only that part; the open part is still checked by the goal."""
+    with LiberoEnv("libero_90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it",
+                   cameras=False) as env:
+        env.reset(0)
+        expert = make_expert(env, np.random.default_rng(0), DemoConfig())
+        assert [str(p) for p, _ in expert.parts] == ["(open wooden_cabinet_1_top_region)",
+                                                     "(in akita_black_bowl_1 wooden_cabinet_1_top_region)"]
+        assert expert._to_do() == [1]
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_an_object_the_opened_drawer_would_block_is_moved_aside_first():
+    """The chocolate pudding stands in front of the top drawer: pulled out, the drawer leaves no
+    way for the hand down to it and up again.  The expert puts it aside, opens the drawer, puts it
+    in and closes the drawer."""
+    with LiberoEnv("libero_90", "KITCHEN_SCENE10_put_the_chocolate_pudding_in_the_top_drawer_of_the_cabinet_and_close_it",
+                   cameras=False) as env:
+        env.reset(0)
+        start = body_pos(env, "chocolate_pudding_1").copy()
+        expert = make_expert(env, np.random.default_rng(0), DemoConfig(), max_steps=600)
+        moved_before_open = None
+        art = articulation(env, "wooden_cabinet_1_top_region", "open")
+        q0 = joint_qpos(env, art)
+        while not expert.finished:
+            env.step(expert.act())
+            if moved_before_open is None and abs(joint_qpos(env, art) - q0) > 0.003:
+                moved_before_open = float(np.linalg.norm(body_pos(env, "chocolate_pudding_1")[:2] - start[:2]))
+        assert expert.succeeded and env.success()
+        assert moved_before_open is not None and moved_before_open > 0.05

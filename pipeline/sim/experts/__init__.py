@@ -55,32 +55,57 @@ def entry_for(env, pred: GoalPredicate) -> ExpertEntry:
 
 
 class SequenceExpert(ScriptedExpert):
-    """One expert per goal predicate, in the order given (``make_expert``: ``achievement_order``);
-    a predicate that already holds is skipped."""
+    """One expert per goal predicate, in the order given (``make_expert``: ``achievement_order``),
+    planned as a whole:
+
+    - a predicate that already holds is skipped, and so is one that a later part's expert brings
+      about on its way (``ExpertEntry.brings_about``: the drawer-then-place expert opens the
+      drawer itself, and moves objects an opened drawer would block out of its way first);
+    - each part gets a budget inside the whole one that leaves ``min_part_steps`` to every later
+      part still to do, so one part that struggles cannot starve the rest;
+    - after the last part every predicate is checked again, and the parts whose predicate no
+      longer holds run once more (``passes`` in all), while the budget lasts."""
 
     #: post-success steps of intermediate predicates (release and back off before the next one)
     intermediate_post_steps = 10
+    #: steps kept for each later part that still has to run
+    min_part_steps = 120
+    #: rounds over the parts (the later rounds redo what a later part undid)
+    passes = 2
 
     def __init__(self, env, rng, cfg, parts: list[tuple[GoalPredicate, ExpertEntry]], **kwargs) -> None:
         super().__init__(env, rng, cfg, **kwargs)
         self.parts = parts
 
+    def _to_do(self) -> list[int]:
+        """Indices of the parts to run now: not holding, and not brought about by a later one."""
+        todo = [k for k, (pred, _) in enumerate(self.parts) if not predicate_holds(self.env, pred)]
+        return [
+            k for k in todo
+            if not any(self.parts[k][0] in self.parts[j][1].brings_about(self.parts[j][0]) for j in todo if j > k)
+        ]
+
     def script(self) -> Iterator[np.ndarray]:
-        for k, (pred, entry) in enumerate(self.parts):
-            if predicate_holds(self.env, pred):
-                continue
-            sub = entry.build(
-                self.env,
-                pred,
-                self.ctx,
-                goal_check=lambda p=pred: predicate_holds(self.env, p),
-                max_steps=max(1, self.max_steps - self.n_steps),
-                post_success_steps=self.intermediate_post_steps,
-            )
-            while not sub.finished:
-                yield sub.act()
-            if not sub.succeeded:
+        for _ in range(self.passes):
+            todo = self._to_do()
+            if not todo:
                 return
+            for n, k in enumerate(todo):
+                pred, entry = self.parts[k]
+                if predicate_holds(self.env, pred):
+                    continue
+                left = self.max_steps - self.n_steps
+                budget = max(1, max(self.min_part_steps, left - self.min_part_steps * (len(todo) - n - 1)))
+                sub = entry.build(
+                    self.env,
+                    pred,
+                    self.ctx,
+                    goal_check=lambda p=pred: predicate_holds(self.env, p),
+                    max_steps=min(budget, max(1, left)),
+                    post_success_steps=self.intermediate_post_steps,
+                )
+                while not sub.finished:
+                    yield sub.act()
 
 
 def make_expert(env, rng: np.random.Generator, cfg: DemoConfig | None = None, *, max_steps: int | None = None):

@@ -112,6 +112,27 @@ def joint_qpos(env, art: Articulation) -> float:
     return float(env.sim.data.qpos[art.qpos_adr])
 
 
+def joint_qvel(env, art: Articulation) -> float:
+    """The joint's velocity (rad/s or m/s)."""
+    return float(env.sim.data.qvel[int(env.sim.model.jnt_dofadr[art.joint_id])])
+
+
+def coast_stop(env, art: Articulation) -> float:
+    """Where the joint comes to rest if nothing touches it from now on: a damped joint (no spring)
+    loses its velocity with time constant ``inertia / damping`` (its diagonal of the mass matrix
+    over ``dof_damping``) and travels ``qvel * inertia / damping`` further.  Joints with friction
+    stop sooner (the estimate is then an upper bound); an undamped joint gives its position
+    plus one second of its velocity."""
+    model, data = env.sim.model._model, env.sim.data._data
+    dof = int(model.jnt_dofadr[art.joint_id])
+    mass_matrix = np.zeros((model.nv, model.nv))
+    mujoco.mj_fullM(model, data, mass_matrix)
+    inertia = float(mass_matrix[dof, dof])
+    damping = float(model.dof_damping[dof])
+    tau = inertia / damping if damping > 1e-9 else 1.0
+    return float(data.qpos[art.qpos_adr]) + float(data.qvel[dof]) * tau
+
+
 def joint_anchor_axis(env, art: Articulation) -> tuple[np.ndarray, np.ndarray]:
     data = env.sim.data._data
     return np.array(data.xanchor[art.joint_id]), np.array(data.xaxis[art.joint_id])
@@ -126,6 +147,15 @@ def action_direction(env, art: Articulation) -> np.ndarray:
 def moving_geoms(env, art: Articulation) -> np.ndarray:
     """Collision geoms of the joint's moving body and everything attached below it."""
     return subtree_collision_geoms(env, art.body_id)
+
+
+def moving_corners_at(env, art: Articulation, q: float) -> np.ndarray:
+    """Corners (G, 8, 3) of the moving body's collision geoms with a slide joint moved to ``q``
+    (a drawer pulled out): the current corners shifted along the joint's world axis."""
+    if art.kind != "slide":
+        raise ValidationError(f"{art.joint!r} is a {art.kind} joint: only slide joints are shifted")
+    axis = np.array(env.sim.data._data.xaxis[art.joint_id])
+    return geom_corners(env, moving_geoms(env, art)) + axis * (q - joint_qpos(env, art))
 
 
 def handle_geom(env, art: Articulation, outward: np.ndarray) -> int:

@@ -32,10 +32,12 @@ from pipeline.sim.experts.articulation import (
     first_joint_kind,
     handle_geom,
     joint_qpos,
+    moving_corners_at,
 )
 from pipeline.sim.experts.geometry import (
     TIP_BELOW_GRIP,
     TIP_HALF,
+    aabb,
     closer_finger_sign,
     current_yaw,
     grip_for_tip,
@@ -46,7 +48,8 @@ from pipeline.sim.experts.geometry import (
     top_down_rotation,
 )
 from pipeline.sim.experts.goals import GoalPredicate
-from pipeline.sim.experts.pick_place import PickPlaceExpert
+from pipeline.sim.experts.grasp import grasp_overlap
+from pipeline.sim.experts.pick_place import PickPlaceExpert, PlaceAtPointExpert, free_spot
 from pipeline.sim.experts.primitives import (
     GRIPPER_CLOSE,
     GRIPPER_OPEN,
@@ -60,7 +63,7 @@ from pipeline.sim.experts.primitives import (
     ramp_gripper_moving,
 )
 from pipeline.sim.experts.registry import register_expert
-from pipeline.sim.experts.scene import geom_bounds
+from pipeline.sim.experts.scene import body_pos, geom_bounds
 
 
 class DrawerExpert(ScriptedExpert):
@@ -235,6 +238,11 @@ def build_drawer(env, pred: GoalPredicate, ctx: ExpertContext, **kwargs) -> Draw
 # ------------------------------------------------------------------------------------------------
 
 
+#: Growth of the best grasp's overlap (``grasp.grasp_overlap`` units, 1e-5 m^3) beyond which a
+#: drawer about to be opened is said to block the object (it is moved aside first).
+BLOCKED_OVERLAP = 0.5
+
+
 class DrawerThenPlaceExpert(ScriptedExpert):
     """``(In obj r)`` with ``r`` inside a closed drawer: open the drawer, then pick and place."""
 
@@ -250,8 +258,38 @@ class DrawerThenPlaceExpert(ScriptedExpert):
     def drawer_open(self) -> bool:
         return beyond(joint_qpos(self.env, self.art), self.open_q, self.art.sign)
 
+    def drawer_would_block(self) -> np.ndarray | None:
+        """The pulled-out drawer's corners if, opened to ``open_q``, it would get in the way of the
+        hand grasping the object (the best grasp's overlap grows by more than
+        ``BLOCKED_OVERLAP``), else None: a drawer pulled out over or next to the object blocks
+        the hand's way down or up (libero_goal's "open the top drawer and put the bowl inside")."""
+        drawer = moving_corners_at(self.env, self.art, self.open_q)
+        corners = self.place.obj_corners()
+        yaw = current_yaw(self.ctx.state().ee_rot)
+        now = grasp_overlap(self.env, self.pred.subject, corners, yaw)
+        opened = grasp_overlap(self.env, self.pred.subject, corners, yaw, drawer)
+        return drawer if opened - now > BLOCKED_OVERLAP else None
+
+    def move_aside(self, keep_out: np.ndarray) -> Iterator[np.ndarray]:
+        """Put the object down on a free spot clear of where the drawer will be."""
+        spot = free_spot(self.env, self.pred.subject, keep_out, keep_out_margin=0.1)
+        if spot is None:
+            return
+        obj = self.pred.subject
+
+        def put_down() -> bool:
+            return float(np.linalg.norm(body_pos(self.env, obj)[:2] - spot)) < 0.04 and not aside.holding()
+
+        aside = PlaceAtPointExpert(self.env, obj, spot, self.ctx, goal_check=put_down,
+                                   max_steps=max(1, self.max_steps - self.n_steps), post_success_steps=8)
+        while not aside.finished:
+            yield aside.act()
+
     def script(self) -> Iterator[np.ndarray]:
         if not self.drawer_open():
+            blocking = self.drawer_would_block()
+            if blocking is not None:
+                yield from self.move_aside(blocking)
             drawer = DrawerExpert(
                 self.env,
                 self.art,
@@ -291,6 +329,10 @@ def _claims_in_drawer(env, pred: GoalPredicate) -> bool:
     return first_joint_kind(env, pred.target) == "slide"
 
 
-@register_expert("drawer_then_place", claims=_claims_in_drawer, priority=10)
+def _opens_the_drawer(pred: GoalPredicate) -> tuple[GoalPredicate, ...]:
+    return (GoalPredicate("open", (pred.target,)),)
+
+
+@register_expert("drawer_then_place", claims=_claims_in_drawer, priority=10, brings_about=_opens_the_drawer)
 def build_drawer_then_place(env, pred: GoalPredicate, ctx: ExpertContext, **kwargs) -> DrawerThenPlaceExpert:
     return DrawerThenPlaceExpert(env, pred, ctx, **kwargs)

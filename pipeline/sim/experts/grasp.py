@@ -42,6 +42,11 @@ COMFORT_REACH = 0.6
 REACH_COST = 3.0
 #: Largest object width the open fingers close around comfortably.
 GRASPABLE_WIDTH = 0.068
+#: Added to the cost of a grasp the open hand cannot close around.
+INFEASIBLE_COST = 1e3
+#: Height (m) above the grip point from which the hand descends vertically to a grasp (the
+#: pick-and-place expert hovers 5-7 cm above it).
+APPROACH_HOVER = 0.07
 
 
 @dataclass
@@ -69,24 +74,32 @@ def rim_top(corners: np.ndarray, centre: np.ndarray, phi: float, radius: float) 
 
 
 def candidate_cost(obstacles, grip: np.ndarray, u: np.ndarray, opening: float) -> float:
-    """Overlap volume of the hand at a grasp with the obstacles (fingers and palm)."""
+    """Overlap volume with the obstacles of the hand (fingers and palm) at a grasp and on its way
+    down to it: the hand descends vertically from ``APPROACH_HOVER`` above the grip point, so the
+    palm sweeps that much higher than where it ends (an open drawer's handle above an object
+    blocks the descent, not the final pose)."""
     cost = 0.0
     for side in (-1.0, 1.0):
         tip = grip + side * u * (opening / 2 + FINGER_HALF)
         cost += box_overlap(obstacles, tip, u, FINGER_HALF, FINGER_HALF * 1.5, grip[2] + FINGER_Z_LO, grip[2] + PALM_Z_LO)
-    cost += box_overlap(obstacles, grip, u, PALM_HALF_U, PALM_HALF_V, grip[2] + PALM_Z_LO, grip[2] + PALM_Z_HI)
+    cost += box_overlap(obstacles, grip, u, PALM_HALF_U, PALM_HALF_V, grip[2] + PALM_Z_LO, grip[2] + APPROACH_HOVER + PALM_Z_HI)
     return cost
 
 
-def plan_grasp(env, obj: str, corners: np.ndarray, cur: float, failed: Sequence[float]) -> GraspPlan:
+def plan_grasp(
+    env, obj: str, corners: np.ndarray, cur: float, failed: Sequence[float], extra_obstacles: np.ndarray | None = None
+) -> GraspPlan:
     """The grasp of object ``obj`` (collision-geom ``corners``, hand yaw now ``cur``) with the least
     hand overlap with its neighbours, avoiding the yaws / rim directions of ``failed`` grasps:
     on the rim of a hollow object, on the thin part of one too wide for the hand, else solid
-    (top-down at the centre)."""
+    (top-down at the centre).  ``extra_obstacles`` (G, 8, 3) are added to the scene's (where a
+    fixture is about to move, ``grasp_overlap``)."""
     lo, hi = aabb(corners)
     centre = (lo + hi) / 2
     height = hi[2] - lo[2]
     obstacles = obstacle_corners(env, exclude=[obj])
+    if extra_obstacles is not None and len(extra_obstacles):
+        obstacles = np.concatenate([obstacles, extra_obstacles]) if len(obstacles) else np.asarray(extra_obstacles)
     surface = surface_height(env, centre[:2], hi[2] + 0.05, set())
     hollow = (
         surface is not None
@@ -144,6 +157,8 @@ def plan_grasp(env, obj: str, corners: np.ndarray, cur: float, failed: Sequence[
         width = width_along(corners, u)
         cost = candidate_cost(obstacles, grip_centre, u, min(MAX_GRIPPER_WIDTH, width + 0.02)) * 1e5
         cost += max(0.0, width - GRASPABLE_WIDTH) * 100 + 0.5 * width
+        if width > MAX_GRIPPER_WIDTH - 0.004:
+            cost += INFEASIBLE_COST  # wider than the open hand: never better than one that fits
         yaw_c = nearest_equivalent_yaw(yaw, cur)
         cost += 0.02 * abs(yaw_c - cur)
         cost += sum(1.0 for b in failed if abs(math.remainder(yaw - b, math.pi)) < 0.3)
@@ -157,9 +172,34 @@ def plan_grasp(env, obj: str, corners: np.ndarray, cur: float, failed: Sequence[
     return plan
 
 
+def pinched_extent(corners: np.ndarray, grip: np.ndarray, u: np.ndarray) -> tuple[float, float, np.ndarray]:
+    """What closing fingers at ``grip`` (finger axis ``u``) would close on: the object's pieces in
+    the slab the fingers sweep (+-1.5 finger half widths across ``u``, from the fingertips up to
+    the palm, between the open fingers), and their extent along ``u`` (min, max, relative to
+    ``grip``).  Returns ``(lo, hi, mask)``; ``lo > hi`` when no piece lies in the slab."""
+    v = np.array([-u[1], u[0]])
+    rel = corners[..., :2] - grip[:2]
+    cu, cv, cz = rel @ u[:2], rel @ v, corners[..., 2]
+    half_u, half_v = MAX_GRIPPER_WIDTH / 2, FINGER_HALF * 1.5
+    mask = (
+        (cu.max(1) > -half_u) & (cu.min(1) < half_u)
+        & (cv.max(1) > -half_v) & (cv.min(1) < half_v)
+        & (cz.max(1) > grip[2] + FINGER_Z_LO) & (cz.min(1) < grip[2] + PALM_Z_LO)
+    )
+    if not mask.any():
+        return 1.0, -1.0, mask
+    return float(cu[mask].min()), float(cu[mask].max()), mask
+
+
 def thin_part_grasp(env, obj: str, corners: np.ndarray, obstacles: np.ndarray, cur: float) -> GraspPlan | None:
-    """For objects wider than the hand: grasp the longest thin piece that sticks out of the
-    bulk (a pan's handle), a little toward the bulk from the piece's middle."""
+    """For objects wider than the hand: grasp a thin part that sticks out of the bulk (a pan's
+    handle, a moka pot's), a little toward the bulk from the piece's middle.
+
+    A handle is often several collision pieces in a row, and a wall of a box-built body is a thin
+    piece too; what decides is what the fingers would close on at the grip point: the object's
+    pieces in the slab between the fingers (``pinched_extent``) must be narrower than the hand,
+    the grip point is centred on them, and the object's other pieces count as obstacles for the
+    fingers and the palm (a finger must not land on the pot's body)."""
     lo, hi = aabb(corners)
     centre = (lo + hi) / 2
     origin = body_pos(env, obj)
@@ -172,22 +212,39 @@ def thin_part_grasp(env, obj: str, corners: np.ndarray, obstacles: np.ndarray, c
             u = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
             width = width_along(piece, u)
             length = width_along(piece, np.array([-u[1], u[0], 0.0]))
-            if width > GRASPABLE_WIDTH - 0.015 or length < 0.05:
+            if width > GRASPABLE_WIDTH - 0.015 or length < 0.025:
                 continue
             along = np.array([-u[1], u[0], 0.0])
             if (origin - pc)[:2] @ along[:2] < 0:
                 along = -along
             xy = pc[:2] + along[:2] * 0.2 * length
             grip = np.array([xy[0], xy[1], phi_[2] - float(np.clip(0.5 * (phi_[2] - plo[2]), 0.008, 0.02))])
-            cost = candidate_cost(obstacles, grip, u, width + 0.03) * 1e5
+            p_lo, p_hi, pinched = pinched_extent(corners, grip, u)
+            if p_hi - p_lo > GRASPABLE_WIDTH - 0.015:
+                continue  # the fingers would close on more than this piece (a wall of the body)
+            grip = grip + u * 0.5 * (p_lo + p_hi)
+            opening = p_hi - p_lo + 0.03
+            hand_obstacles = np.concatenate([obstacles, corners[~pinched]]) if (~pinched).any() else obstacles
+            overlap = candidate_cost(hand_obstacles, grip, u, opening) * 1e5
             # prefer long pieces far from the bulk (handles), then a small turn
-            cost -= 1.0 * float(np.linalg.norm(pc[:2] - origin[:2])) + 0.5 * length
+            cost = overlap - 1.0 * float(np.linalg.norm(pc[:2] - origin[:2])) - 0.5 * length
             yaw_c = nearest_equivalent_yaw(yaw, cur)
             cost += 0.02 * abs(yaw_c - cur)
             if best is None or cost < best[0]:
-                overlap = candidate_cost(obstacles, grip, u, width + 0.03) * 1e5
                 best = (cost, GraspPlan(grip, yaw_c, False, centre, cost=overlap))
     return None if best is None else best[1]
+
+
+def grasp_overlap(env, obj: str, corners: np.ndarray, cur: float, extra_obstacles: np.ndarray | None = None) -> float:
+    """The hand's overlap (``candidate_cost`` x 1e5) with the scene, plus ``extra_obstacles``, at
+    the best grasp of ``obj`` planned with them: how much those obstacles would get in the way."""
+    plan = plan_grasp(env, obj, corners, cur, (), extra_obstacles)
+    obstacles = obstacle_corners(env, exclude=[obj])
+    if extra_obstacles is not None and len(extra_obstacles):
+        obstacles = np.concatenate([obstacles, extra_obstacles]) if len(obstacles) else np.asarray(extra_obstacles)
+    u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
+    opening = min(MAX_GRIPPER_WIDTH, width_along(corners, u) + 0.02) if not plan.rim else 0.05
+    return candidate_cost(obstacles, plan.pos, u, opening) * 1e5
 
 
 def track_grasp(env, obj: str, plan: GraspPlan, corners: np.ndarray) -> GraspPlan:

@@ -25,10 +25,12 @@ from pipeline.sim.experts.articulation import (
     Articulation,
     articulation,
     beyond,
+    coast_stop,
     first_joint_kind,
     handle_geom,
     joint_anchor_axis,
     joint_qpos,
+    joint_qvel,
     moving_geoms,
 )
 from pipeline.sim.experts.geometry import (
@@ -61,6 +63,14 @@ from pipeline.sim.experts.scene import geom_bounds, geom_corners, robot_base
 REACH_EASY, REACH_MAX, REACH_TILT = 0.70, 0.84, 0.6
 #: Fraction of the way to the open threshold a door is carried by its handle before pushing.
 CARRY_FRACTION = 0.7
+#: The hand leaves a body that reached its goal only once the body has turned slower than
+#: ``REST_SPEED`` (rad/s) for ``REST_STILL_STEPS`` steps in a row, or after ``REST_WAIT_STEPS``
+#: steps: a heavy knob (LIBERO's stove knob: 1 kg m^2, damping 1) coasts on for ~1 s after a push
+#: and bounces off its joint limit.
+REST_SPEED, REST_STILL_STEPS, REST_WAIT_STEPS = 0.005, 5, 40
+#: Goal windows (rad or m) narrower than this are aimed at 90 % of the way to their far end
+#: (``coast_target``).
+NARROW_WINDOW = 0.05
 
 
 @dataclass
@@ -101,9 +111,16 @@ class HingeExpert(ScriptedExpert):
         self.grasp_handle = grasp
         lo, hi = (art.act_threshold, art.act_limit) if act else (art.rest_threshold, art.rest_limit)
         self.target_q = lo + (hi - lo) * float(ctx.rng.uniform(0.1, 0.3) if act else ctx.rng.uniform(0.4, 0.8))
+        #: where a push lets the body coast to: the target, or, for a goal window narrower than
+        #: ``NARROW_WINDOW`` that ends at the joint's limit, 90 % of the way to the limit (the
+        #: hand leaving the body nudges it back a little; hitting the limit bounces it back)
+        self.coast_target = lo + 0.9 * (hi - lo) if abs(hi - lo) < NARROW_WINDOW else self.target_q
         self.direction = art.sign if act else -art.sign
         self._radius_jitter = float(ctx.rng.uniform(-0.05, 0.05))
         self._stand_off = 0.035 + float(ctx.rng.uniform(0.0, 3.0)) * ctx.cfg.waypoint_jitter_m
+        #: steps the goal has held while waiting for the body to come to rest (``post_ready``)
+        self._waited_for_rest = 0
+        self._still_steps = 0  #: consecutive steps the body has been still (``at_rest``)
 
     def q(self) -> float:
         return joint_qpos(self.env, self.art)
@@ -177,8 +194,13 @@ class HingeExpert(ScriptedExpert):
                 yield from self.carry_handle()
             else:
                 yield from self.push_along_arc()
-            for _ in range(self.ctx.steps(4)):
-                yield self.ctx.action_to(self.ctx.hold_pose())
+            # let the body coast to rest (``push_along_arc`` stops early for that), the hand still
+            still = self.ctx.hold_pose()
+            self._still_steps = 0
+            for _ in range(REST_WAIT_STEPS):
+                if self.at_rest():
+                    break
+                yield self.ctx.action_to(still)
             if self.reached():
                 yield from hold_forever(self.ctx)
             yield from back_off(self.ctx, self.away(), up=0.05, out=0.03)
@@ -211,9 +233,19 @@ class HingeExpert(ScriptedExpert):
         yield from move_to(ctx, pre, GRIPPER_CLOSE, tol=0.007, rot_tol=0.1, max_steps=40, max_speed=0.4)
         yield from hold(ctx, 2, pre)
         stalled, q_last = 0, self.q()
-        for _ in range(200):
+        coasting: Pose | None = None
+        for _ in range(300):
             if self.reached():
                 return
+            # hold the hand still while the body would coast to the goal by itself (a heavy body
+            # pushed until it reaches the goal runs past it into the joint limit, and rebounds);
+            # push on once it has slowed short of the goal
+            if beyond(coast_stop(self.env, self.art), self.coast_target, self.direction):
+                coasting = coasting or ctx.hold_pose()
+                yield ctx.action_to(coasting, GRIPPER_CLOSE)
+                q_last, stalled = self.q(), 0
+                continue
+            coasting = None
             yield ctx.action_to(tip_pose(0.0, ahead=carrot_angle), GRIPPER_CLOSE, max_speed=0.35)
             q = self.q()
             st = ctx.state()
@@ -281,8 +313,19 @@ class HingeExpert(ScriptedExpert):
         t = self.tangent(self.ctx.state().ee_pos)
         return t if self.grasp_handle else -t
 
+    def at_rest(self) -> bool:
+        """Whether the body has been still for ``REST_STILL_STEPS`` steps (counted per call)."""
+        self._still_steps = self._still_steps + 1 if abs(joint_qvel(self.env, self.art)) < REST_SPEED else 0
+        return self._still_steps >= REST_STILL_STEPS
+
+    def post_ready(self) -> bool:
+        self._waited_for_rest += 1
+        return self.at_rest() or self._waited_for_rest > REST_WAIT_STEPS
+
     def post_success_script(self) -> Iterator[np.ndarray]:
-        yield from back_off(self.ctx, self.away(), up=0.05 + 0.02 * self.rng.random(), out=0.04)
+        # a pushing fingertip first leaves the face it pushed (``back_off(separate=...)``)
+        separate = 0.0 if self.grasp_handle else 0.02
+        yield from back_off(self.ctx, self.away(), up=0.05 + 0.02 * self.rng.random(), out=0.04, separate=separate)
         yield from hold_forever(self.ctx)
 
 

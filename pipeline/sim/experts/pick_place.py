@@ -20,7 +20,7 @@ from typing import Iterator
 
 import numpy as np
 
-from pipeline.sim.experts.geometry import aabb, current_yaw, footprint_widths, rotz, top_down_rotation, width_along
+from pipeline.sim.experts.geometry import MAX_GRIPPER_WIDTH, aabb, current_yaw, footprint_widths, rotz, top_down_rotation, width_along
 from pipeline.sim.experts.goals import GoalPredicate, TargetInfo, describe_target
 from pipeline.sim.experts.grasp import FINGER_Z_LO, GraspPlan, plan_grasp, track_grasp
 from pipeline.sim.experts.primitives import (
@@ -40,6 +40,7 @@ from pipeline.sim.experts.scene import (
     collision_geoms,
     geom_corners,
     obstacle_corners,
+    robot_base,
     site_pos,
     site_rot,
     surface_height,
@@ -56,7 +57,7 @@ class PickPlaceExpert(ScriptedExpert):
         super().__init__(env, ctx.rng, ctx.cfg, ctx=ctx, **kwargs)
         self.pred = pred
         self.obj = pred.subject
-        self.target: TargetInfo = describe_target(env, pred.target)
+        self.target: TargetInfo | None = self._describe_target(env, pred)
         self.obj_geoms = collision_geoms(env, self.obj)
         self._obj_geom_set = set(int(g) for g in self.obj_geoms)
         self.plan: GraspPlan | None = None
@@ -68,6 +69,10 @@ class PickPlaceExpert(ScriptedExpert):
         self._lowered = False
 
     # ------------------------------------------------------------------ state
+    def _describe_target(self, env, pred: GoalPredicate) -> TargetInfo | None:
+        """What the object goes on / in (None: a point on the table, ``PlaceAtPointExpert``)."""
+        return describe_target(env, pred.target)
+
     def _gripper_geoms(self) -> set[int]:
         model = self.env.sim.model
         return {
@@ -114,7 +119,7 @@ class PickPlaceExpert(ScriptedExpert):
         a few cm above the site's top face along the site's own z axis (some regions, like a wine
         rack's slots, are tilted)."""
         t = self.target
-        if t.kind != "site" or self.pred.name != "on" or t.half_size is None:
+        if t is None or t.kind != "site" or self.pred.name != "on" or t.half_size is None:
             return None
         rot = site_rot(self.env, t.name)
         # LIBERO evaluates ``rot @ (p - site)``, so the valid set is ``site + rot^T q``
@@ -147,7 +152,7 @@ class PickPlaceExpert(ScriptedExpert):
         """World half extent (LIBERO's own) of the ``In`` site region the object goes into; None
         for any other target."""
         t = self.target
-        if t.kind != "site" or self.pred.name != "in" or t.half_size is None:
+        if t is None or t.kind != "site" or self.pred.name != "in" or t.half_size is None:
             return None
         return np.abs(site_rot(self.env, t.name) @ t.half_size)
 
@@ -425,12 +430,71 @@ class PickPlaceExpert(ScriptedExpert):
         return self._lowered or not self.holding()
 
     def post_success_script(self) -> Iterator[np.ndarray]:
-        if self.ctx.gripper > GRIPPER_OPEN or self.holding():
+        # the goal often starts to hold while the hand is opening (the object settles onto its
+        # support as the grip relaxes): the label is open then but the fingers are not, and
+        # rising at once carries the object up with them
+        opening = self.ctx.state().gripper_width < MAX_GRIPPER_WIDTH - 0.01
+        if self.ctx.gripper > GRIPPER_OPEN or opening or self.holding() or any(self.touching()):
             yield from self.release()
         else:
             yield from retreat(self.ctx, dz=0.05, max_steps=15)
         while True:
             yield self.ctx.action_to(self.ctx.hold_pose(), GRIPPER_OPEN)
+
+
+class PlaceAtPointExpert(PickPlaceExpert):
+    """Grasp ``obj`` and put it down on the surface at a point (xy): clears an object out of the
+    way of a fixture that is about to move over it (``drawer.DrawerThenPlaceExpert``).  The
+    caller's ``goal_check`` says when it is done."""
+
+    def __init__(self, env, obj: str, point_xy: np.ndarray, ctx: ExpertContext, **kwargs) -> None:
+        self.point_xy = np.asarray(point_xy, dtype=np.float64)[:2].copy()
+        super().__init__(env, GoalPredicate("on", (obj, "surface point")), ctx, **kwargs)
+
+    def _describe_target(self, env, pred: GoalPredicate) -> TargetInfo | None:
+        return None
+
+    def place_xy(self) -> np.ndarray:
+        return self.point_xy + self._place_jitter[:2]
+
+
+def free_spot(
+    env, obj: str, keep_out: np.ndarray, *, margin: float = 0.03, keep_out_margin: float = 0.1
+) -> np.ndarray | None:
+    """A point (xy) on the surface ``obj`` stands on, near it, where its footprint (plus
+    ``margin``) touches no other object or fixture and stays ``keep_out_margin`` clear of the
+    ``keep_out`` corners (G, 8, 3; where a drawer will be once pulled out: the hand needs room
+    around the object), within comfortable reach of the robot.  The nearest such point to the
+    object, or None."""
+    corners = geom_corners(env, collision_geoms(env, obj))
+    lo, hi = aabb(corners)
+    centre = (lo + hi) / 2
+    radius = 0.5 * float(np.linalg.norm(hi[:2] - lo[:2])) + margin
+    support = surface_height(env, centre[:2], lo[2] + 0.005, set(int(g) for g in collision_geoms(env, obj)))
+    blockers = [(c, radius) for c in obstacle_corners(env, exclude=[obj])]
+    blockers += [(c, radius + keep_out_margin) for c in np.asarray(keep_out).reshape(-1, 8, 3)]
+    b_lo = np.array([c.min(axis=0) for c, _ in blockers]).reshape(-1, 3)
+    b_hi = np.array([c.max(axis=0) for c, _ in blockers]).reshape(-1, 3)
+    b_r = np.array([r for _, r in blockers])
+    base = robot_base(env)
+    best: tuple[float, np.ndarray] | None = None
+    for r in (0.10, 0.14, 0.18, 0.22, 0.26):
+        for k in range(24):
+            phi = 2 * math.pi * k / 24
+            xy = centre[:2] + r * np.array([math.cos(phi), math.sin(phi)])
+            reach = float(np.linalg.norm(xy - base[:2]))
+            if not 0.35 <= reach <= 0.70:
+                continue
+            near = (b_lo[:, 0] < xy[0] + b_r) & (b_hi[:, 0] > xy[0] - b_r) & (b_lo[:, 1] < xy[1] + b_r) & (b_hi[:, 1] > xy[1] - b_r)
+            if (near & (b_hi[:, 2] > lo[2] + 0.005)).any():
+                continue
+            here = surface_height(env, xy, hi[2] + 0.05, set())
+            if support is None or here is None or abs(here - support) > 0.01:
+                continue  # not the same surface (off the table, onto something)
+            cost = r + 0.5 * abs(reach - 0.55)
+            if best is None or cost < best[0]:
+                best = (cost, xy)
+    return None if best is None else best[1]
 
 
 def _claims(env, pred: GoalPredicate) -> bool:

@@ -279,8 +279,22 @@ def ramp_gripper_moving(ctx: ExpertContext, close: bool, n: float, target: Calla
         yield ctx.action_to(target(), start + (goal - start) * k / steps)
 
 
-def back_off(ctx: ExpertContext, away: np.ndarray, up: float, out: float, open_hand: bool = True) -> Iterator[np.ndarray]:
-    """Release (ramping the gripper open while lifting), then move away from the fixture and up."""
+def back_off(
+    ctx: ExpertContext, away: np.ndarray, up: float, out: float, open_hand: bool = True, separate: float = 0.0
+) -> Iterator[np.ndarray]:
+    """Release (ramping the gripper open while lifting), then move away from the fixture and up.
+
+    ``separate`` > 0 first moves that far along ``away`` at the current height: a fingertip that
+    pushed a face leaves it before rising, since rising along the face drags it by friction (a
+    stove knob turned to its limit is turned back out of LIBERO's 5 mrad "off" window)."""
+    if separate > 0:
+        st = ctx.state()
+        side = np.asarray(away, dtype=np.float64).copy()
+        side[2] = 0.0
+        n = float(np.linalg.norm(side))
+        if n > 1e-9:
+            target = Pose(st.ee_pos + side / n * separate, st.ee_rot)
+            yield from move_to(ctx, target, None, tol=0.004, max_steps=10, max_speed=0.3)
     st = ctx.state()
     lift = Pose(st.ee_pos + np.array([0.0, 0.0, up]), st.ee_rot)
     if open_hand and ctx.gripper > GRIPPER_OPEN:

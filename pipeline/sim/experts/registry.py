@@ -22,22 +22,35 @@ from pipeline.sim.experts.primitives import ScriptedExpert
 Builder = Callable[..., ScriptedExpert]
 
 
+def _nothing_else(pred: GoalPredicate) -> tuple[GoalPredicate, ...]:
+    return ()
+
+
 @dataclass(frozen=True)
 class ExpertEntry:
     name: str
     claims: Callable[[object, GoalPredicate], bool]
     build: Builder
     priority: int = 0
+    #: the other predicates this expert brings about on its way to ``pred`` (the drawer-then-place
+    #: expert opens the drawer): a several-predicate goal need not run them separately
+    brings_about: Callable[[GoalPredicate], tuple[GoalPredicate, ...]] = _nothing_else
 
 
 EXPERTS: Registry[ExpertEntry] = Registry("expert")
 
 
-def register_expert(name: str, *, claims: Callable[[object, GoalPredicate], bool], priority: int = 0):
+def register_expert(
+    name: str,
+    *,
+    claims: Callable[[object, GoalPredicate], bool],
+    priority: int = 0,
+    brings_about: Callable[[GoalPredicate], tuple[GoalPredicate, ...]] = _nothing_else,
+):
     """Decorator registering an expert builder for the predicates ``claims`` accepts."""
 
     def decorator(build: Builder) -> Builder:
-        EXPERTS.register(name)(ExpertEntry(name, claims, build, priority))
+        EXPERTS.register(name)(ExpertEntry(name, claims, build, priority, brings_about))
         return build
 
     return decorator
