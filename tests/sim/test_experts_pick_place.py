@@ -276,3 +276,14 @@ def test_an_object_the_opened_drawer_would_block_is_moved_aside_first():
                 moved_before_open = float(np.linalg.norm(body_pos(env, "chocolate_pudding_1")[:2] - start[:2]))
         assert expert.succeeded and env.success()
         assert moved_before_open is not None and moved_before_open > 0.05
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_book_that_only_just_fits_is_aligned_with_the_compartment():
+    """The caddy's right compartment is a 12.4 cm square region and the book 11.4 cm long: it
+    fits at any yaw by the old test (footprint inside the region), but at its grasp yaw it
+    caught the walls and landed on them (0 of 10).  A footprint with under 1.5 cm to spare is
+    now turned onto the nearer wall axis and lowered slowly."""
+    expert, success, _ = _run("libero_90", "STUDY_SCENE2_pick_up_the_book_and_place_it_in_the_right_compartment_of_the_caddy", 0)
+    assert expert.succeeded and success

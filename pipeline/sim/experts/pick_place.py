@@ -47,6 +47,13 @@ from pipeline.sim.experts.scene import (
 )
 
 
+#: Spare width (m, both sides together) below which an object is aligned with the walls of the
+#: ``In`` region it goes into (``PickPlaceExpert.fit_yaw_change``).
+FIT_CLEARANCE = 0.015
+#: Regions whose two horizontal half extents differ by less than this (m) count as square.
+SQUARE_REGION_TOLERANCE = 0.005
+
+
 class PickPlaceExpert(ScriptedExpert):
     """Grasp ``pred.subject`` and put it on / in ``pred.target`` (an object, fixture or region)."""
 
@@ -158,22 +165,27 @@ class PickPlaceExpert(ScriptedExpert):
 
     def _yaw_onto_narrow_axis(self, half: np.ndarray, n_angles: int) -> float:
         """Yaw (rad, resolution pi / ``n_angles``) that turns the held object's thinnest horizontal
-        direction onto the narrow axis of a region of world half extent ``half``."""
+        direction onto the narrow axis of a region of world half extent ``half`` (onto the nearer
+        axis of a square one)."""
         angles, widths = footprint_widths(self.obj_corners(), n_angles)
         thin = float(angles[int(np.argmin(widths))])
+        if abs(half[0] - half[1]) < SQUARE_REGION_TOLERANCE:
+            return math.remainder(-thin, math.pi / 2)
         narrow_axis = 0.0 if half[0] < half[1] else math.pi / 2
         return math.remainder(narrow_axis - thin, math.pi)
 
     def fit_yaw_change(self) -> float:
         """Yaw turn (rad) of the held object that fits its footprint into a narrow ``In`` region
-        (a book into a caddy compartment); 0 when it fits as it is or the target is not a region."""
+        (a book into a caddy compartment); 0 when it fits as it is with ``FIT_CLEARANCE`` to spare
+        on both axes, or the target is not a region.  A footprint that fits only just (a book in a
+        square compartment) is aligned with the walls as well: at its grasp yaw it catches them."""
         half = self._narrow_region_half()
         if half is None:
             return 0.0
         corners = self.obj_corners()
         w_x = width_along(corners, np.array([1.0, 0.0, 0.0]))
         w_y = width_along(corners, np.array([0.0, 1.0, 0.0]))
-        if w_x < 2 * half[0] and w_y < 2 * half[1]:
+        if w_x < 2 * half[0] - FIT_CLEARANCE and w_y < 2 * half[1] - FIT_CLEARANCE:
             return 0.0
         return self._yaw_onto_narrow_axis(half, 36)
 
