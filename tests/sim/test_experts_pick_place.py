@@ -23,10 +23,11 @@ from pipeline.sim.experts.geometry import (
     width_along,
     yaw_of_finger_axis,
 )
-from pipeline.sim.experts.goals import GoalPredicate, achievement_order, parse_goal
+from pipeline.sim.experts.goals import GoalPredicate, achievement_order, goal_of, parse_goal
 from pipeline.sim.experts.articulation import articulation, joint_qpos
 from pipeline.sim.experts.grasp import pinched_extent
-from pipeline.sim.experts.primitives import pose_action
+from pipeline.sim.experts.pick_place import PickPlaceExpert
+from pipeline.sim.experts.primitives import ExpertContext, pose_action
 from pipeline.sim.experts.scene import body_pos
 from pipeline.sim.suites import get_task
 
@@ -287,3 +288,34 @@ def test_a_book_that_only_just_fits_is_aligned_with_the_compartment():
     now turned onto the nearer wall axis and lowered slowly."""
     expert, success, _ = _run("libero_90", "STUDY_SCENE2_pick_up_the_book_and_place_it_in_the_right_compartment_of_the_caddy", 0)
     assert expert.succeeded and success
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@pytest.mark.parametrize("task", ["KITCHEN_SCENE9_put_the_frying_pan_on_the_cabinet_shelf",
+                                  "KITCHEN_SCENE9_put_the_frying_pan_under_the_cabinet_shelf"])
+def test_the_pan_slides_into_a_shelf_layer_from_its_open_side(task):
+    """A shelf layer has a board over it: a top-down place put the pan on top of the shelf
+    (0 of 10 each).  The region is found to be roofed with one open side, and the pan is carried
+    in front of it, body first, and slid in under the board."""
+    with LiberoEnv("libero_90", task, cameras=False) as env:
+        env.reset(0)
+        pred = goal_of(env)[0]
+        probe = PickPlaceExpert(env, pred, ExpertContext.create(env, np.random.default_rng(0), DemoConfig()),
+                                goal_check=lambda: False)
+        region = probe.roofed_target()
+        assert region is not None and region.roof > region.floor
+        assert np.allclose(region.out, [0.0, 1.0, 0.0])  # the shelf opens toward +y
+    expert, success, _ = _run("libero_90", task, 0)
+    assert expert.succeeded and success
+
+
+@pytest.mark.sim
+def test_open_regions_have_no_roof():
+    """A basket's region has nothing over it: the usual top-down place."""
+    with LiberoEnv("libero_object", 0, cameras=False) as env:
+        env.reset(0)
+        pred = goal_of(env)[0]
+        probe = PickPlaceExpert(env, pred, ExpertContext.create(env, np.random.default_rng(0), DemoConfig()),
+                                goal_check=lambda: False)
+        assert probe.roofed_target() is None
