@@ -19,6 +19,8 @@ from pipeline.sim.experts import make_expert
 from pipeline.sim.experts.articulation import Articulation, articulation, beyond, coast_stop, joint_qpos
 from pipeline.sim.experts.geometry import (
     TIP_BELOW_GRIP,
+    WristJoint,
+    closer_finger_sign,
     grip_for_tip,
     grip_frame,
     horizontal_perpendicular,
@@ -26,6 +28,7 @@ from pipeline.sim.experts.geometry import (
     rotation_about_axis,
     tilted_approach,
     top_down_rotation,
+    wrist_turn,
 )
 from pipeline.sim.experts.hinge import HingeExpert
 from pipeline.sim.experts.push import push_direction, rotate_xy, support_extent
@@ -223,3 +226,21 @@ def test_the_stove_stays_off_after_the_hand_leaves():
         assert joint_qpos(env, art) < art.rest_threshold
     finally:
         env.close()
+
+
+def test_wrist_turn_and_a_finger_sign_that_keeps_the_wrist_in_range():
+    """The two finger signs of a parallel-jaw hand are half a turn apart about the approach axis;
+    the smaller turn is preferred unless it takes the hand-rolling joint past its limit (a
+    drawer-closing push stalled there, 5 cm short of the bar)."""
+    down = np.array([0.0, 0.0, -1.0])
+    current = grip_frame(down, np.array([1.0, 0.0, 0.0]))
+    quarter = grip_frame(down, np.array([0.0, 1.0, 0.0]))
+    assert wrist_turn(current, quarter, down) == pytest.approx(-math.pi / 2)  # about -z: clockwise from above
+    assert wrist_turn(current, current, down) == pytest.approx(0.0)
+    finger = np.array([math.cos(0.3), math.sin(0.3), 0.0])  # 0.3 rad from the current finger axis
+    free = WristJoint(q=0.0, axis=down, lo=-2.9, hi=2.9)
+    assert np.allclose(closer_finger_sign(finger, down, current, free), finger)
+    # the small turn (-0.3 about -z) would take the joint to -2.95, past -2.9 + margin
+    at_limit = WristJoint(q=-2.65, axis=down, lo=-2.9, hi=2.9)
+    assert np.allclose(closer_finger_sign(finger, down, current, at_limit), -finger)
+    assert np.allclose(closer_finger_sign(finger, down, current), finger)  # no wrist given: the smaller turn

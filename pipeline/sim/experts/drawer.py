@@ -111,7 +111,7 @@ class DrawerExpert(ScriptedExpert):
 
     def rot(self, tilt: float) -> np.ndarray:
         approach = tilted_approach(-self.outward, tilt)
-        finger = closer_finger_sign(self.along_bar, approach, self.ctx.state().ee_rot)
+        finger = closer_finger_sign(self.along_bar, approach, self.ctx.state().ee_rot, self.ctx.wrist())
         return grip_frame(approach, finger)
 
     def _bar_point(self, lo: np.ndarray, hi: np.ndarray, along_out: float, z: float) -> np.ndarray:

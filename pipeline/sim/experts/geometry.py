@@ -34,6 +34,8 @@ Point sets (``corners``: (G, 8, 3) geom bounding-box corners, see ``scene.geom_c
 
 from __future__ import annotations
 
+from dataclasses import dataclass
+
 import math
 
 import numpy as np
@@ -176,14 +178,47 @@ def rotation_about_axis(axis: np.ndarray, angle: float) -> np.ndarray:
     return np.eye(3) + math.sin(angle) * kx + (1 - math.cos(angle)) * kx @ kx
 
 
-def closer_finger_sign(finger: np.ndarray, approach: np.ndarray, current_rot: np.ndarray) -> np.ndarray:
-    """``finger`` or ``-finger`` (the same parallel-jaw hand), whichever needs the smaller turn."""
-    best, best_err = None, None
+@dataclass(frozen=True)
+class WristJoint:
+    """The arm's last joint, which rolls the hand: position, world axis and range (rad)."""
+
+    q: float
+    axis: np.ndarray
+    lo: float
+    hi: float
+
+
+#: Distance (rad) from a wrist joint limit that a planned hand orientation keeps.
+WRIST_MARGIN = 0.05
+
+
+def wrist_turn(current_rot: np.ndarray, target_rot: np.ndarray, axis: np.ndarray) -> float:
+    """Signed angle (rad) about ``axis`` that turns the current finger axis (column 0) onto the
+    target's, both projected onto the plane perpendicular to ``axis``: what the wrist joint
+    rolling about that axis has to turn."""
+    a = np.asarray(axis, dtype=np.float64) / np.linalg.norm(axis)
+    u = current_rot[:, 0] - a * float(current_rot[:, 0] @ a)
+    v = target_rot[:, 0] - a * float(target_rot[:, 0] @ a)
+    return float(math.atan2(float(np.cross(u, v) @ a), float(u @ v)))
+
+
+def closer_finger_sign(
+    finger: np.ndarray, approach: np.ndarray, current_rot: np.ndarray, wrist: WristJoint | None = None
+) -> np.ndarray:
+    """``finger`` or ``-finger`` (the same parallel-jaw hand), whichever needs the smaller turn;
+    with ``wrist``, one that keeps the wrist joint ``WRIST_MARGIN`` inside its range comes first
+    (the smaller turn can be the one past the joint's limit, where the hand then stalls)."""
+    best, best_key = None, None
     for sign in (1.0, -1.0):
         rot = grip_frame(approach, sign * np.asarray(finger))
         err = float(np.linalg.norm(rotation_error(rot, current_rot)))
-        if best_err is None or err < best_err:
-            best, best_err = sign * np.asarray(finger, dtype=np.float64), err
+        outside = 0.0
+        if wrist is not None:
+            q = wrist.q + wrist_turn(current_rot, rot, wrist.axis)
+            outside = max(0.0, wrist.lo + WRIST_MARGIN - q, q - (wrist.hi - WRIST_MARGIN))
+        key = (outside > 0.0, err)
+        if best_key is None or key < best_key:
+            best, best_key = sign * np.asarray(finger, dtype=np.float64), key
     assert best is not None
     return best
 

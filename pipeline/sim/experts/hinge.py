@@ -181,7 +181,7 @@ class HingeExpert(ScriptedExpert):
             tilt = REACH_TILT * float(np.clip((reach - REACH_EASY) / (REACH_MAX - REACH_EASY), 0.0, 1.0))
             if tilt > 0:
                 approach = tilted_approach(out, tilt)
-        finger = closer_finger_sign(radial, approach, self.ctx.state().ee_rot)
+        finger = closer_finger_sign(radial, approach, self.ctx.state().ee_rot, self.ctx.wrist())
         return grip_frame(approach, finger)
 
     # -- the script -------------------------------------------------------------------------------

@@ -42,8 +42,8 @@ from typing import Callable, Iterator, Union
 import numpy as np
 
 from pipeline.core.config import DEFAULT_STEP_CAPS, DemoConfig
-from pipeline.sim.experts.geometry import MAX_GRIPPER_WIDTH, rotation_error
-from pipeline.sim.experts.scene import RobotState, robot_state
+from pipeline.sim.experts.geometry import MAX_GRIPPER_WIDTH, WristJoint, rotation_error
+from pipeline.sim.experts.scene import RobotState, robot_state, wrist_joint
 
 POS_SCALE = 0.05  #: metres per step at |a| = 1 (OSC_POSE output_max)
 ROT_SCALE = 0.5  #: radians per step at |a| = 1
@@ -149,6 +149,10 @@ class ExpertContext:
             max_speed=min(max_speed or self.speed, self.speed),
             pos_gain=self.pos_gain,
         )
+
+    def wrist(self) -> WristJoint | None:
+        """The hand-rolling joint now (``geometry.closer_finger_sign`` keeps it inside its range)."""
+        return wrist_joint(self.env)
 
     def hold_pose(self) -> Pose:
         st = self.state()

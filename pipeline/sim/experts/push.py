@@ -124,7 +124,7 @@ class PushExpert(ScriptedExpert):
         # of hanging behind it, where a cabinet or its handles may stand
         approach = tilted_approach(-d, self.lean)
         finger = rotate_xy(d, self._hand_angle)
-        rot = grip_frame(approach, closer_finger_sign(finger, approach, self.ctx.state().ee_rot))
+        rot = grip_frame(approach, closer_finger_sign(finger, approach, self.ctx.state().ee_rot, self.ctx.wrist()))
         return Pose(grip_for_tip(tip, rot), rot)
 
     def choose_hand_angle(self) -> float:

@@ -22,7 +22,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 
-from pipeline.sim.experts.geometry import aabb
+from pipeline.sim.experts.geometry import WristJoint, aabb
 
 
 @dataclass
@@ -184,3 +184,18 @@ def surface_height(env, xy: np.ndarray, z_from: float, exclude_geoms: set[int]) 
             continue
         return float(hit[2])
     return None
+
+
+#: The joint that rolls the hand (LIBERO's Panda).
+WRIST_JOINT = "robot0_joint7"
+
+
+def wrist_joint(env) -> WristJoint | None:
+    """The arm's hand-rolling joint as it is now (None if the robot has no such joint)."""
+    model, data = env.sim.model, env.sim.data
+    try:
+        j = int(model.joint_name2id(WRIST_JOINT))
+    except ValueError:
+        return None
+    lo, hi = (float(x) for x in model.jnt_range[j])
+    return WristJoint(float(data.qpos[model.jnt_qposadr[j]]), np.array(data._data.xaxis[j]), lo, hi)
