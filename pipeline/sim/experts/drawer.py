@@ -37,7 +37,6 @@ from pipeline.sim.experts.articulation import (
 from pipeline.sim.experts.geometry import (
     TIP_BELOW_GRIP,
     TIP_HALF,
-    aabb,
     closer_finger_sign,
     current_yaw,
     grip_for_tip,
@@ -49,7 +48,8 @@ from pipeline.sim.experts.geometry import (
 )
 from pipeline.sim.experts.goals import GoalPredicate
 from pipeline.sim.experts.grasp import grasp_overlap
-from pipeline.sim.experts.pick_place import PickPlaceExpert, PlaceAtPointExpert, free_spot
+from pipeline.sim.experts.aside import PlaceAtPointExpert, free_spot
+from pipeline.sim.experts.pick_place import PickPlaceExpert
 from pipeline.sim.experts.primitives import (
     GRIPPER_CLOSE,
     GRIPPER_OPEN,

@@ -16,7 +16,6 @@ Plan, re-evaluated from the sim every step (closed loop):
 from __future__ import annotations
 
 import math
-from dataclasses import dataclass
 from typing import Iterator
 
 import numpy as np
@@ -36,12 +35,12 @@ from pipeline.sim.experts.primitives import (
     set_gripper,
 )
 from pipeline.sim.experts.registry import register_expert
+from pipeline.sim.experts.roofed import RoofedRegion, insert_from_side, roofed_region
 from pipeline.sim.experts.scene import (
     body_pos,
     collision_geoms,
     geom_corners,
     obstacle_corners,
-    robot_base,
     site_pos,
     site_rot,
     surface_height,
@@ -53,17 +52,6 @@ from pipeline.sim.experts.scene import (
 FIT_CLEARANCE = 0.015
 #: Regions whose two horizontal half extents differ by less than this (m) count as square.
 SQUARE_REGION_TOLERANCE = 0.005
-
-
-@dataclass
-class RoofedRegion:
-    """A goal region under a structure's board (a shelf's layer): it is entered from its open side."""
-
-    centre: np.ndarray  #: region centre (3,)
-    half: np.ndarray  #: world half extents (3,)
-    out: np.ndarray  #: unit horizontal direction out of the open side (3,)
-    floor: float  #: height of the surface inside
-    roof: float  #: height of the board above
 
 
 class PickPlaceExpert(ScriptedExpert):
@@ -85,9 +73,9 @@ class PickPlaceExpert(ScriptedExpert):
         #: yaws (solid) / rim directions (hollow) of grasps that failed, avoided on the next try
         self._failed_yaws: list[float] = []
         #: the held object has been lowered to its release height (``post_ready``)
-        self._lowered = False
+        self.lowered = False
         #: the object's height when last grasped from rest (``insert_from_side``)
-        self._rest_height: float | None = None
+        self.rest_height: float | None = None
 
     # ------------------------------------------------------------------ state
     def _describe_target(self, env, pred: GoalPredicate) -> TargetInfo | None:
@@ -220,118 +208,8 @@ class PickPlaceExpert(ScriptedExpert):
         return float(max(0.0, min(half[0] - thin / 2, half[1] - long_ / 2)))
 
     def roofed_target(self) -> RoofedRegion | None:
-        """The goal region as a ``RoofedRegion`` when a board of the structure it belongs to lies
-        over it (within 5 cm above its top, covering half its footprint) and one of its four
-        sides has no wall; the open side facing the robot most is used.  None otherwise."""
-        t = self.target
-        if t is None or t.kind != "site" or t.half_size is None or t.body is None:
-            return None
-        centre = site_pos(self.env, t.name)
-        half = np.abs(site_rot(self.env, t.name) @ t.half_size)
-        per_geom = geom_corners(self.env, collision_geoms(self.env, t.body))
-        g_lo, g_hi = per_geom.min(axis=1), per_geom.max(axis=1)
-        r_lo, r_hi = centre - half, centre + half
-        cover = np.clip(np.minimum(g_hi[:, 0], r_hi[0]) - np.maximum(g_lo[:, 0], r_lo[0]), 0, None) * np.clip(
-            np.minimum(g_hi[:, 1], r_hi[1]) - np.maximum(g_lo[:, 1], r_lo[1]), 0, None
-        )
-        area = float(4 * half[0] * half[1])
-        roofs = (cover > 0.5 * area) & (g_lo[:, 2] > centre[2]) & (g_lo[:, 2] < r_hi[2] + 0.05)
-        if not roofs.any():
-            return None
-        roof = float(g_lo[roofs, 2].min())
-        floor = surface_height(self.env, centre[:2], roof - 0.005, self._obj_geom_set)
-        if floor is None:
-            return None
-        base = robot_base(self.env)
-        best: tuple[float, np.ndarray] | None = None
-        for axis in range(2):
-            for sign in (-1.0, 1.0):
-                out = np.zeros(3)
-                out[axis] = sign
-                other = 1 - axis
-                face = centre[axis] + sign * half[axis]
-                # a wall: a piece just beyond the face, across most of it, between floor and roof
-                beyond_lo = np.minimum(g_lo[:, axis] * sign, g_hi[:, axis] * sign)
-                beyond_hi = np.maximum(g_lo[:, axis] * sign, g_hi[:, axis] * sign)
-                near_face = (beyond_hi > face * sign - 0.01) & (beyond_lo < face * sign + 0.04)
-                across = np.clip(np.minimum(g_hi[:, other], r_hi[other]) - np.maximum(g_lo[:, other], r_lo[other]), 0, None)
-                tall = (g_hi[:, 2] > floor + 0.02) & (g_lo[:, 2] < roof - 0.02)
-                if (near_face & (across > half[other]) & tall).any():
-                    continue
-                towards_robot = float(out[:2] @ (base[:2] - centre[:2]))
-                if best is None or towards_robot > best[0]:
-                    best = (towards_robot, out)
-        if best is None:
-            return None
-        return RoofedRegion(centre, half, best[1], float(floor), roof)
-
-    def insert_from_side(self, region: RoofedRegion) -> Iterator[np.ndarray]:
-        """Carry the object in front of the region's open side, turned so that its body leads and
-        low enough to pass under the board, slide it in until its origin is inside (its far end
-        1 cm short of the back), set it down, release and withdraw the way it came."""
-        ctx = self.ctx
-        out = region.out
-        st = ctx.state()
-        origin = body_pos(self.env, self.obj)
-        # turn the hand so that the object's origin lies ahead of it (into the region)
-        lead = origin[:2] - st.ee_pos[:2]
-        turn = 0.0
-        if float(np.linalg.norm(lead)) > 0.02:
-            turn = math.remainder(math.atan2(-out[1], -out[0]) - math.atan2(lead[1], lead[0]), 2 * math.pi)
-        rot = rotz(turn) @ st.ee_rot
-        lo, hi = self.obj_bounds()
-        # its height as it stood before the grasp (held by one end it droops and looks taller)
-        height = self._rest_height if self._rest_height is not None else float(hi[2] - lo[2])
-        if region.floor + 0.01 + height > region.roof - 0.005:
-            return  # it does not fit under the board standing as it is
-        offset_z = float(st.ee_pos[2] - lo[2])  # grip site above the object's bottom (now)
-
-        def rotated_offsets() -> tuple[np.ndarray, float]:
-            """(hand - origin) in xy once turned, and how far the object reaches ahead of its origin."""
-            o = body_pos(self.env, self.obj)[:2]
-            rel_hand = ctx.state().ee_pos[:2] - o
-            c, s_ = math.cos(turn), math.sin(turn)
-            r2 = np.array([[c, -s_], [s_, c]])
-            corners = self.obj_corners().reshape(-1, 3)[:, :2] - ctx.state().ee_pos[:2]
-            ahead = float(((r2 @ corners.T).T @ -out[:2]).max() - (r2 @ -rel_hand) @ -out[:2])
-            return r2 @ rel_hand, ahead
-
-        hand_rel, ahead = rotated_offsets()
-        # origin target: the region centre, moved toward the open side so the far end stays inside
-        far_face = float(region.centre[:2] @ -out[:2] + region.half[:2] @ np.abs(out[:2]))
-        depth = min(float(region.centre[:2] @ -out[:2]), far_face - ahead - 0.01)
-        target_origin = region.centre[:2] + (-out[:2]) * (depth - float(region.centre[:2] @ -out[:2]))
-        open_face = float(region.centre[:2] @ out[:2] + region.half[:2] @ np.abs(out[:2]))
-        entry_origin = target_origin + out[:2] * (open_face - float(target_origin @ out[:2]) + ahead + 0.04)
-        slide_z = region.floor + 0.012 + offset_z
-        carry = max(self.clear_height(st.ee_pos[:2], entry_origin + hand_rel, 0.1), slide_z - offset_z) + 0.05 + offset_z
-        carry = min(carry, 1.35)
-
-        def at(xy: np.ndarray, z: float) -> Pose:
-            return Pose(np.array([xy[0], xy[1], z]), rot)
-
-        def bottom_at(xy: np.ndarray, bottom: float):
-            # closed loop on the object's lowest point: held by one end (a pan by its handle) it
-            # droops more the further it is carried
-            def pose() -> Pose:
-                now = ctx.state().ee_pos[2] - self.obj_bounds()[0][2]
-                return at(xy, bottom + now)
-
-            return pose
-
-        slide_bottom = region.floor + 0.015
-        yield from move_to(ctx, Pose(np.array([st.ee_pos[0], st.ee_pos[1], carry]), st.ee_rot), GRIPPER_CLOSE, tol=0.02, max_steps=40)
-        yield from move_to(ctx, at(entry_origin + hand_rel, carry), GRIPPER_CLOSE, tol=0.015, rot_tol=0.08, max_steps=90)
-        yield from move_to(ctx, bottom_at(entry_origin + hand_rel, slide_bottom), GRIPPER_CLOSE, tol=0.01, rot_tol=0.08, max_steps=60, max_speed=0.6)
-        yield from move_to(ctx, bottom_at(target_origin + hand_rel, slide_bottom), GRIPPER_CLOSE, tol=0.01, rot_tol=0.08, max_steps=90, max_speed=0.4)
-        yield from move_to(ctx, bottom_at(target_origin + hand_rel, region.floor + 0.004), GRIPPER_CLOSE, tol=0.006, max_steps=20, max_speed=0.3)
-        self._lowered = True
-        yield from hold(ctx, 2)
-        st = ctx.state()
-        yield from set_gripper(ctx, close=False, n=4, target=Pose(st.ee_pos.copy(), st.ee_rot), settle=12)
-        back = Pose(np.array([*(st.ee_pos[:2] + out[:2] * (ahead + 0.06)), st.ee_pos[2] + 0.01]), st.ee_rot)
-        yield from move_to(ctx, back, GRIPPER_OPEN, tol=0.01, max_steps=40, max_speed=0.4)
-        yield from retreat(ctx, dz=0.08, max_steps=20)
+        """The goal region as a ``roofed.RoofedRegion`` (a shelf layer), or None."""
+        return None if self.target is None else roofed_region(self.env, self.target, self._obj_geom_set)
 
     def clear_height(self, start_xy: np.ndarray, goal_xy: np.ndarray, margin: float) -> float:
         """Highest obstacle top in the corridor between two points (xy) of half-width ``margin``."""
@@ -371,7 +249,7 @@ class PickPlaceExpert(ScriptedExpert):
         if st.ee_pos[2] < hi[2] + 0.04:
             yield from move_to(ctx, Pose(st.ee_pos + np.array([0, 0, hi[2] + 0.06 - st.ee_pos[2]]), st.ee_rot), GRIPPER_OPEN, tol=0.015, max_steps=20)
         self.plan = self.plan_grasp()
-        self._rest_height = float(hi[2] - lo[2])
+        self.rest_height = float(hi[2] - lo[2])
         jitter = ctx.jitter_xy()
         hover = 0.05 + 0.02 * ctx.rng.random()
 
@@ -418,7 +296,7 @@ class PickPlaceExpert(ScriptedExpert):
         ctx = self.ctx
         roofed = self.roofed_target()
         if roofed is not None:
-            yield from self.insert_from_side(roofed)
+            yield from insert_from_side(self, roofed)
             return
         lo, hi = self.obj_bounds()
         fit = abs(self.fit_yaw_change()) > 1e-6  # a narrow region the object must be turned into
@@ -484,12 +362,12 @@ class PickPlaceExpert(ScriptedExpert):
                 z = max(z, ctx.state().ee_pos[2])
             return Pose(np.array([xy[0], xy[1], z]), rot_now())
 
-        self._lowered = False
+        self.lowered = False
         if ctx.state().ee_pos[2] < carry_bottom + offset() - 0.02:
             yield from move_to(ctx, up, GRIPPER_CLOSE, tol=0.02, max_steps=40)
         yield from move_to(ctx, over, GRIPPER_CLOSE, tol=0.012, rot_tol=0.05 if fit else 0.08, max_steps=80)
         yield from move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=50 if not fit else 80, max_speed=descend_speed)
-        self._lowered = True
+        self.lowered = True
         if not self.holding():
             return
         yield from hold(ctx, 2)
@@ -572,7 +450,7 @@ class PickPlaceExpert(ScriptedExpert):
     def post_ready(self) -> bool:
         # the goal region is often entered on the way down (a basket, a bowl): finish lowering
         # before releasing, a tall object dropped from there tips over
-        return self._lowered or not self.holding()
+        return self.lowered or not self.holding()
 
     def post_success_script(self) -> Iterator[np.ndarray]:
         # the goal often starts to hold while the hand is opening (the object settles onto its
@@ -585,61 +463,6 @@ class PickPlaceExpert(ScriptedExpert):
             yield from retreat(self.ctx, dz=0.05, max_steps=15)
         while True:
             yield self.ctx.action_to(self.ctx.hold_pose(), GRIPPER_OPEN)
-
-
-class PlaceAtPointExpert(PickPlaceExpert):
-    """Grasp ``obj`` and put it down on the surface at a point (xy): clears an object out of the
-    way of a fixture that is about to move over it (``drawer.DrawerThenPlaceExpert``).  The
-    caller's ``goal_check`` says when it is done."""
-
-    def __init__(self, env, obj: str, point_xy: np.ndarray, ctx: ExpertContext, **kwargs) -> None:
-        self.point_xy = np.asarray(point_xy, dtype=np.float64)[:2].copy()
-        super().__init__(env, GoalPredicate("on", (obj, "surface point")), ctx, **kwargs)
-
-    def _describe_target(self, env, pred: GoalPredicate) -> TargetInfo | None:
-        return None
-
-    def place_xy(self) -> np.ndarray:
-        return self.point_xy + self._place_jitter[:2]
-
-
-def free_spot(
-    env, obj: str, keep_out: np.ndarray, *, margin: float = 0.03, keep_out_margin: float = 0.1
-) -> np.ndarray | None:
-    """A point (xy) on the surface ``obj`` stands on, near it, where its footprint (plus
-    ``margin``) touches no other object or fixture and stays ``keep_out_margin`` clear of the
-    ``keep_out`` corners (G, 8, 3; where a drawer will be once pulled out: the hand needs room
-    around the object), within comfortable reach of the robot.  The nearest such point to the
-    object, or None."""
-    corners = geom_corners(env, collision_geoms(env, obj))
-    lo, hi = aabb(corners)
-    centre = (lo + hi) / 2
-    radius = 0.5 * float(np.linalg.norm(hi[:2] - lo[:2])) + margin
-    support = surface_height(env, centre[:2], lo[2] + 0.005, set(int(g) for g in collision_geoms(env, obj)))
-    blockers = [(c, radius) for c in obstacle_corners(env, exclude=[obj])]
-    blockers += [(c, radius + keep_out_margin) for c in np.asarray(keep_out).reshape(-1, 8, 3)]
-    b_lo = np.array([c.min(axis=0) for c, _ in blockers]).reshape(-1, 3)
-    b_hi = np.array([c.max(axis=0) for c, _ in blockers]).reshape(-1, 3)
-    b_r = np.array([r for _, r in blockers])
-    base = robot_base(env)
-    best: tuple[float, np.ndarray] | None = None
-    for r in (0.10, 0.14, 0.18, 0.22, 0.26):
-        for k in range(24):
-            phi = 2 * math.pi * k / 24
-            xy = centre[:2] + r * np.array([math.cos(phi), math.sin(phi)])
-            reach = float(np.linalg.norm(xy - base[:2]))
-            if not 0.35 <= reach <= 0.70:
-                continue
-            near = (b_lo[:, 0] < xy[0] + b_r) & (b_hi[:, 0] > xy[0] - b_r) & (b_lo[:, 1] < xy[1] + b_r) & (b_hi[:, 1] > xy[1] - b_r)
-            if (near & (b_hi[:, 2] > lo[2] + 0.005)).any():
-                continue
-            here = surface_height(env, xy, hi[2] + 0.05, set())
-            if support is None or here is None or abs(here - support) > 0.01:
-                continue  # not the same surface (off the table, onto something)
-            cost = r + 0.5 * abs(reach - 0.55)
-            if best is None or cost < best[0]:
-                best = (cost, xy)
-    return None if best is None else best[1]
 
 
 def _claims(env, pred: GoalPredicate) -> bool:
