@@ -318,3 +318,13 @@ def test_open_regions_have_no_roof():
         probe = PickPlaceExpert(env, pred, ExpertContext.create(env, np.random.default_rng(0), DemoConfig()),
                                 goal_check=lambda: False)
         assert probe.roofed_target() is None
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_bowl_under_the_drawer_handle_is_moved_aside_before_the_drawer_opens():
+    """"Open the top drawer and put the bowl in it": the bowl stands where the pulled-out drawer's
+    handle would be over the hand's way up; the forecast covers the column the hand sweeps while
+    lifting, so the bowl is moved aside first (3 of 10 init states succeeded before)."""
+    expert, success, _ = _run("libero_90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it", 0)
+    assert expert.succeeded and success

@@ -23,7 +23,7 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from pipeline.core.config import DEFAULT_STEP_CAPS, DemoConfig
+from pipeline.core.config import DemoConfig, EnvConfig
 from pipeline.core.errors import UnknownNameError
 from pipeline.sim.experts import drawer, hinge, pick_place, push
 from pipeline.sim.experts.goals import (GoalPredicate, achievement_order, describe_target, goal_holds, goal_of,
@@ -115,7 +115,7 @@ def make_expert(env, rng: np.random.Generator, cfg: DemoConfig | None = None, *,
     """
     cfg = cfg or DemoConfig()
     preds = goal_of(env)
-    budget = int(max_steps if max_steps is not None else DEFAULT_STEP_CAPS.get(env.task.suite, 400))
+    budget = int(max_steps if max_steps is not None else EnvConfig().step_cap(env.task.suite))
     order = achievement_order(preds, lambda name: describe_target(env, name).body)
     parts = [(preds[i], entry_for(env, preds[i])) for i in order]
     ctx = ExpertContext.create(env, rng, cfg)

@@ -241,6 +241,8 @@ def build_drawer(env, pred: GoalPredicate, ctx: ExpertContext, **kwargs) -> Draw
 #: Growth of the best grasp's overlap (``grasp.grasp_overlap`` units, 1e-5 m^3) beyond which a
 #: drawer about to be opened is said to block the object (it is moved aside first).
 BLOCKED_OVERLAP = 0.5
+#: Clearances (m) from the opened drawer tried in turn for the spot an object is moved aside to.
+ASIDE_MARGINS = (0.1, 0.07, 0.05)
 
 
 class DrawerThenPlaceExpert(ScriptedExpert):
@@ -272,7 +274,12 @@ class DrawerThenPlaceExpert(ScriptedExpert):
 
     def move_aside(self, keep_out: np.ndarray) -> Iterator[np.ndarray]:
         """Put the object down on a free spot clear of where the drawer will be."""
-        spot = free_spot(self.env, self.pred.subject, keep_out, keep_out_margin=0.1)
+        # as far from the drawer as the table allows: 10 cm where there is room, else less
+        spot = None
+        for margin in ASIDE_MARGINS:
+            spot = free_spot(self.env, self.pred.subject, keep_out, keep_out_margin=margin)
+            if spot is not None:
+                break
         if spot is None:
             return
         obj = self.pred.subject

@@ -47,6 +47,9 @@ INFEASIBLE_COST = 1e3
 #: Height (m) above the grip point from which the hand descends vertically to a grasp (the
 #: pick-and-place expert hovers 5-7 cm above it).
 APPROACH_HOVER = 0.07
+#: Height (m) above the grip point that the palm sweeps while a grasped object is lifted to be
+#: carried (``grasp_overlap``: does a fixture about to move get in the way of the whole grasp).
+LIFT_SWEEP = 0.25
 
 
 @dataclass
@@ -73,21 +76,27 @@ def rim_top(corners: np.ndarray, centre: np.ndarray, phi: float, radius: float) 
     return float(tops[near].max()) if near.any() else float(tops.max())
 
 
-def candidate_cost(obstacles, grip: np.ndarray, u: np.ndarray, opening: float) -> float:
+def candidate_cost(obstacles, grip: np.ndarray, u: np.ndarray, opening: float, sweep: float = APPROACH_HOVER) -> float:
     """Overlap volume with the obstacles of the hand (fingers and palm) at a grasp and on its way
-    down to it: the hand descends vertically from ``APPROACH_HOVER`` above the grip point, so the
+    down to it: the hand descends vertically from ``sweep`` above the grip point, so the
     palm sweeps that much higher than where it ends (an open drawer's handle above an object
     blocks the descent, not the final pose)."""
     cost = 0.0
     for side in (-1.0, 1.0):
         tip = grip + side * u * (opening / 2 + FINGER_HALF)
         cost += box_overlap(obstacles, tip, u, FINGER_HALF, FINGER_HALF * 1.5, grip[2] + FINGER_Z_LO, grip[2] + PALM_Z_LO)
-    cost += box_overlap(obstacles, grip, u, PALM_HALF_U, PALM_HALF_V, grip[2] + PALM_Z_LO, grip[2] + APPROACH_HOVER + PALM_Z_HI)
+    cost += box_overlap(obstacles, grip, u, PALM_HALF_U, PALM_HALF_V, grip[2] + PALM_Z_LO, grip[2] + sweep + PALM_Z_HI)
     return cost
 
 
 def plan_grasp(
-    env, obj: str, corners: np.ndarray, cur: float, failed: Sequence[float], extra_obstacles: np.ndarray | None = None
+    env,
+    obj: str,
+    corners: np.ndarray,
+    cur: float,
+    failed: Sequence[float],
+    extra_obstacles: np.ndarray | None = None,
+    sweep: float = APPROACH_HOVER,
 ) -> GraspPlan:
     """The grasp of object ``obj`` (collision-geom ``corners``, hand yaw now ``cur``) with the least
     hand overlap with its neighbours, avoiding the yaws / rim directions of ``failed`` grasps:
@@ -111,7 +120,7 @@ def plan_grasp(
     wide = max(hi[0] - lo[0], hi[1] - lo[1]) > 0.16
     if hollow and wide:
         # too wide for a bowl-like rim grasp (a pan): take its handle if the hand fits there
-        plan = thin_part_grasp(env, obj, corners, obstacles, cur)
+        plan = thin_part_grasp(env, obj, corners, obstacles, cur, sweep)
         if plan is not None and plan.cost < 1.0:
             return plan
     if hollow:
@@ -137,7 +146,7 @@ def plan_grasp(
             d = np.array([math.cos(phi), math.sin(phi), 0.0])
             z = rim_top(corners, centre, phi, radius) - 0.012
             grip = np.array([centre[0], centre[1], z]) + d * radius
-            cost = candidate_cost(rim_obstacles, grip, d, 0.05) * 1e5
+            cost = candidate_cost(rim_obstacles, grip, d, 0.05, sweep) * 1e5
             # prefer a grip point at a comfortable reach from the robot's base (the side
             # facing the robot for most objects, the far side for one close to the base,
             # where the hand cannot come down steeply) and a small turn from now
@@ -155,7 +164,7 @@ def plan_grasp(
         yaw = math.pi * k / 18 - math.pi / 2
         u = np.array([-math.sin(yaw), math.cos(yaw), 0.0])
         width = width_along(corners, u)
-        cost = candidate_cost(obstacles, grip_centre, u, min(MAX_GRIPPER_WIDTH, width + 0.02)) * 1e5
+        cost = candidate_cost(obstacles, grip_centre, u, min(MAX_GRIPPER_WIDTH, width + 0.02), sweep) * 1e5
         cost += max(0.0, width - GRASPABLE_WIDTH) * 100 + 0.5 * width
         if width > MAX_GRIPPER_WIDTH - 0.004:
             cost += INFEASIBLE_COST  # wider than the open hand: never better than one that fits
@@ -168,7 +177,7 @@ def plan_grasp(
     plan = best[1]
     u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
     if width_along(corners, u) > GRASPABLE_WIDTH:
-        plan = thin_part_grasp(env, obj, corners, obstacles, cur) or plan
+        plan = thin_part_grasp(env, obj, corners, obstacles, cur, sweep) or plan
     return plan
 
 
@@ -191,7 +200,9 @@ def pinched_extent(corners: np.ndarray, grip: np.ndarray, u: np.ndarray) -> tupl
     return float(cu[mask].min()), float(cu[mask].max()), mask
 
 
-def thin_part_grasp(env, obj: str, corners: np.ndarray, obstacles: np.ndarray, cur: float) -> GraspPlan | None:
+def thin_part_grasp(
+    env, obj: str, corners: np.ndarray, obstacles: np.ndarray, cur: float, sweep: float = APPROACH_HOVER
+) -> GraspPlan | None:
     """For objects wider than the hand: grasp a thin part that sticks out of the bulk (a pan's
     handle, a moka pot's), a little toward the bulk from the piece's middle.
 
@@ -225,7 +236,7 @@ def thin_part_grasp(env, obj: str, corners: np.ndarray, obstacles: np.ndarray, c
             grip = grip + u * 0.5 * (p_lo + p_hi)
             opening = p_hi - p_lo + 0.03
             hand_obstacles = np.concatenate([obstacles, corners[~pinched]]) if (~pinched).any() else obstacles
-            overlap = candidate_cost(hand_obstacles, grip, u, opening) * 1e5
+            overlap = candidate_cost(hand_obstacles, grip, u, opening, sweep) * 1e5
             # prefer long pieces far from the bulk (handles), then a small turn
             cost = overlap - 1.0 * float(np.linalg.norm(pc[:2] - origin[:2])) - 0.5 * length
             yaw_c = nearest_equivalent_yaw(yaw, cur)
@@ -237,14 +248,15 @@ def thin_part_grasp(env, obj: str, corners: np.ndarray, obstacles: np.ndarray, c
 
 def grasp_overlap(env, obj: str, corners: np.ndarray, cur: float, extra_obstacles: np.ndarray | None = None) -> float:
     """The hand's overlap (``candidate_cost`` x 1e5) with the scene, plus ``extra_obstacles``, at
-    the best grasp of ``obj`` planned with them: how much those obstacles would get in the way."""
-    plan = plan_grasp(env, obj, corners, cur, (), extra_obstacles)
+    the best grasp of ``obj`` planned with them, over the whole column the hand sweeps coming down
+    and lifting the object (``LIFT_SWEEP``): how much those obstacles would get in the way."""
+    plan = plan_grasp(env, obj, corners, cur, (), extra_obstacles, LIFT_SWEEP)
     obstacles = obstacle_corners(env, exclude=[obj])
     if extra_obstacles is not None and len(extra_obstacles):
         obstacles = np.concatenate([obstacles, extra_obstacles]) if len(obstacles) else np.asarray(extra_obstacles)
     u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
     opening = min(MAX_GRIPPER_WIDTH, width_along(corners, u) + 0.02) if not plan.rim else 0.05
-    return candidate_cost(obstacles, plan.pos, u, opening) * 1e5
+    return candidate_cost(obstacles, plan.pos, u, opening, LIFT_SWEEP) * 1e5
 
 
 def track_grasp(env, obj: str, plan: GraspPlan, corners: np.ndarray) -> GraspPlan:

@@ -41,7 +41,7 @@ from typing import Callable, Iterator, Union
 
 import numpy as np
 
-from pipeline.core.config import DEFAULT_STEP_CAPS, DemoConfig
+from pipeline.core.config import DemoConfig, EnvConfig
 from pipeline.sim.experts.geometry import MAX_GRIPPER_WIDTH, WristJoint, rotation_error
 from pipeline.sim.experts.scene import RobotState, robot_state, wrist_joint
 
@@ -348,7 +348,7 @@ class ScriptedExpert:
         self.rng = self.ctx.rng
         self.goal_check = goal_check or env.success
         suite = env.task.suite
-        self.max_steps = int(max_steps if max_steps is not None else DEFAULT_STEP_CAPS.get(suite, 400))
+        self.max_steps = int(max_steps if max_steps is not None else EnvConfig().step_cap(suite))
         self.post_success_steps = int(
             self.cfg.post_success_steps if post_success_steps is None else post_success_steps
         )
