@@ -126,7 +126,10 @@ def coast_stop(env, art: Articulation) -> float:
     model, data = env.sim.model._model, env.sim.data._data
     dof = int(model.jnt_dofadr[art.joint_id])
     mass_matrix = np.zeros((model.nv, model.nv))
-    mujoco.mj_fullM(model, data, mass_matrix)
+    try:
+        mujoco.mj_fullM(model, data, mass_matrix)  # mujoco 3.3+: (model, data, dst)
+    except TypeError:
+        mujoco.mj_fullM(model, mass_matrix, data.qM)  # earlier 3.x: (model, dst, qM)
     inertia = float(mass_matrix[dof, dof])
     damping = float(model.dof_damping[dof])
     tau = inertia / damping if damping > 1e-9 else 1.0

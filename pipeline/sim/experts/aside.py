@@ -36,8 +36,9 @@ def free_spot(
     """A point (xy) on the surface ``obj`` stands on, near it, where its footprint (plus
     ``margin``) touches no other object or fixture and stays ``keep_out_margin`` clear of the
     ``keep_out`` corners (G, 8, 3; where a drawer will be once pulled out: the hand needs room
-    around the object), within comfortable reach of the robot.  The nearest such point to the
-    object, or None."""
+    around the object), within comfortable reach of the robot (0.35-0.70 m from its base).  The
+    candidate with the least distance from the object plus half its distance from a 0.55 m
+    reach, or None."""
     corners = geom_corners(env, collision_geoms(env, obj))
     lo, hi = aabb(corners)
     centre = (lo + hi) / 2

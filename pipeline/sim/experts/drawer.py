@@ -284,11 +284,9 @@ class DrawerThenPlaceExpert(ScriptedExpert):
             return
         obj = self.pred.subject
 
-        def put_down() -> bool:
-            return float(np.linalg.norm(body_pos(self.env, obj)[:2] - spot)) < 0.04 and not aside.holding()
-
-        aside = PlaceAtPointExpert(self.env, obj, spot, self.ctx, goal_check=put_down,
-                                   max_steps=max(1, self.max_steps - self.n_steps), post_success_steps=8)
+        aside = PlaceAtPointExpert(self.env, obj, spot, self.ctx, max_steps=max(1, self.max_steps - self.n_steps),
+                                   post_success_steps=8)
+        aside.goal_check = lambda: float(np.linalg.norm(body_pos(self.env, obj)[:2] - spot)) < 0.04 and not aside.holding()
         while not aside.finished:
             yield aside.act()
 

@@ -16,7 +16,7 @@ Rotations
                                                 taking current to target
     ``grip_frame(approach, finger)``            hand rotation from an approach and a finger axis
     ``tilted_approach(lean_dir, tilt)``         a downward approach leaning toward a direction
-    ``closer_finger_sign(finger, approach, current_rot)``  the finger sign needing the smaller turn
+    ``closer_finger_sign(finger, approach, current_rot, wrist)``  the finger sign needing the smaller turn (inside the wrist's range)
     ``horizontal_perpendicular``, ``rotate_about_axis``, ``rotation_about_axis``
 
 Hand geometry relative to the grip site

@@ -111,9 +111,10 @@ class HingeExpert(ScriptedExpert):
         self.grasp_handle = grasp
         lo, hi = (art.act_threshold, art.act_limit) if act else (art.rest_threshold, art.rest_limit)
         self.target_q = lo + (hi - lo) * float(ctx.rng.uniform(0.1, 0.3) if act else ctx.rng.uniform(0.4, 0.8))
-        #: where a push lets the body coast to: the target, or, for a goal window narrower than
-        #: ``NARROW_WINDOW`` that ends at the joint's limit, 90 % of the way to the limit (the
-        #: hand leaving the body nudges it back a little; hitting the limit bounces it back)
+        #: where a push lets the body coast to: the target, or, for a goal window (LIBERO's range,
+        #: threshold to far end) narrower than ``NARROW_WINDOW``, 90 % of the way to its far end
+        #: (the stove knob's "off" range ends at its joint limit: hitting it bounces the knob back,
+        #: and the hand leaving nudges it a little)
         self.coast_target = lo + 0.9 * (hi - lo) if abs(hi - lo) < NARROW_WINDOW else self.target_q
         self.direction = art.sign if act else -art.sign
         self._radius_jitter = float(ctx.rng.uniform(-0.05, 0.05))
@@ -121,6 +122,7 @@ class HingeExpert(ScriptedExpert):
         #: steps the goal has held while waiting for the body to come to rest (``post_ready``)
         self._waited_for_rest = 0
         self._still_steps = 0  #: consecutive steps the body has been still (``at_rest``)
+        self._rest_checked_at = -1  #: the step ``_still_steps`` was last counted at
 
     def q(self) -> float:
         return joint_qpos(self.env, self.art)
@@ -186,6 +188,7 @@ class HingeExpert(ScriptedExpert):
 
     # -- the script -------------------------------------------------------------------------------
     def script(self) -> Iterator[np.ndarray]:
+        self._waited_for_rest = 0  # a restart (the goal was lost) waits for rest afresh
         for _ in range(self.max_attempts):
             if self.grasp_handle and not beyond(self.q(), self.art.rest_threshold, -self.direction):
                 # a door that is already ajar: pushing from behind its free edge is easier
@@ -314,8 +317,11 @@ class HingeExpert(ScriptedExpert):
         return t if self.grasp_handle else -t
 
     def at_rest(self) -> bool:
-        """Whether the body has been still for ``REST_STILL_STEPS`` steps (counted per call)."""
-        self._still_steps = self._still_steps + 1 if abs(joint_qvel(self.env, self.art)) < REST_SPEED else 0
+        """Whether the body has been still for ``REST_STILL_STEPS`` steps (counted once per step,
+        however often it is asked)."""
+        if self._rest_checked_at != self.n_steps:
+            self._rest_checked_at = self.n_steps
+            self._still_steps = self._still_steps + 1 if abs(joint_qvel(self.env, self.art)) < REST_SPEED else 0
         return self._still_steps >= REST_STILL_STEPS
 
     def post_ready(self) -> bool:

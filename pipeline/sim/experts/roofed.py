@@ -48,7 +48,8 @@ class SidePlacer(Protocol):
 
 def roofed_region(env, t: TargetInfo, exclude_geoms: set[int]) -> RoofedRegion | None:
     """Region ``t`` as a ``RoofedRegion`` when a board of the structure it belongs to lies over it
-    (within 5 cm above its top, covering half its footprint) and one of its four sides has no
+    (its underside above the region's centre and at most 5 cm above its top, covering half its
+    footprint) and one of its four sides has no
     wall; the open side facing the robot most is used.  None otherwise (or for a target that is
     not a region).  ``exclude_geoms`` (the held object) are ignored when finding the floor."""
     if t.kind != "site" or t.half_size is None or t.body is None:
@@ -133,8 +134,8 @@ def insert_from_side(expert: "SidePlacer", region: RoofedRegion) -> Iterator[np.
     open_face = float(region.centre[:2] @ out[:2] + region.half[:2] @ np.abs(out[:2]))
     entry_origin = target_origin + out[:2] * (open_face - float(target_origin @ out[:2]) + ahead + 0.04)
     slide_z = region.floor + 0.012 + offset_z
-    carry = max(expert.clear_height(st.ee_pos[:2], entry_origin + hand_rel, 0.1), slide_z - offset_z) + 0.05 + offset_z
-    carry = min(carry, 1.35)
+    # the object's bottom clears the corridor by 5 cm (at most 1.35 m, as the top-down carry)
+    carry = min(max(expert.clear_height(st.ee_pos[:2], entry_origin + hand_rel, 0.1), slide_z - offset_z) + 0.05, 1.35) + offset_z
 
     def at(xy: np.ndarray, z: float) -> Pose:
         return Pose(np.array([xy[0], xy[1], z]), rot)
