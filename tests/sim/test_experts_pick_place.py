@@ -3,6 +3,7 @@ expert on the real simulator."""
 
 from __future__ import annotations
 
+import contextlib
 import math
 
 import numpy as np
@@ -142,6 +143,14 @@ def _run(suite: str, task: int, init: int, seed: int = 0, cfg: DemoConfig | None
         return expert, env.success(), np.array(actions)
 
 
+@contextlib.contextmanager
+def _sequence_expert(task: str):
+    """A libero_90 task's env on init state 0 and its expert (seed 0)."""
+    with LiberoEnv("libero_90", task, cameras=False) as env:
+        env.reset(0)
+        yield env, make_expert(env, np.random.default_rng(0), DemoConfig())
+
+
 @pytest.mark.sim
 def test_pick_place_expert_puts_cream_cheese_in_basket():
     expert, success, actions = _run("libero_object", 1, 0)
@@ -177,10 +186,7 @@ def test_stack_then_carry_goal_puts_the_base_in_the_tray_first():
     """libero_90's "stack the left bowl on the right bowl and place them in the tray": its BDDL
     lists the stacking first, which would leave a stack to carry; the expert moves the base
     bowl into the tray first and then stacks the other bowl on it."""
-    with LiberoEnv("libero_90", "LIVING_ROOM_SCENE4_stack_the_left_bowl_on_the_right_bowl_and_place_them_in_the_tray",
-                   cameras=False) as env:
-        env.reset(0)
-        expert = make_expert(env, np.random.default_rng(0), DemoConfig())
+    with _sequence_expert("LIVING_ROOM_SCENE4_stack_the_left_bowl_on_the_right_bowl_and_place_them_in_the_tray") as (env, expert):
         assert [str(p) for p, _ in expert.parts] == ["(in akita_black_bowl_2 wooden_tray_1_contain_region)",
                                                      "(on akita_black_bowl_1 akita_black_bowl_2)"]
         while not expert.finished:
@@ -247,10 +253,7 @@ def test_an_in_drawer_part_brings_the_drawer_open_part_about():
     """"Open the top drawer and put the bowl in it": the drawer-then-place expert opens the
     drawer itself (moving the bowl out of the way first when the opened drawer would block it),
     so the sequence runs only that part; the open part is still checked by the goal."""
-    with LiberoEnv("libero_90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it",
-                   cameras=False) as env:
-        env.reset(0)
-        expert = make_expert(env, np.random.default_rng(0), DemoConfig())
+    with _sequence_expert("KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it") as (_, expert):
         assert [str(p) for p, _ in expert.parts] == ["(open wooden_cabinet_1_top_region)",
                                                      "(in akita_black_bowl_1 wooden_cabinet_1_top_region)"]
         assert expert._to_do() == [1]

@@ -96,7 +96,7 @@ class SequenceExpert(ScriptedExpert):
                 if predicate_holds(self.env, pred):
                     continue
                 left = self.max_steps - self.n_steps
-                budget = max(1, max(self.min_part_steps, left - self.min_part_steps * (len(todo) - n - 1)))
+                budget = max(self.min_part_steps, left - self.min_part_steps * (len(todo) - n - 1))
                 sub = entry.build(
                     self.env,
                     pred,

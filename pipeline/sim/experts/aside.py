@@ -39,11 +39,11 @@ def free_spot(
     around the object), within comfortable reach of the robot (0.35-0.70 m from its base).  The
     candidate with the least distance from the object plus half its distance from a 0.55 m
     reach, or None."""
-    corners = geom_corners(env, collision_geoms(env, obj))
-    lo, hi = aabb(corners)
+    geoms = collision_geoms(env, obj)
+    lo, hi = aabb(geom_corners(env, geoms))
     centre = (lo + hi) / 2
     radius = 0.5 * float(np.linalg.norm(hi[:2] - lo[:2])) + margin
-    support = surface_height(env, centre[:2], lo[2] + 0.005, set(int(g) for g in collision_geoms(env, obj)))
+    support = surface_height(env, centre[:2], lo[2] + 0.005, set(int(g) for g in geoms))
     blockers = [(c, radius) for c in obstacle_corners(env, exclude=[obj])]
     blockers += [(c, radius + keep_out_margin) for c in np.asarray(keep_out).reshape(-1, 8, 3)]
     b_lo = np.array([c.min(axis=0) for c, _ in blockers]).reshape(-1, 3)

@@ -76,6 +76,14 @@ def rim_top(corners: np.ndarray, centre: np.ndarray, phi: float, radius: float) 
     return float(tops[near].max()) if near.any() else float(tops.max())
 
 
+def _scene_obstacles(env, obj: str, extra: np.ndarray | None) -> np.ndarray:
+    """Corners of every obstacle of the hand grasping ``obj``, plus ``extra`` ones (G, 8, 3)."""
+    obstacles = obstacle_corners(env, exclude=[obj])
+    if extra is None or not len(extra):
+        return obstacles
+    return np.concatenate([obstacles, extra]) if len(obstacles) else np.asarray(extra)
+
+
 def candidate_cost(obstacles, grip: np.ndarray, u: np.ndarray, opening: float, sweep: float = APPROACH_HOVER) -> float:
     """Overlap volume with the obstacles of the hand (fingers and palm) at a grasp and on its way
     down to it: the hand descends vertically from ``sweep`` above the grip point, so the
@@ -106,9 +114,7 @@ def plan_grasp(
     lo, hi = aabb(corners)
     centre = (lo + hi) / 2
     height = hi[2] - lo[2]
-    obstacles = obstacle_corners(env, exclude=[obj])
-    if extra_obstacles is not None and len(extra_obstacles):
-        obstacles = np.concatenate([obstacles, extra_obstacles]) if len(obstacles) else np.asarray(extra_obstacles)
+    obstacles = _scene_obstacles(env, obj, extra_obstacles)
     surface = surface_height(env, centre[:2], hi[2] + 0.05, set())
     hollow = (
         surface is not None
@@ -251,9 +257,7 @@ def grasp_overlap(env, obj: str, corners: np.ndarray, cur: float, extra_obstacle
     the best grasp of ``obj`` planned with them, over the whole column the hand sweeps coming down
     and lifting the object (``LIFT_SWEEP``): how much those obstacles would get in the way."""
     plan = plan_grasp(env, obj, corners, cur, (), extra_obstacles, LIFT_SWEEP)
-    obstacles = obstacle_corners(env, exclude=[obj])
-    if extra_obstacles is not None and len(extra_obstacles):
-        obstacles = np.concatenate([obstacles, extra_obstacles]) if len(obstacles) else np.asarray(extra_obstacles)
+    obstacles = _scene_obstacles(env, obj, extra_obstacles)
     u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
     opening = min(MAX_GRIPPER_WIDTH, width_along(corners, u) + 0.02) if not plan.rim else 0.05
     return candidate_cost(obstacles, plan.pos, u, opening, LIFT_SWEEP) * 1e5

@@ -457,7 +457,7 @@ class PickPlaceExpert(ScriptedExpert):
         # support as the grip relaxes): the label is open then but the fingers are not, and
         # rising at once carries the object up with them
         opening = self.ctx.state().gripper_width < MAX_GRIPPER_WIDTH - 0.01
-        if self.ctx.gripper > GRIPPER_OPEN or opening or self.holding() or any(self.touching()):
+        if self.ctx.gripper > GRIPPER_OPEN or opening or any(self.touching()):  # (holding implies touching)
             yield from self.release()
         else:
             yield from retreat(self.ctx, dz=0.05, max_steps=15)

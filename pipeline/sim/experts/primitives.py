@@ -291,25 +291,21 @@ def back_off(
     ``separate`` > 0 first moves that far along ``away`` at the current height: a fingertip that
     pushed a face leaves it before rising, since rising along the face drags it by friction (a
     stove knob turned to its limit is turned back out of LIBERO's 5 mrad "off" window)."""
-    if separate > 0:
+    away = np.asarray(away, dtype=np.float64).copy()
+    away[2] = 0.0
+    n = float(np.linalg.norm(away))
+    away = away / n if n > 1e-9 else None  # the horizontal unit direction, if there is one
+    if away is not None and separate > 0:
         st = ctx.state()
-        side = np.asarray(away, dtype=np.float64).copy()
-        side[2] = 0.0
-        n = float(np.linalg.norm(side))
-        if n > 1e-9:
-            target = Pose(st.ee_pos + side / n * separate, st.ee_rot)
-            yield from move_to(ctx, target, None, tol=0.004, max_steps=10, max_speed=0.3)
+        yield from move_to(ctx, Pose(st.ee_pos + away * separate, st.ee_rot), None, tol=0.004, max_steps=10, max_speed=0.3)
     st = ctx.state()
     lift = Pose(st.ee_pos + np.array([0.0, 0.0, up]), st.ee_rot)
     if open_hand and ctx.gripper > GRIPPER_OPEN:
         yield from ramp_gripper_moving(ctx, close=False, n=4, target=lambda: lift)
     yield from move_to(ctx, lift, None, tol=0.01, max_steps=15, max_speed=0.5)
     st = ctx.state()
-    away = np.asarray(away, dtype=np.float64).copy()
-    away[2] = 0.0
-    n = float(np.linalg.norm(away))
-    if n > 1e-9 and out > 0:
-        target = Pose(st.ee_pos + away / n * out + np.array([0.0, 0.0, 0.02]), st.ee_rot)
+    if away is not None and out > 0:
+        target = Pose(st.ee_pos + away * out + np.array([0.0, 0.0, 0.02]), st.ee_rot)
         yield from move_to(ctx, target, None, tol=0.01, max_steps=15, max_speed=0.5)
 
 

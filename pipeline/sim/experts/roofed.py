@@ -59,9 +59,12 @@ def roofed_region(env, t: TargetInfo, exclude_geoms: set[int]) -> RoofedRegion |
     per_geom = geom_corners(env, collision_geoms(env, t.body))
     g_lo, g_hi = per_geom.min(axis=1), per_geom.max(axis=1)
     r_lo, r_hi = centre - half, centre + half
-    cover = np.clip(np.minimum(g_hi[:, 0], r_hi[0]) - np.maximum(g_lo[:, 0], r_lo[0]), 0, None) * np.clip(
-        np.minimum(g_hi[:, 1], r_hi[1]) - np.maximum(g_lo[:, 1], r_lo[1]), 0, None
-    )
+
+    def overlap(axis: int) -> np.ndarray:
+        """Each piece's overlap with the region along one world axis."""
+        return np.clip(np.minimum(g_hi[:, axis], r_hi[axis]) - np.maximum(g_lo[:, axis], r_lo[axis]), 0, None)
+
+    cover = overlap(0) * overlap(1)
     area = float(4 * half[0] * half[1])
     roofs = (cover > 0.5 * area) & (g_lo[:, 2] > centre[2]) & (g_lo[:, 2] < r_hi[2] + 0.05)
     if not roofs.any():
@@ -82,7 +85,7 @@ def roofed_region(env, t: TargetInfo, exclude_geoms: set[int]) -> RoofedRegion |
             beyond_lo = np.minimum(g_lo[:, axis] * sign, g_hi[:, axis] * sign)
             beyond_hi = np.maximum(g_lo[:, axis] * sign, g_hi[:, axis] * sign)
             near_face = (beyond_hi > face * sign - 0.01) & (beyond_lo < face * sign + 0.04)
-            across = np.clip(np.minimum(g_hi[:, other], r_hi[other]) - np.maximum(g_lo[:, other], r_lo[other]), 0, None)
+            across = overlap(other)
             tall = (g_hi[:, 2] > floor + 0.02) & (g_lo[:, 2] < roof - 0.02)
             if (near_face & (across > half[other]) & tall).any():
                 continue
@@ -133,9 +136,8 @@ def insert_from_side(expert: "SidePlacer", region: RoofedRegion) -> Iterator[np.
     target_origin = region.centre[:2] + (-out[:2]) * (depth - float(region.centre[:2] @ -out[:2]))
     open_face = float(region.centre[:2] @ out[:2] + region.half[:2] @ np.abs(out[:2]))
     entry_origin = target_origin + out[:2] * (open_face - float(target_origin @ out[:2]) + ahead + 0.04)
-    slide_z = region.floor + 0.012 + offset_z
     # the object's bottom clears the corridor by 5 cm (at most 1.35 m, as the top-down carry)
-    carry = min(max(expert.clear_height(st.ee_pos[:2], entry_origin + hand_rel, 0.1), slide_z - offset_z) + 0.05, 1.35) + offset_z
+    carry = min(max(expert.clear_height(st.ee_pos[:2], entry_origin + hand_rel, 0.1), region.floor + 0.012) + 0.05, 1.35) + offset_z
 
     def at(xy: np.ndarray, z: float) -> Pose:
         return Pose(np.array([xy[0], xy[1], z]), rot)
