@@ -244,3 +244,18 @@ def test_wrist_turn_and_a_finger_sign_that_keeps_the_wrist_in_range():
     at_limit = WristJoint(q=-2.65, axis=down, lo=-2.9, hi=2.9)
     assert np.allclose(closer_finger_sign(finger, down, current, at_limit), -finger)
     assert np.allclose(closer_finger_sign(finger, down, current), finger)  # no wrist given: the smaller turn
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_push_that_stalls_starts_over_from_above():
+    """libero_goal 5, init 1 (the benchmark's seed): the fingertips rode over the plate's rim and
+    the hand sat there, the plate still, until the step cap.  A push that has not moved the plate
+    for ``STALL_STEPS`` steps now starts over from above."""
+    with LiberoEnv("libero_goal", "push_the_plate_to_the_front_of_the_stove", cameras=False) as env:
+        env.reset(1)
+        expert = make_expert(env, np.random.default_rng([0, 5, 1]), DemoConfig())
+        while not expert.finished:
+            env.step(expert.act())
+        assert expert.succeeded and env.success()
+        assert expert.n_steps <= EnvConfig().step_cap("libero_goal")

@@ -331,3 +331,14 @@ def test_a_bowl_under_the_drawer_handle_is_moved_aside_before_the_drawer_opens()
     lifting, so the bowl is moved aside first (3 of 10 init states succeeded before)."""
     expert, success, _ = _run("libero_90", "KITCHEN_SCENE1_open_the_top_drawer_of_the_cabinet_and_put_the_bowl_in_it", 0)
     assert expert.succeeded and success
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_descent_that_runs_out_of_steps_high_goes_on_down():
+    """libero_goal 8, init 1 (the benchmark's seed): after a high carry the descent to the plate
+    ran out of its steps with the bowl 4 cm above it; released there, the bowl tipped off the
+    plate and the re-place ended past the 300-step cap.  The descent now goes on down first."""
+    expert, success, actions = _run("libero_goal", "put_the_bowl_on_the_plate", 1, seed=[0, 8, 1])
+    assert expert.succeeded and success
+    assert len(actions) <= 300

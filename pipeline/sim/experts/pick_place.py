@@ -366,7 +366,14 @@ class PickPlaceExpert(ScriptedExpert):
         if ctx.state().ee_pos[2] < carry_bottom + offset() - 0.02:
             yield from move_to(ctx, up, GRIPPER_CLOSE, tol=0.02, max_steps=40)
         yield from move_to(ctx, over, GRIPPER_CLOSE, tol=0.012, rot_tol=0.05 if fit else 0.08, max_steps=80)
-        yield from move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=50 if not fit else 80, max_speed=descend_speed)
+        reached = yield from move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=50 if not fit else 80, max_speed=descend_speed)
+        high = self.obj_bounds()[0][2] > self.place_bottom_z(self.place_xy(), carry_bottom - 0.005) + 0.02
+        if not reached and self.pred.name != "in" and high and self.holding():
+            # the descent ran out of steps well above the release height (a long way down from a
+            # high carry, slowed where the arm is stretched far out): released there, the object
+            # drops and can tip off its target (libero_goal 8, init 1: a bowl 4 cm above the plate).
+            # Not for ``In``: an object caught on a container's walls drops in when let go.
+            yield from move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=40, max_speed=descend_speed)
         self.lowered = True
         if not self.holding():
             return

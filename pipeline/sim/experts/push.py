@@ -54,6 +54,9 @@ WIDE = 0.10
 HAND_ANGLES = (0.0, np.pi / 4, np.pi / 2, 3 * np.pi / 4)
 #: Distance (m) from the fingertips to the middle of the palm along the hand's axis.
 PALM_MID = 0.08
+#: A push that has moved the object less than ``STALL_MOVE`` (m) over ``STALL_STEPS`` steps
+#: has stalled and starts over from above.
+STALL_STEPS, STALL_MOVE = 25, 0.003
 
 
 def rotate_xy(direction: np.ndarray, angle: float) -> np.ndarray:
@@ -164,6 +167,7 @@ class PushExpert(ScriptedExpert):
             yield from move_to(ctx, pre, GRIPPER_CLOSE, tol=0.006, rot_tol=0.1, max_steps=40, max_speed=0.35)
             yield from hold(ctx, 2, pre)
             top = float(self.bounds()[1][2])
+            since: list[np.ndarray] = []  # object centres over the last STALL_STEPS steps
             for _ in range(200):
                 tip = ctx.state().ee_pos + ctx.state().ee_rot[:, 2] * TIP_BELOW_GRIP
                 if tip[2] > top - 0.003:
@@ -176,6 +180,11 @@ class PushExpert(ScriptedExpert):
                 rel = tip[:2] - centre[:2]
                 lateral = abs(float(rel @ np.array([-d[1], d[0]])))
                 if lateral > 0.5 * reach + 0.02 or float(rel @ d[:2]) > 0.0:
+                    break
+                # the object has not moved for a while (the fingertips rode over its rim, or it is
+                # pushed against something): start over from above
+                since = (since + [centre])[-STALL_STEPS:]
+                if len(since) == STALL_STEPS and float(np.linalg.norm(since[-1][:2] - since[0][:2])) < STALL_MOVE:
                     break
             for _ in range(ctx.steps(3)):
                 yield ctx.action_to(ctx.hold_pose())
