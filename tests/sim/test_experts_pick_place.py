@@ -25,7 +25,7 @@ from pipeline.sim.experts.geometry import (
     yaw_of_finger_axis,
 )
 from pipeline.sim.experts.goals import GoalPredicate, achievement_order, goal_of, parse_goal
-from pipeline.sim.experts.grasp import pinched_extent
+from pipeline.sim.experts.grasp import overhead_escape, pinched_extent
 from pipeline.sim.experts.pick_place import PickPlaceExpert
 from pipeline.sim.experts.primitives import ExpertContext, pose_action
 from pipeline.sim.experts.scene import body_pos
@@ -219,11 +219,7 @@ def test_book_goes_into_the_caddy_front_compartment(suite, task, init):
 def test_pinched_extent_sees_what_the_fingers_close_on():
     """A wall of a box-built body is a thin piece, but fingers placed on it close on the body
     beside it; a handle's bar beside the body is what they close on alone."""
-    unit = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
-
-    def box(centre, half):
-        return unit * np.asarray(half) + np.asarray(centre)
-
+    box = _box
     body = box([0.0, 0.0, 0.05], [0.04, 0.04, 0.05])  # an 8 cm body
     wall = box([0.0, -0.035, 0.05], [0.04, 0.005, 0.05])  # one of its walls, 1 cm thick
     handle = box([0.0, -0.08, 0.08], [0.0065, 0.025, 0.01])  # a 1.3 cm bar sticking out along -y
@@ -235,6 +231,28 @@ def test_pinched_extent_sees_what_the_fingers_close_on():
     assert hi - lo == pytest.approx(0.08) and mask[:2].all()  # on the wall: the body is pinched too
     lo, hi, mask = pinched_extent(corners, np.array([0.3, 0.0, 0.08]), across_y)
     assert lo > hi and not mask.any()  # nothing between the fingers
+
+
+def _box(centre, half) -> np.ndarray:
+    unit = np.array([[sx, sy, sz] for sx in (-1, 1) for sy in (-1, 1) for sz in (-1, 1)], dtype=float)
+    return unit * np.asarray(half) + np.asarray(centre)
+
+
+def test_overhead_escape_slides_a_held_object_out_from_under_an_overhang():
+    """A held bowl (10 cm across, top at 1.0) under a board from x = 0.02 on (bottom at 1.05):
+    the shortest clear shift goes away from the board, far enough that the bowl's footprint plus
+    its margin is out from under it; a tall box standing beside the bowl is no overhang, and a
+    bowl boxed in on every side has no way out."""
+    lo, hi = np.array([-0.05, -0.05, 0.95]), np.array([0.05, 0.05, 1.0])
+    board = _box([0.22, 0.0, 1.06], [0.2, 0.3, 0.01])  # x from 0.02, bottom 1.05
+    beside = _box([0.0, 0.12, 1.0], [0.03, 0.03, 0.1])  # from the table up past the bowl's top
+    shift = overhead_escape(np.stack([board, beside]), lo, hi, 1.3)
+    assert shift is not None and shift[0] < 0 and abs(shift[1]) < 1e-9
+    assert hi[0] + 0.01 + shift[0] <= 0.02 + 1e-9  # footprint and margin clear of the board
+    assert np.array_equal(overhead_escape(beside[None], lo, hi, 1.3), np.zeros(3))
+    lid = _box([0.0, 0.0, 1.06], [0.5, 0.5, 0.01])
+    walls = [_box([x, y, 0.975], [0.02, 0.02, 0.03]) for x in (-0.08, 0.0, 0.08) for y in (-0.08, 0.0, 0.08) if x or y]
+    assert overhead_escape(np.stack([lid, *walls]), lo, hi, 1.3) is None
 
 
 @pytest.mark.slow
@@ -340,5 +358,18 @@ def test_a_descent_that_runs_out_of_steps_high_goes_on_down():
     ran out of its steps with the bowl 4 cm above it; released there, the bowl tipped off the
     plate and the re-place ended past the 300-step cap.  The descent now goes on down first."""
     expert, success, actions = _run("libero_goal", "put_the_bowl_on_the_plate", 1, seed=[0, 8, 1])
+    assert expert.succeeded and success
+    assert len(actions) <= 300
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_bowl_under_the_opened_drawer_is_taken_out_within_the_cap():
+    """libero_goal 3, init 0 (the benchmark's seed): the opened top drawer overhangs the bowl and
+    the table has no free spot to move it to first.  The first rim grasp's hand came to rest on
+    the drawer and stalled there, and the bowl, lifted straight up, hit the drawer's bottom: it
+    succeeded at step 317 against a cap of 300.  Now the resting hand gives that side up at once
+    and the held bowl slides out from under the drawer before it rises."""
+    expert, success, actions = _run("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside", 0, seed=[0, 3, 0])
     assert expert.succeeded and success
     assert len(actions) <= 300

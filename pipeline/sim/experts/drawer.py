@@ -33,6 +33,7 @@ from pipeline.sim.experts.articulation import (
     handle_geom,
     joint_qpos,
     moving_corners_at,
+    moving_geoms,
 )
 from pipeline.sim.experts.geometry import (
     TIP_BELOW_GRIP,
@@ -243,6 +244,11 @@ def build_drawer(env, pred: GoalPredicate, ctx: ExpertContext, **kwargs) -> Draw
 BLOCKED_OVERLAP = 0.5
 #: Clearances (m) from the opened drawer tried in turn for the spot an object is moved aside to.
 ASIDE_MARGINS = (0.1, 0.07, 0.05)
+#: Steps an object moved aside, the drawer opened and the object placed take together (~110 +
+#: ~130 + ~150 traced on libero_goal 3 and libero_90 5); with fewer left the object stays where it
+#: is and is grasped under the opened drawer, and taken out from under it before it is lifted
+#: (``grasp.overhead_escape``).
+ASIDE_BUDGET = 400
 
 
 class DrawerThenPlaceExpert(ScriptedExpert):
@@ -256,6 +262,9 @@ class DrawerThenPlaceExpert(ScriptedExpert):
         lo, hi = self.art.act_threshold, self.art.act_limit
         self.open_q = lo + (hi - lo) * float(ctx.rng.uniform(0.6, 0.85))
         self.place = PickPlaceExpert(env, pred, ctx, goal_check=self.goal_check, max_steps=self.max_steps)
+        # the opened drawer can overhang the object: a grasp whose hand comes to rest on it is
+        # given up at once, not after stalling there (libero_goal 3 ran out of its 300 steps)
+        self.place.keep_off_geoms = set(int(g) for g in moving_geoms(env, self.art))
 
     def drawer_open(self) -> bool:
         return beyond(joint_qpos(self.env, self.art), self.open_q, self.art.sign)
@@ -293,7 +302,7 @@ class DrawerThenPlaceExpert(ScriptedExpert):
     def script(self) -> Iterator[np.ndarray]:
         if not self.drawer_open():
             blocking = self.drawer_would_block()
-            if blocking is not None:
+            if blocking is not None and self.max_steps - self.n_steps >= ASIDE_BUDGET:
                 yield from self.move_aside(blocking)
             drawer = DrawerExpert(
                 self.env,

@@ -105,12 +105,14 @@ def plan_grasp(
     failed: Sequence[float],
     extra_obstacles: np.ndarray | None = None,
     sweep: float = APPROACH_HOVER,
+    blocked: Sequence[float] = (),
 ) -> GraspPlan:
     """The grasp of object ``obj`` (collision-geom ``corners``, hand yaw now ``cur``) with the least
     hand overlap with its neighbours, avoiding the yaws / rim directions of ``failed`` grasps:
     on the rim of a hollow object, on the thin part of one too wide for the hand, else solid
-    (top-down at the centre).  ``extra_obstacles`` (G, 8, 3) are added to the scene's (where a
-    fixture is about to move, ``grasp_overlap``)."""
+    (top-down at the centre).  ``blocked`` directions (a fixture held the hand up there) are ruled
+    out unless nothing else is left.  ``extra_obstacles`` (G, 8, 3) are added to the scene's
+    (where a fixture is about to move, ``grasp_overlap``)."""
     lo, hi = aabb(corners)
     centre = (lo + hi) / 2
     height = hi[2] - lo[2]
@@ -160,6 +162,7 @@ def plan_grasp(
             yaw = nearest_equivalent_yaw(yaw_of_finger_axis(d), cur)
             cost += 0.05 * abs(yaw - cur)
             cost += sum(1.0 for b in failed if abs(math.remainder(phi - b, 2 * math.pi)) < 0.5)
+            cost += sum(INFEASIBLE_COST for b in blocked if abs(math.remainder(phi - b, 2 * math.pi)) < 0.5)
             if best is None or cost < best[0]:
                 best = (cost, GraspPlan(grip, yaw, True, centre, phi=phi, radius=radius, about_origin=wide))
         assert best is not None
@@ -177,6 +180,7 @@ def plan_grasp(
         yaw_c = nearest_equivalent_yaw(yaw, cur)
         cost += 0.02 * abs(yaw_c - cur)
         cost += sum(1.0 for b in failed if abs(math.remainder(yaw - b, math.pi)) < 0.3)
+        cost += sum(INFEASIBLE_COST for b in blocked if abs(math.remainder(yaw - b, math.pi)) < 0.3)
         if best is None or cost < best[0]:
             best = (cost, GraspPlan(grip_centre, yaw_c, False, centre, depth=depth))
     assert best is not None
@@ -281,3 +285,39 @@ def track_grasp(env, obj: str, plan: GraspPlan, corners: np.ndarray) -> GraspPla
         if plan.depth > 0:
             pos[2] = hi[2] - plan.depth
     return GraspPlan(pos, plan.yaw, plan.rim, centre, plan.phi, plan.radius, plan.depth, plan.cost, plan.about_origin)
+
+
+#: Horizontal shifts (m) tried, nearest first, to bring a held object out from under an overhang.
+ESCAPE_DISTANCES = (0.02, 0.04, 0.06, 0.08, 0.10, 0.12)
+#: Overlap volume (m^3) below which a box counts as clear of the obstacles.
+CLEAR_VOLUME = 1e-7
+
+
+def overhead_escape(obstacles: np.ndarray, lo: np.ndarray, hi: np.ndarray, z_top: float, margin: float = 0.01) -> np.ndarray | None:
+    """The shortest horizontal shift (3,) that brings a held object (bounds ``lo``, ``hi``) out
+    from under the ``obstacles`` that overhang it, so it can rise to ``z_top``: the column above
+    its footprint (grown by ``margin``) is clear of everything whose bottom is above the object's
+    top, and the object, slid there at its height, touches nothing on the way.  Zeros when nothing
+    overhangs it; None when no shift of ``ESCAPE_DISTANCES`` in eight directions clears it (an
+    opened drawer over a bowl: lifted straight up, the bowl hits the drawer's bottom)."""
+    obstacles = np.asarray(obstacles).reshape(-1, 8, 3)
+    above = obstacles[obstacles[..., 2].min(axis=1) > hi[2] + 0.002]
+    centre = (np.asarray(lo) + np.asarray(hi)) / 2
+    half = (np.asarray(hi) - np.asarray(lo))[:2] / 2
+    x = np.array([1.0, 0.0, 0.0])
+
+    def column(shift: np.ndarray) -> float:
+        return box_overlap(above, centre + shift, x, half[0] + margin, half[1] + margin, hi[2], z_top)
+
+    def slide(shift: np.ndarray) -> float:
+        n = max(1, int(np.ceil(float(np.linalg.norm(shift)) / 0.02)))
+        return sum(box_overlap(obstacles, centre + shift * (k / n), x, half[0], half[1], lo[2] + 0.003, hi[2]) for k in range(1, n + 1))
+
+    if column(np.zeros(3)) < CLEAR_VOLUME:
+        return np.zeros(3)
+    for d in ESCAPE_DISTANCES:
+        for k in range(8):
+            shift = d * np.array([math.cos(math.pi * k / 4), math.sin(math.pi * k / 4), 0.0])
+            if column(shift) < CLEAR_VOLUME and slide(shift) < CLEAR_VOLUME:
+                return shift
+    return None

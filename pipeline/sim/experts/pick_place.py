@@ -22,7 +22,7 @@ import numpy as np
 
 from pipeline.sim.experts.geometry import MAX_GRIPPER_WIDTH, aabb, current_yaw, footprint_widths, rotz, top_down_rotation, width_along
 from pipeline.sim.experts.goals import GoalPredicate, TargetInfo, describe_target
-from pipeline.sim.experts.grasp import FINGER_Z_LO, GraspPlan, plan_grasp, track_grasp
+from pipeline.sim.experts.grasp import FINGER_Z_LO, GraspPlan, overhead_escape, plan_grasp, track_grasp
 from pipeline.sim.experts.primitives import (
     GRIPPER_CLOSE,
     GRIPPER_OPEN,
@@ -40,6 +40,7 @@ from pipeline.sim.experts.scene import (
     body_pos,
     collision_geoms,
     geom_corners,
+    in_contact,
     obstacle_corners,
     site_pos,
     site_rot,
@@ -72,10 +73,15 @@ class PickPlaceExpert(ScriptedExpert):
         self._place_jitter = ctx.jitter_xy()
         #: yaws (solid) / rim directions (hollow) of grasps that failed, avoided on the next try
         self._failed_yaws: list[float] = []
+        #: those among them that a kept-off fixture blocked (``keep_off_geoms``): ruled out
+        self._blocked_yaws: list[float] = []
         #: the held object has been lowered to its release height (``post_ready``)
         self.lowered = False
         #: the object's height when last grasped from rest (``insert_from_side``)
         self.rest_height: float | None = None
+        #: collision geoms the hand must not rest on while coming down to a grasp: the attempt
+        #: ends there, as blocked (an opened drawer over the object, ``DrawerThenPlaceExpert``)
+        self.keep_off_geoms: set[int] = set()
 
     # ------------------------------------------------------------------ state
     def _describe_target(self, env, pred: GoalPredicate) -> TargetInfo | None:
@@ -120,7 +126,8 @@ class PickPlaceExpert(ScriptedExpert):
     # ------------------------------------------------------------------ grasp planning
     def plan_grasp(self) -> GraspPlan:
         """The grasp for the object as it lies now (``grasp.plan_grasp``), avoiding failed ones."""
-        return plan_grasp(self.env, self.obj, self.obj_corners(), current_yaw(self.ctx.state().ee_rot), self._failed_yaws)
+        return plan_grasp(self.env, self.obj, self.obj_corners(), current_yaw(self.ctx.state().ee_rot), self._failed_yaws,
+                          blocked=self._blocked_yaws)
 
     # ------------------------------------------------------------------ place planning
     def _under_point(self) -> np.ndarray | None:
@@ -261,10 +268,29 @@ class PickPlaceExpert(ScriptedExpert):
             plan = self.plan_grasp_tracked()
             return Pose(plan.pos + jitter, top_down_rotation(plan.yaw))
 
-        yield from move_to(ctx, above, GRIPPER_OPEN, tol=0.02, rot_tol=0.2, max_steps=60)
-        reached = yield from move_to(ctx, at, GRIPPER_OPEN, tol=0.006, rot_tol=0.1, max_steps=50, max_speed=0.6)
+        heights: list[float] = []  # the hand's over the last steps
+
+        def resting_on_kept_off() -> bool:
+            """Touching a kept-off geom and held up by it (down < 3 mm over the last 4 steps, still
+            above the grasp): brushing past a drawer's front is fine, resting on it is blocked."""
+            if not self.keep_off_geoms or heights[-1:] == [math.inf]:
+                return bool(heights)
+            heights.append(float(ctx.state().ee_pos[2]))
+            del heights[:-4]
+            if (len(heights) == 4 and heights[0] - heights[-1] < 0.003 and heights[-1] > at().pos[2] + 0.02
+                    and in_contact(self.env, self._finger_geoms, self.keep_off_geoms)):
+                heights.append(math.inf)  # latched: this side is blocked
+            return heights[-1] == math.inf
+
+        yield from move_to(ctx, above, GRIPPER_OPEN, tol=0.02, rot_tol=0.2, max_steps=60, stop=resting_on_kept_off)
+        reached = yield from move_to(ctx, at, GRIPPER_OPEN, tol=0.006, rot_tol=0.1, max_steps=50, max_speed=0.6,
+                                     stop=resting_on_kept_off)
         if not reached and float(np.linalg.norm(at().pos - ctx.state().ee_pos)) > 0.012:
             self._note_failed_grasp()  # blocked on the way down (a finger on the object or a neighbour)
+            if heights[-1:] == [math.inf]:  # resting on a kept-off fixture: never this side again
+                self._blocked_yaws.append(self._failed_yaws[-1])
+                st = ctx.state()
+                yield from move_to(ctx, Pose(st.ee_pos + np.array([0, 0, 0.04]), st.ee_rot), GRIPPER_OPEN, tol=0.01, max_steps=12)
             return False
         yield from hold(ctx, 2, at)
         yield from set_gripper(ctx, close=True, n=5, target=at)
@@ -363,6 +389,12 @@ class PickPlaceExpert(ScriptedExpert):
             return Pose(np.array([xy[0], xy[1], z]), rot_now())
 
         self.lowered = False
+        # out from under an overhang first (an opened drawer over the object): straight up hits it
+        held_lo, held_hi = self.obj_bounds()
+        escape = overhead_escape(obstacle_corners(self.env, exclude=[self.obj]), held_lo, held_hi, carry_bottom + held_hi[2] - held_lo[2])
+        if escape is not None and np.any(escape):
+            st = ctx.state()
+            yield from move_to(ctx, Pose(st.ee_pos + escape, st.ee_rot), GRIPPER_CLOSE, tol=0.008, max_steps=30, max_speed=0.5)
         if ctx.state().ee_pos[2] < carry_bottom + offset() - 0.02:
             yield from move_to(ctx, up, GRIPPER_CLOSE, tol=0.02, max_steps=40)
         yield from move_to(ctx, over, GRIPPER_CLOSE, tol=0.012, rot_tol=0.05 if fit else 0.08, max_steps=80)

@@ -173,11 +173,15 @@ def move_to(
     max_steps: int = 80,
     max_speed: float | None = None,
     stall_steps: int = 10,
+    stop: Callable[[], bool] | None = None,
 ) -> Iterator[np.ndarray]:
     """Move until within ``tol`` metres (and ``rot_tol`` rad) of the target; returns whether it got
-    there.  Gives up early (returns False) when the hand has been blocked for ``stall_steps``."""
+    there.  Gives up early (returns False) when the hand has been blocked for ``stall_steps``, or
+    as soon as ``stop()`` is true."""
     best, since_best = float("inf"), 0
     for _ in range(max_steps):
+        if stop is not None and stop():
+            return False
         pose = _resolve(target)
         st = ctx.state()
         pos_err = float(np.linalg.norm(pose.pos - st.ee_pos))
