@@ -71,3 +71,30 @@ def test_long_failed_lists_are_counted(script):
     assert script.failed_cell([]) == ""
     assert script.failed_cell([1, 2]) == "[1, 2]"
     assert script.failed_cell(list(range(11))) == "11 inits"
+
+
+def _records(module, outcomes: dict[tuple[int, int], bool], noise: float = 0.0):
+    return [module.EpisodeRecord("libero_goal", task, f"task{task}", init, ok, 100, 90, 0.0, "Fake", noise)
+            for (task, init), ok in outcomes.items()]
+
+
+def test_compare_pairs_episodes_and_names_what_changed(monkeypatch):
+    success = load_benchmark("expert_success", monkeypatch)
+    compare = load_benchmark("expert_compare", monkeypatch)
+    before = _records(success, {(3, 0): False, (3, 1): True, (3, 2): False, (5, 0): True, (5, 9): True})
+    after = _records(success, {(3, 0): True, (3, 1): False, (3, 2): True, (5, 0): True, (8, 0): True})
+    rows = compare.compare(before, after)
+    by_task = {r["task"]: r for r in rows}
+    assert set(by_task) == {3, 5, None}  # task 8 and init 9 of task 5 are not in both: not paired
+    assert (by_task[3]["before"], by_task[3]["after"], by_task[3]["fixed"], by_task[3]["broke"]) == (1, 2, [0, 2], [1])
+    assert by_task[3]["diff"]["diff"] == pytest.approx(1 / 3)
+    assert (by_task[5]["n"], by_task[5]["fixed"], by_task[5]["broke"]) == (1, [], [])
+    assert (by_task[None]["n"], by_task[None]["before"], by_task[None]["after"]) == (4, 2, 3)
+    assert "| libero_goal | 3 | 3 | 1/3 [" in compare.markdown(rows)
+
+
+def test_compare_refuses_mixed_dart_noise(monkeypatch):
+    success = load_benchmark("expert_success", monkeypatch)
+    compare = load_benchmark("expert_compare", monkeypatch)
+    with pytest.raises(SystemExit, match="DART noise"):
+        compare.compare(_records(success, {(3, 0): True}), _records(success, {(3, 0): True}, noise=0.1))
