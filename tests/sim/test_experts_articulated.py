@@ -257,5 +257,4 @@ def test_a_push_that_stalls_starts_over_from_above():
         expert = make_expert(env, np.random.default_rng([0, 5, 1]), DemoConfig())
         while not expert.finished:
             env.step(expert.act())
-        assert expert.succeeded and env.success()
-        assert expert.n_steps <= EnvConfig().step_cap("libero_goal")
+        assert expert.succeeded and env.success()  # make_expert's budget is the 300-step cap

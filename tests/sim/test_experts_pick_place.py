@@ -130,7 +130,7 @@ def test_dispatch_picks_pick_place_for_on_and_in_goals():
 # ----------------------------------------------------------------------------- real sim
 
 
-def _run(suite: str, task: int, init: int, seed: int = 0, cfg: DemoConfig | None = None):
+def _run(suite: str, task: int | str, init: int, seed: int | list[int] = 0, cfg: DemoConfig | None = None):
     with LiberoEnv(suite, task, cameras=False) as env:
         env.reset(init)
         expert = make_expert(env, np.random.default_rng(seed), cfg or DemoConfig())
@@ -239,20 +239,20 @@ def _box(centre, half) -> np.ndarray:
 
 
 def test_overhead_escape_slides_a_held_object_out_from_under_an_overhang():
-    """A held bowl (10 cm across, top at 1.0) under a board from x = 0.02 on (bottom at 1.05):
-    the shortest clear shift goes away from the board, far enough that the bowl's footprint plus
-    its margin is out from under it; a tall box standing beside the bowl is no overhang, and a
-    bowl boxed in on every side has no way out."""
+    """A held bowl (10 cm across, top at 1.0) under a drawer's bottom from x = 0.02 on (at 1.05):
+    the shortest clear shift goes away from it, far enough that the bowl's footprint plus its
+    margin is out from under it.  A piece of the fixture reaching down past the bowl's top
+    (a front panel 5 mm from the footprint) is no overhang, and with a wall standing behind the
+    bowl no slide is clear: there is no way out."""
     lo, hi = np.array([-0.05, -0.05, 0.95]), np.array([0.05, 0.05, 1.0])
-    board = _box([0.22, 0.0, 1.06], [0.2, 0.3, 0.01])  # x from 0.02, bottom 1.05
-    beside = _box([0.0, 0.12, 1.0], [0.03, 0.03, 0.1])  # from the table up past the bowl's top
-    shift = overhead_escape(np.stack([board, beside]), lo, hi, 1.3)
+    bottom = _box([0.22, 0.0, 1.06], [0.2, 0.3, 0.01])  # x from 0.02, bottom 1.05
+    panel = _box([0.0, 0.06, 1.0], [0.2, 0.005, 0.1])  # 5 mm from the footprint, down to 0.9
+    shift = overhead_escape(np.stack([bottom, panel]), np.zeros((0, 8, 3)), lo, hi, 1.3)
     assert shift is not None and shift[0] < 0 and abs(shift[1]) < 1e-9
-    assert hi[0] + 0.01 + shift[0] <= 0.02 + 1e-9  # footprint and margin clear of the board
-    assert np.array_equal(overhead_escape(beside[None], lo, hi, 1.3), np.zeros(3))
-    lid = _box([0.0, 0.0, 1.06], [0.5, 0.5, 0.01])
-    walls = [_box([x, y, 0.975], [0.02, 0.02, 0.03]) for x in (-0.08, 0.0, 0.08) for y in (-0.08, 0.0, 0.08) if x or y]
-    assert overhead_escape(np.stack([lid, *walls]), lo, hi, 1.3) is None
+    assert hi[0] + 0.01 + shift[0] <= 0.02 + 1e-9  # footprint and margin clear of the drawer
+    assert np.array_equal(overhead_escape(panel[None], np.zeros((0, 8, 3)), lo, hi, 1.3), np.zeros(3))
+    wall = _box([-0.09, 0.0, 0.975], [0.02, 0.3, 0.03])  # standing 1 cm behind the bowl's margin
+    assert overhead_escape(bottom[None], wall[None], lo, hi, 1.3) is None  # the only way out is through it
 
 
 @pytest.mark.slow
@@ -357,9 +357,8 @@ def test_a_descent_that_runs_out_of_steps_high_goes_on_down():
     """libero_goal 8, init 1 (the benchmark's seed): after a high carry the descent to the plate
     ran out of its steps with the bowl 4 cm above it; released there, the bowl tipped off the
     plate and the re-place ended past the 300-step cap.  The descent now goes on down first."""
-    expert, success, actions = _run("libero_goal", "put_the_bowl_on_the_plate", 1, seed=[0, 8, 1])
-    assert expert.succeeded and success
-    assert len(actions) <= 300
+    expert, success, _ = _run("libero_goal", "put_the_bowl_on_the_plate", 1, seed=[0, 8, 1])
+    assert expert.succeeded and success  # make_expert's budget is libero_goal's 300-step cap
 
 
 @pytest.mark.slow
@@ -370,6 +369,5 @@ def test_a_bowl_under_the_opened_drawer_is_taken_out_within_the_cap():
     the drawer and stalled there, and the bowl, lifted straight up, hit the drawer's bottom: it
     succeeded at step 317 against a cap of 300.  Now the resting hand gives that side up at once
     and the held bowl slides out from under the drawer before it rises."""
-    expert, success, actions = _run("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside", 0, seed=[0, 3, 0])
-    assert expert.succeeded and success
-    assert len(actions) <= 300
+    expert, success, _ = _run("libero_goal", "open_the_top_drawer_and_put_the_bowl_inside", 0, seed=[0, 3, 0])
+    assert expert.succeeded and success  # make_expert's budget is libero_goal's 300-step cap

@@ -97,6 +97,11 @@ def candidate_cost(obstacles, grip: np.ndarray, u: np.ndarray, opening: float, s
     return cost
 
 
+def _near(angle: float, others: Sequence[float], period: float, tol: float) -> int:
+    """How many of ``others`` lie within ``tol`` rad of ``angle``, angles taken modulo ``period``."""
+    return sum(1 for b in others if abs(math.remainder(angle - b, period)) < tol)
+
+
 def plan_grasp(
     env,
     obj: str,
@@ -110,8 +115,9 @@ def plan_grasp(
     """The grasp of object ``obj`` (collision-geom ``corners``, hand yaw now ``cur``) with the least
     hand overlap with its neighbours, avoiding the yaws / rim directions of ``failed`` grasps:
     on the rim of a hollow object, on the thin part of one too wide for the hand, else solid
-    (top-down at the centre).  ``blocked`` directions (a fixture held the hand up there) are ruled
-    out unless nothing else is left.  ``extra_obstacles`` (G, 8, 3) are added to the scene's
+    (top-down at the centre).  Rim and solid grasps near a ``blocked`` direction (a fixture held
+    the hand up there; within 0.5 rad of a rim direction, 0.3 rad of a yaw) are ruled out unless
+    nothing else is left; a handle grasp does not look at either list.  ``extra_obstacles`` (G, 8, 3) are added to the scene's
     (where a fixture is about to move, ``grasp_overlap``)."""
     lo, hi = aabb(corners)
     centre = (lo + hi) / 2
@@ -161,8 +167,7 @@ def plan_grasp(
             cost += REACH_COST * abs(float(np.linalg.norm(grip[:2] - base[:2])) - COMFORT_REACH)
             yaw = nearest_equivalent_yaw(yaw_of_finger_axis(d), cur)
             cost += 0.05 * abs(yaw - cur)
-            cost += sum(1.0 for b in failed if abs(math.remainder(phi - b, 2 * math.pi)) < 0.5)
-            cost += sum(INFEASIBLE_COST for b in blocked if abs(math.remainder(phi - b, 2 * math.pi)) < 0.5)
+            cost += _near(phi, failed, 2 * math.pi, 0.5) + INFEASIBLE_COST * _near(phi, blocked, 2 * math.pi, 0.5)
             if best is None or cost < best[0]:
                 best = (cost, GraspPlan(grip, yaw, True, centre, phi=phi, radius=radius, about_origin=wide))
         assert best is not None
@@ -179,8 +184,7 @@ def plan_grasp(
             cost += INFEASIBLE_COST  # wider than the open hand: never better than one that fits
         yaw_c = nearest_equivalent_yaw(yaw, cur)
         cost += 0.02 * abs(yaw_c - cur)
-        cost += sum(1.0 for b in failed if abs(math.remainder(yaw - b, math.pi)) < 0.3)
-        cost += sum(INFEASIBLE_COST for b in blocked if abs(math.remainder(yaw - b, math.pi)) < 0.3)
+        cost += _near(yaw, failed, math.pi, 0.3) + INFEASIBLE_COST * _near(yaw, blocked, math.pi, 0.3)
         if best is None or cost < best[0]:
             best = (cost, GraspPlan(grip_centre, yaw_c, False, centre, depth=depth))
     assert best is not None
@@ -293,21 +297,25 @@ ESCAPE_DISTANCES = (0.02, 0.04, 0.06, 0.08, 0.10, 0.12)
 CLEAR_VOLUME = 1e-7
 
 
-def overhead_escape(obstacles: np.ndarray, lo: np.ndarray, hi: np.ndarray, z_top: float, margin: float = 0.01) -> np.ndarray | None:
+def overhead_escape(
+    overhead: np.ndarray, obstacles: np.ndarray, lo: np.ndarray, hi: np.ndarray, z_top: float, margin: float = 0.01
+) -> np.ndarray | None:
     """The shortest horizontal shift (3,) that brings a held object (bounds ``lo``, ``hi``) out
-    from under the ``obstacles`` that overhang it, so it can rise to ``z_top``: the column above
-    its footprint (grown by ``margin``) is clear of everything whose bottom is above the object's
-    top, and the object, slid there at its height, touches nothing on the way.  Zeros when nothing
-    overhangs it; None when no shift of ``ESCAPE_DISTANCES`` in eight directions clears it (an
-    opened drawer over a bowl: lifted straight up, the bowl hits the drawer's bottom)."""
+    from under ``overhead`` (G, 8, 3: the pieces of a fixture that can overhang it; those whose
+    bottom is above the object's top count), so it can rise to ``z_top``: the column above its
+    footprint (grown by ``margin``) is clear of them, and the object, slid there at its height
+    with ``margin`` around it for the fingers, touches none of ``obstacles`` on the way.  Zeros
+    when nothing overhangs it; None when no shift of ``ESCAPE_DISTANCES`` in eight directions
+    clears it (an opened drawer over a bowl: lifted straight up, the bowl hits its bottom)."""
+    overhead = np.asarray(overhead).reshape(-1, 8, 3)
     obstacles = np.asarray(obstacles).reshape(-1, 8, 3)
-    above = obstacles[obstacles[..., 2].min(axis=1) > hi[2] + 0.002]
+    above = overhead[overhead[..., 2].min(axis=1) > hi[2] + 0.002]
     centre = (np.asarray(lo) + np.asarray(hi)) / 2
-    half = (np.asarray(hi) - np.asarray(lo))[:2] / 2
+    half = (np.asarray(hi) - np.asarray(lo))[:2] / 2 + margin
     x = np.array([1.0, 0.0, 0.0])
 
     def column(shift: np.ndarray) -> float:
-        return box_overlap(above, centre + shift, x, half[0] + margin, half[1] + margin, hi[2], z_top)
+        return box_overlap(above, centre + shift, x, half[0], half[1], hi[2], z_top)
 
     def slide(shift: np.ndarray) -> float:
         n = max(1, int(np.ceil(float(np.linalg.norm(shift)) / 0.02)))

@@ -28,7 +28,9 @@ from pipeline.sim.experts.primitives import (
     GRIPPER_OPEN,
     ExpertContext,
     Pose,
+    RestingOn,
     ScriptedExpert,
+    counted,
     hold,
     move_to,
     retreat,
@@ -39,8 +41,8 @@ from pipeline.sim.experts.roofed import RoofedRegion, insert_from_side, roofed_r
 from pipeline.sim.experts.scene import (
     body_pos,
     collision_geoms,
+    contact_geom_pairs,
     geom_corners,
-    in_contact,
     obstacle_corners,
     site_pos,
     site_rot,
@@ -79,8 +81,9 @@ class PickPlaceExpert(ScriptedExpert):
         self.lowered = False
         #: the object's height when last grasped from rest (``insert_from_side``)
         self.rest_height: float | None = None
-        #: collision geoms the hand must not rest on while coming down to a grasp: the attempt
-        #: ends there, as blocked (an opened drawer over the object, ``DrawerThenPlaceExpert``)
+        #: collision geoms of a fixture that can overhang the object (an opened drawer,
+        #: ``DrawerThenPlaceExpert``): a hand resting on them ends the grasp attempt, that side is
+        #: ruled out, and a held object is slid out from under them before it rises
         self.keep_off_geoms: set[int] = set()
 
     # ------------------------------------------------------------------ state
@@ -104,11 +107,9 @@ class PickPlaceExpert(ScriptedExpert):
 
     def touching(self) -> tuple[bool, bool]:
         """Whether the left / right finger touches the object."""
-        data, model = self.env.sim.data, self.env.sim.model
+        model = self.env.sim.model
         left = right = False
-        for i in range(data.ncon):
-            c = data.contact[i]
-            g1, g2 = int(c.geom1), int(c.geom2)
+        for g1, g2 in contact_geom_pairs(self.env):
             for a, b in ((g1, g2), (g2, g1)):
                 if a in self._finger_geoms and b in self._obj_geom_set:
                     name = model.body_id2name(int(model.geom_bodyid[a])) or ""
@@ -268,27 +269,13 @@ class PickPlaceExpert(ScriptedExpert):
             plan = self.plan_grasp_tracked()
             return Pose(plan.pos + jitter, top_down_rotation(plan.yaw))
 
-        heights: list[float] = []  # the hand's over the last steps
-
-        def resting_on_kept_off() -> bool:
-            """Touching a kept-off geom and held up by it (down < 3 mm over the last 4 steps, still
-            above the grasp): brushing past a drawer's front is fine, resting on it is blocked."""
-            if not self.keep_off_geoms or heights[-1:] == [math.inf]:
-                return bool(heights)
-            heights.append(float(ctx.state().ee_pos[2]))
-            del heights[:-4]
-            if (len(heights) == 4 and heights[0] - heights[-1] < 0.003 and heights[-1] > at().pos[2] + 0.02
-                    and in_contact(self.env, self._finger_geoms, self.keep_off_geoms)):
-                heights.append(math.inf)  # latched: this side is blocked
-            return heights[-1] == math.inf
-
-        yield from move_to(ctx, above, GRIPPER_OPEN, tol=0.02, rot_tol=0.2, max_steps=60, stop=resting_on_kept_off)
-        reached = yield from move_to(ctx, at, GRIPPER_OPEN, tol=0.006, rot_tol=0.1, max_steps=50, max_speed=0.6,
-                                     stop=resting_on_kept_off)
+        resting = RestingOn(ctx, self._finger_geoms, self.keep_off_geoms, at)
+        yield from move_to(ctx, above, GRIPPER_OPEN, tol=0.02, rot_tol=0.2, max_steps=60, stop=resting)
+        reached = yield from move_to(ctx, at, GRIPPER_OPEN, tol=0.006, rot_tol=0.1, max_steps=50, max_speed=0.6, stop=resting)
         if not reached and float(np.linalg.norm(at().pos - ctx.state().ee_pos)) > 0.012:
-            self._note_failed_grasp()  # blocked on the way down (a finger on the object or a neighbour)
-            if heights[-1:] == [math.inf]:  # resting on a kept-off fixture: never this side again
-                self._blocked_yaws.append(self._failed_yaws[-1])
+            side = self._note_failed_grasp()  # blocked on the way down (a finger on the object or a neighbour)
+            if resting.latched and side is not None:  # on a kept-off fixture: never this side again
+                self._blocked_yaws.append(side)
                 st = ctx.state()
                 yield from move_to(ctx, Pose(st.ee_pos + np.array([0, 0, 0.04]), st.ee_rot), GRIPPER_OPEN, tol=0.01, max_steps=12)
             return False
@@ -309,9 +296,13 @@ class PickPlaceExpert(ScriptedExpert):
             return False
         return True
 
-    def _note_failed_grasp(self) -> None:
-        if self.plan is not None:
-            self._failed_yaws.append(self.plan.phi if self.plan.rim else self.plan.yaw)
+    def _note_failed_grasp(self) -> float | None:
+        """Record the failed plan's side (rim direction or yaw) and return it."""
+        if self.plan is None:
+            return None
+        side = self.plan.phi if self.plan.rim else self.plan.yaw
+        self._failed_yaws.append(side)
+        return side
 
     def plan_grasp_tracked(self) -> GraspPlan:
         """The grasp plan moved with the object (``grasp.track_grasp``)."""
@@ -389,22 +380,26 @@ class PickPlaceExpert(ScriptedExpert):
             return Pose(np.array([xy[0], xy[1], z]), rot_now())
 
         self.lowered = False
-        # out from under an overhang first (an opened drawer over the object): straight up hits it
+        # out from under a kept-off fixture first (an opened drawer over the object): straight up hits it
         held_lo, held_hi = self.obj_bounds()
-        escape = overhead_escape(obstacle_corners(self.env, exclude=[self.obj]), held_lo, held_hi, carry_bottom + held_hi[2] - held_lo[2])
+        escape = None if not self.keep_off_geoms else overhead_escape(
+            geom_corners(self.env, sorted(self.keep_off_geoms)), obstacle_corners(self.env, exclude=[self.obj]),
+            held_lo, held_hi, carry_bottom + held_hi[2] - held_lo[2])
         if escape is not None and np.any(escape):
             st = ctx.state()
             yield from move_to(ctx, Pose(st.ee_pos + escape, st.ee_rot), GRIPPER_CLOSE, tol=0.008, max_steps=30, max_speed=0.5)
         if ctx.state().ee_pos[2] < carry_bottom + offset() - 0.02:
             yield from move_to(ctx, up, GRIPPER_CLOSE, tol=0.02, max_steps=40)
         yield from move_to(ctx, over, GRIPPER_CLOSE, tol=0.012, rot_tol=0.05 if fit else 0.08, max_steps=80)
-        reached = yield from move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=50 if not fit else 80, max_speed=descend_speed)
+        descent_steps, used = (50 if not fit else 80), [0]
+        reached = yield from counted(move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=descent_steps, max_speed=descend_speed), used)
         high = self.obj_bounds()[0][2] > self.place_bottom_z(self.place_xy(), carry_bottom - 0.005) + 0.02
-        if not reached and self.pred.name != "in" and high and self.holding():
+        if not reached and used[0] >= descent_steps and self.pred.name == "on" and high and self.holding():
             # the descent ran out of steps well above the release height (a long way down from a
             # high carry, slowed where the arm is stretched far out): released there, the object
             # drops and can tip off its target (libero_goal 8, init 1: a bowl 4 cm above the plate).
-            # Not for ``In``: an object caught on a container's walls drops in when let go.
+            # Only for ``On``: an object caught on a container's walls drops in when let go; and
+            # only when the steps ran out (a blocked descent is not pushed on).
             yield from move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=40, max_speed=descend_speed)
         self.lowered = True
         if not self.holding():

@@ -43,7 +43,7 @@ import numpy as np
 
 from pipeline.core.config import DemoConfig, EnvConfig
 from pipeline.sim.experts.geometry import MAX_GRIPPER_WIDTH, WristJoint, rotation_error
-from pipeline.sim.experts.scene import RobotState, robot_state, wrist_joint
+from pipeline.sim.experts.scene import RobotState, in_contact, robot_state, wrist_joint
 
 POS_SCALE = 0.05  #: metres per step at |a| = 1 (OSC_POSE output_max)
 ROT_SCALE = 0.5  #: radians per step at |a| = 1
@@ -196,6 +196,50 @@ def move_to(
                 return False
         yield ctx.action_to(pose, gripper, max_speed)
     return False
+
+
+def counted(moves: Iterator[np.ndarray], counter: list[int]) -> Iterator[np.ndarray]:
+    """``moves`` passed through, the actions it yields added to ``counter[0]``; returns its value
+    (whether a ``move_to`` used all its steps tells running out of them from being blocked)."""
+    while True:
+        try:
+            action = next(moves)
+        except StopIteration as done:
+            return done.value
+        counter[0] += 1
+        yield action
+
+
+class RestingOn:
+    """A stop condition for a move down to a grasp (``move_to(stop=...)``): true, and latched, once
+    the hand rests on one of ``geoms``: it touches one, it is within ``near`` m (horizontally) of
+    the grasp ``target()`` but still more than ``above`` m over it, and over the last ``window``
+    steps it came down less than ``drop`` m.  Brushing past such a geom on the way is not resting
+    on it.  Samples are keyed by sim time, so a move that ends and the next that starts on the
+    same step count once."""
+
+    def __init__(self, ctx: ExpertContext, hand_geoms: set[int], geoms: set[int], target: Callable[[], Pose],
+                 window: int = 3, drop: float = 0.003, above: float = 0.02, near: float = 0.02) -> None:
+        self.ctx, self.hand_geoms, self.geoms, self.target = ctx, hand_geoms, geoms, target
+        self.window, self.drop, self.above, self.near = window, drop, above, near
+        self.heights: dict[float, float] = {}
+        self.latched = False
+
+    def __call__(self) -> bool:
+        if self.latched or not self.geoms:
+            return self.latched
+        pos = self.ctx.state().ee_pos
+        self.heights[float(self.ctx.env.sim.data.time)] = float(pos[2])
+        recent = [self.heights[t] for t in sorted(self.heights)[-(self.window + 1):]]
+        goal = self.target().pos
+        self.latched = (
+            len(recent) == self.window + 1
+            and recent[0] - recent[-1] < self.drop
+            and pos[2] > goal[2] + self.above
+            and float(np.linalg.norm(pos[:2] - goal[:2])) < self.near
+            and in_contact(self.ctx.env, self.hand_geoms, self.geoms)
+        )
+        return self.latched
 
 
 def hold(ctx: ExpertContext, n: float, target: PoseLike | None = None) -> Iterator[np.ndarray]:

@@ -12,13 +12,13 @@ Every function reads the current sim state and changes nothing:
     ``obstacle_corners(env, exclude) -> (G, 8, 3)`` every collision geom except robot, floor,
                                                 table tops and the excluded bodies
     ``surface_height(env, xy, z_from, exclude_geoms)``  first surface below a point (ray cast)
-    ``in_contact(env, geoms_a, geoms_b) -> bool``  whether any geom of one set touches one of the other
+    ``contact_geom_pairs(env)``, ``in_contact(env, geoms_a, geoms_b) -> bool``  contacts now
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Sequence
+from typing import Iterator, Sequence
 
 import mujoco
 import numpy as np
@@ -202,12 +202,14 @@ def wrist_joint(env) -> WristJoint | None:
     return WristJoint(float(data.qpos[model.jnt_qposadr[j]]), np.array(data._data.xaxis[j]), lo, hi)
 
 
-def in_contact(env, geoms_a: set[int], geoms_b: set[int]) -> bool:
-    """Whether any geom of ``geoms_a`` is in contact with any geom of ``geoms_b`` now."""
+def contact_geom_pairs(env) -> Iterator[tuple[int, int]]:
+    """The (geom1, geom2) ids of every contact now."""
     data = env.sim.data
     for i in range(data.ncon):
         c = data.contact[i]
-        g1, g2 = int(c.geom1), int(c.geom2)
-        if (g1 in geoms_a and g2 in geoms_b) or (g2 in geoms_a and g1 in geoms_b):
-            return True
-    return False
+        yield int(c.geom1), int(c.geom2)
+
+
+def in_contact(env, geoms_a: set[int], geoms_b: set[int]) -> bool:
+    """Whether any geom of ``geoms_a`` is in contact with any geom of ``geoms_b`` now."""
+    return any((g1 in geoms_a and g2 in geoms_b) or (g2 in geoms_a and g1 in geoms_b) for g1, g2 in contact_geom_pairs(env))
