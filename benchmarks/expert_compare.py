@@ -7,8 +7,10 @@ Reads two record files of ``benchmarks/expert_success.py`` (``--records``).  Per
 states both files hold: the success counts with their 95 % Wilson intervals, the paired
 difference after - before with its interval (``report.stats.paired_difference``: only the
 discordant episodes carry information), and the init states the change fixed and broke.  A last
-row pools every paired episode.  Refuses files whose records differ in DART noise (a clean and a
-noisy expert are not the same measurement).
+row pools every paired episode, and the episodes only one file holds are counted.  Compares one
+DART noise level (``--dart-noise``; a clean and a noisy expert are not the same measurement),
+and refuses duplicated episodes and files with nothing in common.  The seed is not in the
+records: both runs must use the benchmark's default seeds (or the same ``--seed``).
 """
 
 from __future__ import annotations
@@ -35,13 +37,25 @@ def _count(successes: int, n: int) -> str:
     return f"{successes}/{n} [{100 * lo:.0f}, {100 * hi:.0f}]"
 
 
-def compare(before: list[EpisodeRecord], after: list[EpisodeRecord]) -> list[dict]:
-    """One row per task both hold, plus a pooled row: counts, paired difference, changed inits."""
+def compare(before: list[EpisodeRecord], after: list[EpisodeRecord], dart_noise_std: float | None = None) -> list[dict]:
+    """One row per task both hold, plus a pooled row: counts, paired difference, changed inits.
+
+    Only records at ``dart_noise_std`` count (None: the files must each hold one level, the same);
+    an episode recorded twice in one file is refused, and so is a comparison with no episode in
+    common."""
+    if dart_noise_std is not None:
+        before = [r for r in before if r.dart_noise_std == dart_noise_std]
+        after = [r for r in after if r.dart_noise_std == dart_noise_std]
     noise = {r.dart_noise_std for r in before} | {r.dart_noise_std for r in after}
     if len(noise) > 1:
-        raise SystemExit(f"the records mix DART noise levels {sorted(noise)}; compare like with like")
+        raise SystemExit(f"the records mix DART noise levels {sorted(noise)}; pick one with --dart-noise")
     b, a = _by_episode(before), _by_episode(after)
+    for name, records, by in (("before", before, b), ("after", after, a)):
+        if len(by) != len(records):
+            raise SystemExit(f"the {name} records hold some episode twice; resumed runs append, they do not repeat")
     common = sorted(set(b) & set(a), key=lambda k: (known_suites().index(k[0]), k[1], k[2]))
+    if not common:
+        raise SystemExit("the two record files have no (suite, task, init state) episode in common")
     rows, all_before, all_after = [], [], []
     for suite, task in dict.fromkeys((s, t) for s, t, _ in common):
         keys = [k for k in common if k[:2] == (suite, task)]
@@ -54,7 +68,8 @@ def compare(before: list[EpisodeRecord], after: list[EpisodeRecord]) -> list[dic
                          fixed=[k[2] for k in keys if a[k].success and not b[k].success],
                          broke=[k[2] for k in keys if b[k].success and not a[k].success]))
     rows.append(dict(suite="all", task=None, n=len(all_before), before=sum(all_before), after=sum(all_after),
-                     diff=paired_difference(all_after, all_before), fixed=[], broke=[]))
+                     diff=paired_difference(all_after, all_before), fixed=[], broke=[],
+                     unpaired=(len(b) - len(common), len(a) - len(common))))
     return rows
 
 
@@ -64,9 +79,12 @@ def markdown(rows: list[dict]) -> str:
     for r in rows:
         d = r["diff"]
         task = "" if r["task"] is None else str(r["task"])
+        # with no episode that changed the Wald interval collapses to a point: say so instead
+        interval = "no episode changed" if d["b"] + d["c"] == 0 else f"[{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]"
         out.append(f"| {r['suite']} | {task} | {r['n']} | {_count(r['before'], r['n'])} | {_count(r['after'], r['n'])} | "
-                   f"{100 * d['diff']:+.1f} [{100 * d['low']:+.1f}, {100 * d['high']:+.1f}] | "
-                   f"{r['fixed'] or ''} | {r['broke'] or ''} |")
+                   f"{100 * d['diff']:+.1f} {interval} | {r['fixed'] or ''} | {r['broke'] or ''} |")
+    left_b, left_a = rows[-1]["unpaired"]
+    out.append(f"\nUnpaired episodes left out: {left_b} before, {left_a} after.")
     return "\n".join(out) + "\n"
 
 
@@ -74,12 +92,14 @@ def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--before", type=Path, required=True, help="records of the code before the change")
     ap.add_argument("--after", type=Path, required=True, help="records of the code after it")
+    ap.add_argument("--dart-noise", type=float, default=None,
+                    help="compare only the records at this DART noise std (default: each file holds one level)")
     ap.add_argument("--out", type=Path, help="also write the markdown table here")
     args = ap.parse_args(argv)
     for path in (args.before, args.after):
         if not path.is_file():
             raise SystemExit(f"no records file at {path}")
-    table = markdown(compare(read_records(args.before), read_records(args.after)))
+    table = markdown(compare(read_records(args.before), read_records(args.after), args.dart_noise))
     print(table, end="")
     if args.out:
         args.out.parent.mkdir(parents=True, exist_ok=True)

@@ -90,11 +90,20 @@ def test_compare_pairs_episodes_and_names_what_changed(monkeypatch):
     assert by_task[3]["diff"]["diff"] == pytest.approx(1 / 3)
     assert (by_task[5]["n"], by_task[5]["fixed"], by_task[5]["broke"]) == (1, [], [])
     assert (by_task[None]["n"], by_task[None]["before"], by_task[None]["after"]) == (4, 2, 3)
-    assert "| libero_goal | 3 | 3 | 1/3 [" in compare.markdown(rows)
+    table = compare.markdown(rows)
+    assert "| libero_goal | 3 | 3 | 1/3 [" in table and "no episode changed" in table  # task 5's one pair
+    assert "Unpaired episodes left out: 1 before, 1 after." in table
 
 
-def test_compare_refuses_mixed_dart_noise(monkeypatch):
+def test_compare_refuses_mixed_noise_duplicates_and_nothing_in_common(monkeypatch):
     success = load_benchmark("expert_success", monkeypatch)
     compare = load_benchmark("expert_compare", monkeypatch)
+    clean, noisy = _records(success, {(3, 0): True}), _records(success, {(3, 0): False}, noise=0.1)
     with pytest.raises(SystemExit, match="DART noise"):
-        compare.compare(_records(success, {(3, 0): True}), _records(success, {(3, 0): True}, noise=0.1))
+        compare.compare(clean, noisy)
+    rows = compare.compare(clean + noisy, clean, dart_noise_std=0.0)  # one level picked out of a mixed file
+    assert (rows[0]["before"], rows[0]["after"]) == (1, 1)
+    with pytest.raises(SystemExit, match="twice"):
+        compare.compare(clean + clean, clean)
+    with pytest.raises(SystemExit, match="in common"):
+        compare.compare(clean, _records(success, {(5, 0): True}))
