@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+from types import SimpleNamespace
 
 import numpy as np
 import pytest
@@ -27,8 +28,9 @@ from pipeline.sim.experts.geometry import (
 from pipeline.sim.experts.goals import GoalPredicate, achievement_order, goal_of, parse_goal
 from pipeline.sim.experts.grasp import overhead_escape, pinched_extent
 from pipeline.sim.experts.pick_place import PickPlaceExpert
-from pipeline.sim.experts.primitives import ExpertContext, pose_action
-from pipeline.sim.experts.scene import body_pos
+from pipeline.sim.experts import primitives
+from pipeline.sim.experts.primitives import ExpertContext, Pose, RestingOn, pose_action
+from pipeline.sim.experts.scene import RobotState, body_pos
 from pipeline.sim.suites import get_task
 
 # ----------------------------------------------------------------------------- pure maths
@@ -253,6 +255,40 @@ def test_overhead_escape_slides_a_held_object_out_from_under_an_overhang():
     assert np.array_equal(overhead_escape(panel[None], np.zeros((0, 8, 3)), lo, hi, 1.3), np.zeros(3))
     wall = _box([-0.09, 0.0, 0.975], [0.02, 0.3, 0.03])  # standing 1 cm behind the bowl's margin
     assert overhead_escape(bottom[None], wall[None], lo, hi, 1.3) is None  # the only way out is through it
+
+
+def test_resting_on_latches_only_when_held_up_near_the_grasp(monkeypatch):
+    """The hand counts as resting on a kept-off fixture when it touches it near the grasp's xy,
+    is still above the grasp and has stopped coming down; a hand still descending, one touching
+    it far from the grasp, or one with no fixture named never does.  Samples are per sim step."""
+    class Clock:
+        def __init__(self):
+            self.sim = SimpleNamespace(data=SimpleNamespace(time=0.0))
+
+    env, touching = Clock(), [True]
+    monkeypatch.setattr(primitives, "in_contact", lambda e, a, b: touching[0])
+    hand = [np.array([0.0, 0.0, 1.10])]
+    ctx = SimpleNamespace(env=env, state=lambda: RobotState(hand[0], np.eye(3), np.zeros(2)))
+    grasp = Pose(np.array([0.01, 0.0, 0.95]), None)
+
+    def run(stop, heights, xy=(0.0, 0.0)):
+        for z in heights:
+            env.sim.data.time += 0.05
+            hand[0] = np.array([xy[0], xy[1], z])
+            if stop():
+                return True
+        return False
+
+    assert not run(RestingOn(ctx, {1}, {2}, lambda: grasp), [1.10, 1.09, 1.08, 1.07, 1.06])  # coming down
+    stop = RestingOn(ctx, {1}, {2}, lambda: grasp)
+    assert run(stop, [1.10, 1.099, 1.099, 1.098]) and stop.latched and stop()  # held up, latched
+    assert not run(RestingOn(ctx, {1}, {2}, lambda: grasp), [1.10] * 6, xy=(0.1, 0.0))  # far from the grasp
+    assert not run(RestingOn(ctx, {1}, set(), lambda: grasp), [1.10] * 6)  # no fixture to keep off
+    touching[0] = False
+    assert not run(RestingOn(ctx, {1}, {2}, lambda: grasp), [1.10] * 6)  # stopped, but touching nothing
+    touching[0] = True
+    stop = RestingOn(ctx, {1}, {2}, lambda: grasp)
+    assert not stop() and not stop() and not stop() and not stop()  # the same step sampled again is one sample
 
 
 @pytest.mark.slow
