@@ -393,8 +393,8 @@ class PickPlaceExpert(ScriptedExpert):
         yield from move_to(ctx, over, GRIPPER_CLOSE, tol=0.012, rot_tol=0.05 if fit else 0.08, max_steps=80)
         descent_steps, used = (50 if not fit else 80), [0]
         reached = yield from counted(move_to(ctx, down, GRIPPER_CLOSE, tol=0.008, max_steps=descent_steps, max_speed=descend_speed), used)
-        high = self.obj_bounds()[0][2] > self.place_bottom_z(self.place_xy(), carry_bottom - 0.005) + 0.02
-        if not reached and used[0] >= descent_steps and self.pred.name == "on" and high and self.holding():
+        if (not reached and used[0] >= descent_steps and self.pred.name == "on" and self.holding()
+                and self.obj_bounds()[0][2] > self.place_bottom_z(self.place_xy(), carry_bottom - 0.005) + 0.02):
             # the descent ran out of steps well above the release height (a long way down from a
             # high carry, slowed where the arm is stretched far out): released there, the object
             # drops and can tip off its target (libero_goal 8, init 1: a bowl 4 cm above the plate).

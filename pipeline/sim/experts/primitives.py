@@ -36,6 +36,7 @@ goal: if it no longer holds the script restarts to fix it), the step budget and 
 
 from __future__ import annotations
 
+from collections import deque
 from dataclasses import dataclass, field
 from typing import Callable, Iterator, Union
 
@@ -222,19 +223,22 @@ class RestingOn:
                  window: int = 3, drop: float = 0.003, above: float = 0.02, near: float = 0.02) -> None:
         self.ctx, self.hand_geoms, self.geoms, self.target = ctx, hand_geoms, geoms, target
         self.window, self.drop, self.above, self.near = window, drop, above, near
-        self.heights: dict[float, float] = {}
+        self.heights: deque[float] = deque(maxlen=window + 1)  #: the hand's, one per step
+        self._sampled_at: float | None = None  #: sim time of the last sample
         self.latched = False
 
     def __call__(self) -> bool:
         if self.latched or not self.geoms:
             return self.latched
         pos = self.ctx.state().ee_pos
-        self.heights[float(self.ctx.env.sim.data.time)] = float(pos[2])
-        recent = [self.heights[t] for t in sorted(self.heights)[-(self.window + 1):]]
+        now = float(self.ctx.env.sim.data.time)
+        if now != self._sampled_at:
+            self._sampled_at = now
+            self.heights.append(float(pos[2]))
         goal = self.target().pos
         self.latched = (
-            len(recent) == self.window + 1
-            and recent[0] - recent[-1] < self.drop
+            len(self.heights) == self.window + 1
+            and self.heights[0] - self.heights[-1] < self.drop
             and pos[2] > goal[2] + self.above
             and float(np.linalg.norm(pos[:2] - goal[:2])) < self.near
             and in_contact(self.ctx.env, self.hand_geoms, self.geoms)

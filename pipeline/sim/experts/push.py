@@ -14,6 +14,7 @@ Dispatch: claimed when the subject is flat (height < ``FLAT_HEIGHT``) and wide (
 
 from __future__ import annotations
 
+from collections import deque
 from typing import Iterator
 
 import numpy as np
@@ -167,7 +168,7 @@ class PushExpert(ScriptedExpert):
             yield from move_to(ctx, pre, GRIPPER_CLOSE, tol=0.006, rot_tol=0.1, max_steps=40, max_speed=0.35)
             yield from hold(ctx, 2, pre)
             top = float(self.bounds()[1][2])
-            since: list[np.ndarray] = []  # object centres over the last STALL_STEPS steps
+            since: deque[np.ndarray] = deque(maxlen=STALL_STEPS)  # object centres, the latest last
             for _ in range(200):
                 tip = ctx.state().ee_pos + ctx.state().ee_rot[:, 2] * TIP_BELOW_GRIP
                 if tip[2] > top - 0.003:
@@ -183,7 +184,7 @@ class PushExpert(ScriptedExpert):
                     break
                 # the object has not moved for a while (the fingertips rode over its rim, or it is
                 # pushed against something): start over from above
-                since = (since + [centre])[-STALL_STEPS:]
+                since.append(centre)
                 if len(since) == STALL_STEPS and float(np.linalg.norm(since[-1][:2] - since[0][:2])) < STALL_MOVE:
                     break
             for _ in range(ctx.steps(3)):
