@@ -302,6 +302,17 @@ def test_moka_pot_is_carried_by_its_handle_and_left_on_the_stove():
     assert expert.succeeded and success
 
 
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_goal_of_several_parts_ends_with_the_last_part_s_own_release():
+    """libero_different_scenes 8, init 10 (the benchmark's seed): the stove is turned on first and
+    the whole goal comes to hold while the moka pot is being lowered onto it.  The sequence then
+    ran the generic retreat (open, rise at once), and a finger still under the handle lifted the
+    pot off the stove.  The pot's pick-and-place part now finishes with its own release."""
+    expert, success, _ = _run("libero_different_scenes", 8, 10, seed=[0, 8, 10])
+    assert expert.succeeded and success
+
+
 @pytest.mark.sim
 def test_an_in_drawer_part_brings_the_drawer_open_part_about():
     """"Open the top drawer and put the bowl in it": the drawer-then-place expert opens the

@@ -77,6 +77,20 @@ class SequenceExpert(ScriptedExpert):
     def __init__(self, env, rng, cfg, parts: list[tuple[GoalPredicate, ExpertEntry]], **kwargs) -> None:
         super().__init__(env, rng, cfg, **kwargs)
         self.parts = parts
+        #: the part's expert now running (None before the first and once it has finished)
+        self.running: ScriptedExpert | None = None
+
+    def _running_part(self) -> ScriptedExpert | None:
+        sub = self.running
+        return sub if sub is not None and not sub.finished else None
+
+    def post_ready(self) -> bool:
+        sub = self._running_part()
+        return True if sub is None else sub.post_ready()
+
+    def post_success_script(self) -> Iterator[np.ndarray]:
+        sub = self._running_part()
+        yield from (super() if sub is None else sub).post_success_script()
 
     def _to_do(self) -> list[int]:
         """Indices of the parts to run now: not holding, and not brought about by a later one."""
@@ -105,8 +119,10 @@ class SequenceExpert(ScriptedExpert):
                     max_steps=min(budget, max(1, left)),
                     post_success_steps=self.intermediate_post_steps,
                 )
+                self.running = sub
                 while not sub.finished:
                     yield sub.act()
+                self.running = None
 
 
 def make_expert(env, rng: np.random.Generator, cfg: DemoConfig | None = None, *, max_steps: int | None = None):
