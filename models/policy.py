@@ -329,10 +329,16 @@ class PolicyRunner:
         av, wr, pr = (torch.from_numpy(np.stack([self.steps[r][i] for r in rows]))[None] for i in range(3))
         batch = {"agentview": av, "eye_in_hand": wr, "proprio": pr, "language": self.language,
                  "pad_mask": torch.from_numpy(pad)}
+        # eval() and train() walk every submodule (~1.5 ms a step here), so a policy that is
+        # already in eval mode, as rollouts load it, is left alone
         was_training = self.policy.training
-        self.policy.eval()
-        with torch.inference_mode():
-            gmm = self.policy(batch).last_step()
-            action = gmm.mode() if self.inference == "mode" else gmm.sample(self.generator)
-        self.policy.train(was_training)
+        if was_training:
+            self.policy.eval()
+        try:
+            with torch.inference_mode():
+                gmm = self.policy(batch).last_step()
+                action = gmm.mode() if self.inference == "mode" else gmm.sample(self.generator)
+        finally:
+            if was_training:
+                self.policy.train()
         return action[0].numpy().astype(np.float64)

@@ -241,6 +241,24 @@ def test_policy_runner_matches_the_training_window(frames):
         )
 
 
+def test_policy_runner_acts_in_eval_mode_and_leaves_the_mode_as_it_was(frames):
+    args = (frames.agentview[12], frames.eye_in_hand[12], frames.joint_states[12], frames.gripper_states[12],
+            frames.ee_pos[12])
+    training = tiny_policy(tiny_cfg(dropout=0.5))  # dropout on: a train-mode pass would differ
+    evaluated = tiny_policy(tiny_cfg(dropout=0.5)).eval()
+    want = PolicyRunner(evaluated, frames.language["demo-002"], 4, "mode").act(*args)
+    assert training.training
+    got = PolicyRunner(training, frames.language["demo-002"], 4, "mode").act(*args)
+    np.testing.assert_array_equal(got, want)
+    assert training.training and all(m.training for m in training.modules())
+    # a policy already in eval mode is not walked again (eval()/train() cost ~1.5 ms a step)
+    calls = []
+    for m in evaluated.modules():
+        m.train = lambda mode=True, m=m: calls.append(mode) or m
+    PolicyRunner(evaluated, frames.language["demo-002"], 4, "mode").act(*args)
+    assert calls == [] and not any(m.training for m in evaluated.modules())
+
+
 # ---- checkpoints --------------------------------------------------------------------------------
 
 
