@@ -15,6 +15,7 @@ from pipeline.core.errors import UnknownNameError, ValidationError
 from pipeline.sim.envs import LiberoEnv
 from pipeline.sim.experts import entry_for, make_expert
 from pipeline.sim.experts.geometry import (
+    PALM_HALF_U,
     axis_angle_from_matrix,
     box_overlap,
     finger_axis,
@@ -26,7 +27,7 @@ from pipeline.sim.experts.geometry import (
     yaw_of_finger_axis,
 )
 from pipeline.sim.experts.goals import GoalPredicate, achievement_order, goal_of, parse_goal
-from pipeline.sim.experts.grasp import overhead_escape, pinched_extent
+from pipeline.sim.experts.grasp import HeldBy, overhead_escape, pinched_extent
 from pipeline.sim.experts.pick_place import PickPlaceExpert
 from pipeline.sim.experts import primitives
 from pipeline.sim.experts.primitives import ExpertContext, Pose, RestingOn, pose_action
@@ -255,6 +256,23 @@ def test_overhead_escape_slides_a_held_object_out_from_under_an_overhang():
     assert np.array_equal(overhead_escape(panel[None], np.zeros((0, 8, 3)), lo, hi, 1.3), np.zeros(3))
     wall = _box([-0.09, 0.0, 0.975], [0.02, 0.3, 0.03])  # standing 1 cm behind the bowl's margin
     assert overhead_escape(bottom[None], wall[None], lo, hi, 1.3) is None  # the only way out is through it
+
+
+def test_overhead_escape_keeps_the_palm_clear_of_an_overhang_beside_the_object():
+    """A small held object (4 cm across) with the fingers along y: the palm reaches 10.5 cm either
+    side along y, under a drawer handle bar 7 cm off the object's centre.  The object's own column
+    is clear, so without the hand no shift is needed; with it, the shift moves the palm out from
+    under the bar (away from it, along y), and a bar above the palm's whole way up is no overhang."""
+    lo, hi = np.array([-0.02, -0.02, 0.90]), np.array([0.02, 0.02, 0.93])
+    bar = _box([0.0, -0.07, 1.0], [0.05, 0.01, 0.01])  # y -0.08..-0.06, z 0.99..1.01
+    none = np.zeros((0, 8, 3))
+    assert np.array_equal(overhead_escape(bar[None], none, lo, hi, 1.2), np.zeros(3))
+    hand = HeldBy(np.array([0.0, 0.0, 0.915]), np.array([0.0, 1.0, 0.0]), grip_z_top=1.19)
+    shift = overhead_escape(bar[None], none, lo, hi, 1.2, hand=hand)
+    assert shift is not None and shift[1] > 0 and abs(shift[0]) < 1e-9
+    assert -0.06 - shift[1] <= -PALM_HALF_U + 1e-9  # the palm's near end is past the bar
+    across = HeldBy(hand.grip, np.array([1.0, 0.0, 0.0]), hand.grip_z_top)  # palm 3.5 cm across y
+    assert np.array_equal(overhead_escape(bar[None], none, lo, hi, 1.2, hand=across), np.zeros(3))
 
 
 def test_resting_on_latches_only_when_held_up_near_the_grasp(monkeypatch):

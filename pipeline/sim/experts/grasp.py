@@ -297,8 +297,19 @@ ESCAPE_DISTANCES = (0.02, 0.04, 0.06, 0.08, 0.10, 0.12)
 CLEAR_VOLUME = 1e-7
 
 
+@dataclass(frozen=True)
+class HeldBy:
+    """The hand holding an object, for ``overhead_escape``: its grip point (3,), its finger axis
+    (horizontal unit vector) and the height the grip point rises to."""
+
+    grip: np.ndarray
+    u: np.ndarray
+    grip_z_top: float
+
+
 def overhead_escape(
-    overhead: np.ndarray, obstacles: np.ndarray, lo: np.ndarray, hi: np.ndarray, z_top: float, margin: float = 0.01
+    overhead: np.ndarray, obstacles: np.ndarray, lo: np.ndarray, hi: np.ndarray, z_top: float, margin: float = 0.01,
+    hand: HeldBy | None = None,
 ) -> np.ndarray | None:
     """The shortest horizontal shift (3,) that brings a held object (bounds ``lo``, ``hi``) out
     from under ``overhead`` (G, 8, 3: the pieces of a fixture that can overhang it; those whose
@@ -306,7 +317,12 @@ def overhead_escape(
     footprint (grown by ``margin``) is clear of them, and the object, slid there at its height
     with ``margin`` around it for the fingers, touches none of ``obstacles`` on the way.  Zeros
     when nothing overhangs it; None when no shift of ``ESCAPE_DISTANCES`` in eight directions
-    clears it (an opened drawer over a bowl: lifted straight up, the bowl hits its bottom)."""
+    clears it (an opened drawer over a bowl: lifted straight up, the bowl hits its bottom).
+
+    With ``hand``, the column above the palm box (``geometry.PALM_*``) on its way up to
+    ``hand.grip_z_top`` must be clear too: the palm spans 21 cm along the finger axis, far past
+    a small object's footprint (libero_90 5: the palm rose under an opened drawer's handle, and
+    the carry then pushed the drawer half shut)."""
     overhead = np.asarray(overhead).reshape(-1, 8, 3)
     obstacles = np.asarray(obstacles).reshape(-1, 8, 3)
     above = overhead[overhead[..., 2].min(axis=1) > hi[2] + 0.002]
@@ -314,8 +330,15 @@ def overhead_escape(
     half = (np.asarray(hi) - np.asarray(lo))[:2] / 2 + margin
     x = np.array([1.0, 0.0, 0.0])
 
+    palm_lo = None if hand is None else float(hand.grip[2]) + PALM_Z_LO
+    over_palm = overhead[:0] if hand is None else overhead[overhead[..., 2].min(axis=1) > palm_lo + 0.002]
+
     def column(shift: np.ndarray) -> float:
-        return box_overlap(above, centre + shift, x, half[0], half[1], hi[2], z_top)
+        volume = box_overlap(above, centre + shift, x, half[0], half[1], hi[2], z_top)
+        if hand is not None:
+            volume += box_overlap(over_palm, hand.grip + shift, hand.u, PALM_HALF_U, PALM_HALF_V, palm_lo,
+                                  hand.grip_z_top + PALM_Z_HI)
+        return volume
 
     def slide(shift: np.ndarray) -> float:
         n = max(1, int(np.ceil(float(np.linalg.norm(shift)) / 0.02)))

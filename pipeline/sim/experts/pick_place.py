@@ -20,9 +20,9 @@ from typing import Iterator
 
 import numpy as np
 
-from pipeline.sim.experts.geometry import MAX_GRIPPER_WIDTH, aabb, current_yaw, footprint_widths, rotz, top_down_rotation, width_along
+from pipeline.sim.experts.geometry import MAX_GRIPPER_WIDTH, aabb, current_yaw, finger_axis, footprint_widths, rotz, top_down_rotation, width_along
 from pipeline.sim.experts.goals import GoalPredicate, TargetInfo, describe_target
-from pipeline.sim.experts.grasp import FINGER_Z_LO, GraspPlan, overhead_escape, plan_grasp, track_grasp
+from pipeline.sim.experts.grasp import FINGER_Z_LO, GraspPlan, HeldBy, overhead_escape, plan_grasp, track_grasp
 from pipeline.sim.experts.primitives import (
     GRIPPER_CLOSE,
     GRIPPER_OPEN,
@@ -55,6 +55,11 @@ from pipeline.sim.experts.scene import (
 FIT_CLEARANCE = 0.015
 #: Regions whose two horizontal half extents differ by less than this (m) count as square.
 SQUARE_REGION_TOLERANCE = 0.005
+#: Heights (m) above an ``On`` site's top face, along its own z axis, of the aim point of the
+#: object's origin: for the release height and for the horizontal place (``_under_point``); on a
+#: tilted site a higher point also lies further out sideways (the wine rack's, 62 degrees).
+UNDER_AIM_Z = 0.03
+UNDER_AIM_XY_Z = 0.03
 
 
 class PickPlaceExpert(ScriptedExpert):
@@ -131,20 +136,20 @@ class PickPlaceExpert(ScriptedExpert):
                           blocked=self._blocked_yaws)
 
     # ------------------------------------------------------------------ place planning
-    def _under_point(self) -> np.ndarray | None:
+    def _under_point(self, above: float = UNDER_AIM_Z) -> np.ndarray | None:
         """For ``(On obj site)``: a point where LIBERO's ``under`` test wants the object's origin:
-        a few cm above the site's top face along the site's own z axis (some regions, like a wine
+        ``above`` the site's top face along the site's own z axis (some regions, like a wine
         rack's slots, are tilted)."""
         t = self.target
         if t is None or t.kind != "site" or self.pred.name != "on" or t.half_size is None:
             return None
         rot = site_rot(self.env, t.name)
         # LIBERO evaluates ``rot @ (p - site)``, so the valid set is ``site + rot^T q``
-        return site_pos(self.env, t.name) + rot.T @ np.array([0.0, 0.0, t.half_size[2] + 0.03])
+        return site_pos(self.env, t.name) + rot.T @ np.array([0.0, 0.0, t.half_size[2] + above])
 
     def place_xy(self) -> np.ndarray:
         t = self.target
-        under = self._under_point()
+        under = self._under_point(UNDER_AIM_XY_Z)
         if under is not None:
             p = under
         elif t.kind == "site":
@@ -382,11 +387,12 @@ class PickPlaceExpert(ScriptedExpert):
         self.lowered = False
         # out from under a kept-off fixture first (an opened drawer over the object): straight up hits it
         held_lo, held_hi = self.obj_bounds()
+        st = ctx.state()
         escape = None if not self.keep_off_geoms else overhead_escape(
             geom_corners(self.env, sorted(self.keep_off_geoms)), obstacle_corners(self.env, exclude=[self.obj]),
-            held_lo, held_hi, carry_bottom + held_hi[2] - held_lo[2])
+            held_lo, held_hi, carry_bottom + held_hi[2] - held_lo[2],
+            hand=HeldBy(st.ee_pos.copy(), finger_axis(st.ee_rot), carry_bottom + offset()))
         if escape is not None and np.any(escape):
-            st = ctx.state()
             yield from move_to(ctx, Pose(st.ee_pos + escape, st.ee_rot), GRIPPER_CLOSE, tol=0.008, max_steps=30, max_speed=0.5)
         if ctx.state().ee_pos[2] < carry_bottom + offset() - 0.02:
             yield from move_to(ctx, up, GRIPPER_CLOSE, tol=0.02, max_steps=40)
