@@ -322,6 +322,16 @@ def test_moka_pot_is_carried_by_its_handle_and_left_on_the_stove():
 
 @pytest.mark.slow
 @pytest.mark.sim
+def test_a_bottle_over_the_tilted_rack_slot_is_aimed_at_the_slot_not_past_it():
+    """libero_goal 9, init 7 (the benchmark's seed): the rack's goal site is tilted 62 degrees,
+    and aimed 3 cm up its axis the bottle came down on a bar of the rack 3.6 cm from the site and
+    tipped out as the fingers opened.  The horizontal aim is now 1.5 cm up the axis."""
+    expert, success, _ = _run("libero_goal", "put_the_wine_bottle_on_the_rack", 7, seed=[0, 9, 7])
+    assert expert.succeeded and success
+
+
+@pytest.mark.slow
+@pytest.mark.sim
 def test_a_goal_of_several_parts_ends_with_the_last_part_s_own_release():
     """libero_different_scenes 8, init 10 (the benchmark's seed): the stove is turned on first and
     the whole goal comes to hold while the moka pot is being lowered onto it.  The sequence then

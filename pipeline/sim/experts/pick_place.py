@@ -59,7 +59,7 @@ SQUARE_REGION_TOLERANCE = 0.005
 #: object's origin: for the release height and for the horizontal place (``_under_point``); on a
 #: tilted site a higher point also lies further out sideways (the wine rack's, 62 degrees).
 UNDER_AIM_Z = 0.03
-UNDER_AIM_XY_Z = 0.03
+UNDER_AIM_XY_Z = 0.015
 
 
 class PickPlaceExpert(ScriptedExpert):
