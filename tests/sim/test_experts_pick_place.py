@@ -332,6 +332,39 @@ def test_a_bottle_over_the_tilted_rack_slot_is_aimed_at_the_slot_not_past_it():
 
 @pytest.mark.slow
 @pytest.mark.sim
+def test_a_bottle_too_tall_for_the_drawer_region_is_pushed_over_inside_it():
+    """libero_90 32, init 0 (the benchmark's seed): the ketchup stands on the drawer's bottom with
+    its origin (half its height up) above the region's top, so LIBERO's In test fails however
+    often it is placed; pushed over at 80 % of its height it lies in the drawer and the goal holds."""
+    expert, success, _ = _run("libero_90", "KITCHEN_SCENE5_put_the_ketchup_in_the_top_drawer_of_the_cabinet", 0,
+                              seed=[0, 32, 0])
+    assert expert.succeeded and success
+
+
+def test_tip_plan_only_for_an_upright_object_too_tall_for_its_region(monkeypatch):
+    """``tip.tip_plan`` on stand-in experts: a bottle standing in a drawer region with its origin
+    above the region's top tips along the longer axis, toward the side with more room; one
+    whose origin is inside, one outside the region, one held, or one lying down does not."""
+    from pipeline.sim.experts import tip
+
+    def stand_in(lo, hi, origin, held=False):
+        monkeypatch.setattr(tip, "site_pos", lambda env, name: np.array([0.0, 0.0, 1.09]))
+        monkeypatch.setattr(tip, "body_pos", lambda env, name: np.asarray(origin, dtype=float))
+        return SimpleNamespace(env=None, obj="bottle", target=SimpleNamespace(name="region"),
+                               _narrow_region_half=lambda: np.array([0.10, 0.075, 0.03]),
+                               holding=lambda: held, obj_bounds=lambda: (np.asarray(lo), np.asarray(hi)))
+
+    standing = ([0.02, -0.02, 1.06], [0.06, 0.02, 1.21]), [0.04, 0.0, 1.135]
+    plan = tip.tip_plan(stand_in(*standing[0], standing[1]))
+    assert plan is not None and np.allclose(plan.direction, [-1.0, 0.0, 0.0]) and plan.height == pytest.approx(0.15)
+    assert tip.tip_plan(stand_in(*standing[0], [0.04, 0.0, 1.10])) is None  # origin inside
+    assert tip.tip_plan(stand_in([0.2, -0.02, 1.06], [0.24, 0.02, 1.21], [0.22, 0.0, 1.135])) is None  # outside
+    assert tip.tip_plan(stand_in(*standing[0], standing[1], held=True)) is None
+    assert tip.tip_plan(stand_in([0.0, -0.02, 1.06], [0.15, 0.02, 1.10], [0.07, 0.0, 1.135])) is None  # lying
+
+
+@pytest.mark.slow
+@pytest.mark.sim
 def test_a_goal_of_several_parts_ends_with_the_last_part_s_own_release():
     """libero_different_scenes 8, init 10 (the benchmark's seed): the stove is turned on first and
     the whole goal comes to hold while the moka pot is being lowered onto it.  The sequence then

@@ -14,7 +14,8 @@ The ``Expert`` protocol (all experts are ``ScriptedExpert`` subclasses):
 Modules: ``goals`` (the BDDL goal as data), ``geometry`` (pure rotation / hand maths), ``scene``
 (privileged sim reads), ``articulation`` (fixture joints), ``primitives`` (skills and the
 ``ScriptedExpert`` base), ``registry``; the experts ``pick_place`` (with ``grasp`` planning,
-``roofed`` for regions under a board, ``aside`` for putting an object out of a fixture's way),
+``roofed`` for regions under a board, ``aside`` for putting an object out of a fixture's way,
+``tip`` for laying down an object too tall for its region),
 ``drawer``, ``hinge`` and ``push``.
 """
 

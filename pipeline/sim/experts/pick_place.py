@@ -38,16 +38,9 @@ from pipeline.sim.experts.primitives import (
 )
 from pipeline.sim.experts.registry import register_expert
 from pipeline.sim.experts.roofed import RoofedRegion, insert_from_side, roofed_region
-from pipeline.sim.experts.scene import (
-    body_pos,
-    collision_geoms,
-    contact_geom_pairs,
-    geom_corners,
-    obstacle_corners,
-    site_pos,
-    site_rot,
-    surface_height,
-)
+from pipeline.sim.experts.scene import (body_pos, collision_geoms, contact_geom_pairs, geom_corners, obstacle_corners,
+                                        site_pos, site_rot, surface_height)
+from pipeline.sim.experts.tip import tip_over, tip_plan
 
 
 #: Spare width (m, both sides together) below which an object is aligned with the walls of the
@@ -249,8 +242,9 @@ class PickPlaceExpert(ScriptedExpert):
                 if not grasped:
                     continue
             yield from self.transport_and_place()
-            # let the object settle; the base class notices success
-            yield from hold(self.ctx, 4)
+            yield from hold(self.ctx, 4)  # let the object settle; the base class notices success
+            if (tip := tip_plan(self)) is not None:  # standing, too tall for its region: lay it down
+                yield from tip_over(self, tip)
 
     def grasp(self) -> Iterator[np.ndarray]:
         ctx = self.ctx
