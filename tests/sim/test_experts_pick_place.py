@@ -344,13 +344,15 @@ def test_a_bottle_too_tall_for_the_drawer_region_is_pushed_over_inside_it():
 def test_tip_plan_only_for_an_upright_object_too_tall_for_its_region(monkeypatch):
     """``tip.tip_plan`` on stand-in experts: a bottle standing in a drawer region with its origin
     above the region's top tips along the longer axis, toward the side with more room; one
-    whose origin is inside, one outside the region, one held, or one lying down does not."""
+    whose origin is inside, one outside the region, one held, one lying down, or one that would
+    be inside standing on the region's floor does not."""
     from pipeline.sim.experts import tip
 
-    def stand_in(lo, hi, origin, held=False):
+    def stand_in(lo, hi, origin, held=False, floor=1.06):
         monkeypatch.setattr(tip, "site_pos", lambda env, name: np.array([0.0, 0.0, 1.09]))
         monkeypatch.setattr(tip, "body_pos", lambda env, name: np.asarray(origin, dtype=float))
-        return SimpleNamespace(env=None, obj="bottle", target=SimpleNamespace(name="region"),
+        monkeypatch.setattr(tip, "surface_height", lambda env, xy, z, exclude: floor)
+        return SimpleNamespace(env=None, obj="bottle", target=SimpleNamespace(name="region"), _obj_geom_set=set(),
                                _narrow_region_half=lambda: np.array([0.10, 0.075, 0.03]),
                                holding=lambda: held, obj_bounds=lambda: (np.asarray(lo), np.asarray(hi)))
 
@@ -361,6 +363,8 @@ def test_tip_plan_only_for_an_upright_object_too_tall_for_its_region(monkeypatch
     assert tip.tip_plan(stand_in([0.2, -0.02, 1.06], [0.24, 0.02, 1.21], [0.22, 0.0, 1.135])) is None  # outside
     assert tip.tip_plan(stand_in(*standing[0], standing[1], held=True)) is None
     assert tip.tip_plan(stand_in([0.0, -0.02, 1.06], [0.15, 0.02, 1.10], [0.07, 0.0, 1.135])) is None  # lying
+    # caught on something above a floor it would stand inside from (a book on a compartment's wall)
+    assert tip.tip_plan(stand_in(*standing[0], standing[1], floor=1.0)) is None
 
 
 @pytest.mark.slow

@@ -18,7 +18,7 @@ import numpy as np
 from pipeline.sim.experts.geometry import current_yaw, top_down_rotation
 from pipeline.sim.experts.goals import TargetInfo
 from pipeline.sim.experts.primitives import GRIPPER_CLOSE, ExpertContext, Pose, hold, move_to, set_gripper
-from pipeline.sim.experts.scene import body_pos, site_pos
+from pipeline.sim.experts.scene import body_pos, site_pos, surface_height
 
 #: Height (fraction of the object's height, from its bottom) at which the hand pushes.
 PUSH_AT = 0.8
@@ -36,6 +36,7 @@ class Placer(Protocol):
     ctx: ExpertContext
     obj: str
     target: TargetInfo | None
+    _obj_geom_set: set[int]
 
     def obj_bounds(self) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -52,7 +53,9 @@ class TipPlan:
 
 def tip_plan(expert: Placer) -> TipPlan | None:
     """A plan to lay the object down when it rests upright inside its ``In`` region's footprint
-    but its origin is above the region's top, and lying down it would be below it; else None."""
+    with its origin above the region's top, standing on the region's floor it would be too (a
+    book caught on a compartment's wall is placed again instead), and lying down it would be
+    below it; else None."""
     half = expert._narrow_region_half()  # LIBERO's own world half extent of the In region
     if half is None or expert.holding():
         return None
@@ -65,6 +68,9 @@ def tip_plan(expert: Placer) -> TipPlan | None:
     height, widths = float(hi[2] - lo[2]), hi[:2] - lo[:2]
     if not inside or origin[2] < top - ORIGIN_MARGIN or height <= float(widths.max()):
         return None  # not in the region, not too high, or not standing
+    floor = surface_height(expert.env, centre[:2], top, expert._obj_geom_set)
+    if floor is not None and floor + float(origin[2] - lo[2]) < top - ORIGIN_MARGIN:
+        return None  # standing on the region's floor it would be inside: placed again, not tipped
     if lo[2] + float(widths.min()) / 2 > top - ORIGIN_MARGIN:
         return None  # lying down it would still be too high
     axis = int(np.argmax(half[:2]))
