@@ -10,6 +10,12 @@ demo generator's loop with DART noise of ``--dart-noise`` on the executed action
 ``DemoConfig.dart_noise_std``, what generation records with; ``--dart-noise 0``: the clean
 expert).  ``--json`` also writes the per-episode records.  At most 2 worker processes (one env
 per task per process).
+
+A table after some tasks were re-run at a later commit, from record files only:
+
+    .venv/bin/python benchmarks/expert_success.py --suite libero_90 --inits 0-9 --dart-noise 0 \
+        --records results/experts/libero_90_inits0-9_v4.jsonl --tabulate-only \
+        --overlay RERUN.jsonl [--overlay ...] --merged-records MERGED.jsonl --out TABLE.md
 """
 
 from __future__ import annotations
@@ -176,9 +182,21 @@ def main(argv: list[str] | None = None) -> int:
         "(suite, task, init) episodes already in it and tabulates them all (resumable long runs)",
     )
     ap.add_argument("--tabulate-only", action="store_true", help="run no episodes: tabulate what --records holds")
+    ap.add_argument("--overlay", action="append", default=[], metavar="JSONL",
+                    help="with --tabulate-only, repeatable: records whose episodes replace those of --records "
+                    "with the same (suite, task, init state), in the order given (tasks re-run after a change)")
+    ap.add_argument("--merged-records", default=None, metavar="JSONL",
+                    help="with --overlay: write the tabulated records, merged, here (JSON lines)")
     args = ap.parse_args(argv)
     if args.tabulate_only and not args.records:
         ap.error("--tabulate-only needs --records")
+    if args.overlay and not args.tabulate_only:
+        ap.error("--overlay needs --tabulate-only (it merges record files; it runs nothing)")
+    if args.merged_records and not args.overlay:
+        ap.error("--merged-records needs --overlay")
+    for path in [*args.overlay]:
+        if not Path(path).exists():
+            ap.error(f"--overlay {path}: no such file")
     workers = max(1, min(2, args.workers))
     inits = parse_range(args.inits)
     selected: list[tuple[str, int]] = []
@@ -188,6 +206,10 @@ def main(argv: list[str] | None = None) -> int:
     records: list[EpisodeRecord] = []
     if args.records and Path(args.records).exists():
         records = read_records(Path(args.records))
+    for path in args.overlay:
+        newer = read_records(Path(path))
+        keys = {(r.suite, r.task, r.init_state, r.dart_noise_std) for r in newer}
+        records = [r for r in records if (r.suite, r.task, r.init_state, r.dart_noise_std) not in keys] + newer
     # Records of another noise setting are neither done nor tabulated: one records file can hold both.
     records = [r for r in records if r.dart_noise_std == args.dart_noise]
     done = {(r.suite, r.task, r.init_state) for r in records}
@@ -216,7 +238,9 @@ def main(argv: list[str] | None = None) -> int:
         table = f"DART noise std {args.dart_noise} on the executed actions.\n\n{table}"
     print(table)
     if args.tabulate_only:
-        print(f"{len(records)} episodes tabulated from {args.records}")
+        print(f"{len(records)} episodes tabulated from {args.records}" + "".join(f" + {p}" for p in args.overlay))
+    if args.merged_records:
+        Path(args.merged_records).write_text("".join(json.dumps(asdict(r)) + "\n" for r in records))
     else:
         print(f"{len(records)} episodes in {time.time() - t0:.0f} s with {workers} worker(s)")
     if args.out:

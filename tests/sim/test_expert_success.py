@@ -62,6 +62,27 @@ def test_records_of_another_dart_noise_are_kept_apart(script, tmp_path, capsys):
     assert "2 episodes tabulated" in capsys.readouterr().out  # only the noisy ones
 
 
+def test_overlay_replaces_the_episodes_it_holds(script, tmp_path, capsys):
+    base, later, merged = tmp_path / "base.jsonl", tmp_path / "later.jsonl", tmp_path / "merged.jsonl"
+    common = ["--suite", "libero_object", "--tasks", "1,3", "--inits", "0-1", "--workers", "1"]
+    assert script.main(common + ["--records", str(base)]) == 0
+    rerun = [json.loads(line) for line in base.read_text().splitlines() if json.loads(line)["task"] == 3]
+    for r in rerun:
+        r["success"], r["length"] = True, 7  # task 3 re-run after a change: both init states solved
+    later.write_text("".join(json.dumps(r) + "\n" for r in rerun))
+    capsys.readouterr()
+    assert script.main(common + ["--records", str(base), "--tabulate-only", "--overlay", str(later),
+                                 "--merged-records", str(merged)]) == 0
+    out = capsys.readouterr().out
+    assert "| libero_object | 1 | task1 | 2 | 50% |" in out and "| libero_object | 3 | task3 | 2 | 100% | 7 |" in out
+    rows = [json.loads(line) for line in merged.read_text().splitlines()]
+    assert sorted((r["task"], r["init_state"], r["length"]) for r in rows) == [(1, 0, 100), (1, 1, 101), (3, 0, 7), (3, 1, 7)]
+    with pytest.raises(SystemExit):
+        script.main(common + ["--records", str(base), "--overlay", str(later)])  # runs nothing: needs --tabulate-only
+    with pytest.raises(SystemExit):
+        script.main(common + ["--records", str(base), "--tabulate-only", "--overlay", str(tmp_path / "missing.jsonl")])
+
+
 def test_tabulate_only_needs_records(script):
     with pytest.raises(SystemExit):
         script.main(["--suite", "libero_object", "--tabulate-only"])
