@@ -325,7 +325,7 @@ def test_review_end_to_end_in_the_real_simulator(tmp_path):
     # Results round-trip to disk for the report.
     path = rwla.write(tmp_path / "out")
     loaded = load_review_results(tmp_path / "out", ReviewConfig())
-    assert len(loaded) == 1 and loaded[0]["method"] == "ER-RWLA-low_lr"
+    assert len(loaded) == 1 and loaded[0]["method"] == rwla.method
     assert json.loads(path.read_text())["adapted_asr"] == rwla.adapted_asr
     with np.load(path.with_suffix(".npz")) as arrays:
         assert {f"weights/{d}" for d in rwla.weights} <= set(arrays.files)
