@@ -56,19 +56,22 @@ def compare(before: list[EpisodeRecord], after: list[EpisodeRecord], dart_noise_
     common = sorted(set(b) & set(a), key=lambda k: (known_suites().index(k[0]), k[1], k[2]))
     if not common:
         raise SystemExit("the two record files have no (suite, task, init state) episode in common")
-    rows, all_before, all_after = [], [], []
+    rows, all_before, all_after, all_lengths = [], [], [], 0
     for suite, task in dict.fromkeys((s, t) for s, t, _ in common):
         keys = [k for k in common if k[:2] == (suite, task)]
         ok_b = [b[k].success for k in keys]
         ok_a = [a[k].success for k in keys]
         all_before += ok_b
         all_after += ok_a
+        # same success, other length: the change acted on the episode without deciding it
+        lengths = sum(1 for k in keys if a[k].success == b[k].success and a[k].length != b[k].length)
+        all_lengths += lengths
         rows.append(dict(suite=suite, task=task, n=len(keys), before=sum(ok_b), after=sum(ok_a),
-                         diff=paired_difference(ok_a, ok_b),
+                         diff=paired_difference(ok_a, ok_b), lengths_changed=lengths,
                          fixed=[k[2] for k in keys if a[k].success and not b[k].success],
                          broke=[k[2] for k in keys if b[k].success and not a[k].success]))
     rows.append(dict(suite="all", task=None, n=len(all_before), before=sum(all_before), after=sum(all_after),
-                     diff=paired_difference(all_after, all_before), fixed=[], broke=[],
+                     diff=paired_difference(all_after, all_before), lengths_changed=all_lengths, fixed=[], broke=[],
                      unpaired=(len(b) - len(common), len(a) - len(common))))
     return rows
 
@@ -79,8 +82,14 @@ def markdown(rows: list[dict]) -> str:
     for r in rows:
         d = r["diff"]
         task = "" if r["task"] is None else str(r["task"])
-        # with no episode that changed the Wald interval collapses to a point: say so instead
-        interval = "no episode changed" if d["b"] + d["c"] == 0 else f"[{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]"
+        # with no success that changed the Wald interval collapses to a point: say so instead, and
+        # whether the episodes are identical or only their outcomes are
+        if d["b"] + d["c"] > 0:
+            interval = f"[{100 * d['low']:+.1f}, {100 * d['high']:+.1f}]"
+        elif r["lengths_changed"]:
+            interval = f"no success changed; {r['lengths_changed']} lengths did"
+        else:
+            interval = "no episode changed"
         out.append(f"| {r['suite']} | {task} | {r['n']} | {_count(r['before'], r['n'])} | {_count(r['after'], r['n'])} | "
                    f"{100 * d['diff']:+.1f} {interval} | {r['fixed'] or ''} | {r['broke'] or ''} |")
     left_b, left_a = rows[-1]["unpaired"]

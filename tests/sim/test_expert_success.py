@@ -113,6 +113,12 @@ def test_compare_pairs_episodes_and_names_what_changed(monkeypatch):
     assert (by_task[None]["n"], by_task[None]["before"], by_task[None]["after"]) == (4, 2, 3)
     table = compare.markdown(rows)
     assert "| libero_goal | 3 | 3 | 1/3 [" in table and "no episode changed" in table  # task 5's one pair
+    # same outcome, another length: the change acted on the episode, and the table says so
+    longer = [success.EpisodeRecord(**{**vars(r), "length": 130}) if (r.task, r.init_state) == (5, 0) else r
+              for r in after]
+    rows = compare.compare(before, longer)
+    assert {r["task"]: r["lengths_changed"] for r in rows} == {3: 0, 5: 1, None: 1}
+    assert "no success changed; 1 lengths did" in compare.markdown(rows)
     assert "Unpaired episodes left out: 1 before, 1 after." in table
 
 
