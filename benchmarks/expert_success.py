@@ -239,10 +239,10 @@ def main(argv: list[str] | None = None) -> int:
     print(table)
     if args.tabulate_only:
         print(f"{len(records)} episodes tabulated from {args.records}" + "".join(f" + {p}" for p in args.overlay))
-    if args.merged_records:
-        Path(args.merged_records).write_text("".join(json.dumps(asdict(r)) + "\n" for r in records))
     else:
         print(f"{len(records)} episodes in {time.time() - t0:.0f} s with {workers} worker(s)")
+    if args.merged_records:
+        Path(args.merged_records).write_text("".join(json.dumps(asdict(r)) + "\n" for r in records))
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
         cmd = "python benchmarks/expert_success.py " + " ".join(argv if argv is not None else sys.argv[1:])

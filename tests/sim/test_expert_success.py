@@ -75,6 +75,7 @@ def test_overlay_replaces_the_episodes_it_holds(script, tmp_path, capsys):
                                  "--merged-records", str(merged)]) == 0
     out = capsys.readouterr().out
     assert "| libero_object | 1 | task1 | 2 | 50% |" in out and "| libero_object | 3 | task3 | 2 | 100% | 7 |" in out
+    assert f"4 episodes tabulated from {base} + {later}" in out and "episodes in" not in out
     rows = [json.loads(line) for line in merged.read_text().splitlines()]
     assert sorted((r["task"], r["init_state"], r["length"]) for r in rows) == [(1, 0, 100), (1, 1, 101), (3, 0, 7), (3, 1, 7)]
     with pytest.raises(SystemExit):
