@@ -22,7 +22,8 @@ from pipeline.sim.experts.scene import body_pos, site_pos, surface_height
 
 #: Height (fraction of the object's height, from its bottom) at which the hand pushes.
 PUSH_AT = 0.8
-#: Room (m) kept between the region's top and a lying object's origin for the plan to count.
+#: Margin (m) below the region's top that an origin must be under to count as inside (every test
+#: of ``tip_plan``: now, standing on the floor, lying down).
 ORIGIN_MARGIN = 0.005
 #: How far (m) the hand starts behind the object's trailing face, and the push's length (in
 #: object heights, past that face).
