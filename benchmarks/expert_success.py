@@ -194,7 +194,7 @@ def main(argv: list[str] | None = None) -> int:
         ap.error("--overlay needs --tabulate-only (it merges record files; it runs nothing)")
     if args.merged_records and not args.overlay:
         ap.error("--merged-records needs --overlay")
-    for path in [*args.overlay]:
+    for path in args.overlay:
         if not Path(path).exists():
             ap.error(f"--overlay {path}: no such file")
     workers = max(1, min(2, args.workers))

@@ -26,8 +26,8 @@ import numpy as np  # noqa: E402
 
 from pipeline.sim.envs import LiberoEnv  # noqa: E402
 from pipeline.sim.experts.geometry import aabb  # noqa: E402
-from pipeline.sim.experts.goals import goal_of  # noqa: E402
-from pipeline.sim.experts.scene import body_pos, collision_geoms, geom_corners, subtree_collision_geoms  # noqa: E402
+from pipeline.sim.experts.goals import describe_target, goal_of  # noqa: E402
+from pipeline.sim.experts.scene import body_pos, collision_geoms, geom_corners, site_pos, site_rot  # noqa: E402
 from pipeline.sim.suites import check_suite, parse_task_spec  # noqa: E402
 
 
@@ -62,8 +62,7 @@ def scan_task(suite: str, task: int | str, reach: float, step: float) -> None:
             if pred.name not in ("on", "in") or pred.target not in raw.object_sites_dict:
                 continue
             site = raw.object_sites_dict[pred.target]
-            pos = np.array(env.sim.data.get_site_xpos(pred.target))
-            mat = np.array(env.sim.data.get_site_xmat(pred.target))
+            pos, mat = site_pos(env, pred.target), site_rot(env, pred.target)
             if pred.name == "on":
                 test = lambda p: site.under(pos, mat, p)  # noqa: E731
             else:
@@ -79,11 +78,10 @@ def scan_task(suite: str, task: int | str, reach: float, step: float) -> None:
                   f"  z {box[0][2]:.3f}..{box[1][2]:.3f}  (to {step / 20:.4f} m)")
             print(f"    {pred.subject}: size {np.round(hi - lo, 3)}, origin {np.round(origin - lo, 3)} above its "
                   f"lower corner")
-            parent = getattr(site, "parent_name", None) or pred.target.rsplit("_", 2)[0]
-            body = f"{parent}_main" if f"{parent}_main" in env.sim.model.body_names else parent
-            if body not in env.sim.model.body_names:
+            parent = describe_target(env, pred.target).body  # the fixture that carries the site
+            if parent is None:
                 continue
-            for g in subtree_collision_geoms(env, env.sim.model.body_name2id(body)):
+            for g in collision_geoms(env, parent):
                 glo, ghi = aabb(geom_corners(env, [int(g)]))
                 if np.all(ghi > box[0] - 0.05) and np.all(glo < box[1] + 0.05):
                     print(f"    {env.sim.model.geom_id2name(int(g)) or g}: {np.round(glo, 3)} .. {np.round(ghi, 3)}")

@@ -329,8 +329,8 @@ class PolicyRunner:
         av, wr, pr = (torch.from_numpy(np.stack([self.steps[r][i] for r in rows]))[None] for i in range(3))
         batch = {"agentview": av, "eye_in_hand": wr, "proprio": pr, "language": self.language,
                  "pad_mask": torch.from_numpy(pad)}
-        # eval() and train() walk every submodule (~1.5 ms a step here), so a policy that is
-        # already in eval mode, as rollouts load it, is left alone
+        # eval() and train() walk every submodule (0.86 ms of a 5.1 ms step, benchmarks/policy_step.py),
+        # so a policy that is already in eval mode, as rollouts load it, is left alone
         was_training = self.policy.training
         if was_training:
             self.policy.eval()
