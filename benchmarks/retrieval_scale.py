@@ -42,7 +42,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from pipeline.core.config import StoreConfig  # noqa: E402
 from store.memory import MemoryStore  # noqa: E402
 from store.schema import DEMOS_TABLE, FRAMES_TABLE, demos_model, frames_model  # noqa: E402
-from store.search import brute_force_top_k, recall_at_k  # noqa: E402
+from store.search import RetrievalMatrix, brute_force_top_k, quick_top_k, recall_at_k  # noqa: E402
 
 MEAN_DEMO_LENGTH = 150
 BLAS = ThreadpoolController()
@@ -176,6 +176,11 @@ def bench_size(root: Path, real: dict, n: int, args: argparse.Namespace) -> dict
             warm[0].append(w), warm[1].append(c)
     out["numpy_float32_floor"] = summary(*floor)
     out["exact_ram"] = summary(*warm) | {"equals_brute_force": True}
+    # How many queries the quick certificate answered alone (the rest screened every row).
+    matrix = RetrievalMatrix.build(ids, keys, langs)
+    out["exact_ram"]["quick_certified"] = sum(
+        quick_top_k(matrix, np.asarray(sq, np.float32), np.asarray(lq, np.float32), k, a_v, a_l) is not None
+        for sq, lq in queries)
 
     lance = MemoryStore.open(uri, create=False, clean=False, index_threshold=10**9, retrieval_ram_mb=0)
     lance.retrieve(*queries[0], k, a_v, a_l, among=ids, exact=True)  # opens the files
@@ -212,6 +217,9 @@ def print_size(r: dict) -> None:
         v = r[key]
         print(f"  {key:28s} p50 {v['p50_ms']:8.2f} / p95 {v['p95_ms']:8.2f} ms, CPU {v['cpu_ms_mean']:8.2f} ms"
               f"  ({v['p50_ms'] / floor['p50_ms']:.2f}x the floor's p50, CPU {v['cpu_ms_mean'] / floor['cpu_ms_mean']:.2f}x)")
+    if "quick_certified" in r["exact_ram"]:
+        print(f"  exact_ram: the quick certificate answered {r['exact_ram']['quick_certified']} of "
+              f"{r['exact_ram']['queries']} queries alone")
     f = r["exact_first_query"]
     print(f"  exact_ram first query (scan + ids)  {f['wall_ms']:.0f} ms, CPU {f['cpu_ms']:.0f} ms")
     if "index_build" in r:
@@ -225,18 +233,23 @@ def print_size(r: dict) -> None:
 def markdown_table(results: dict) -> str:
     """The docs/memory.md table of a results JSON: p50 / p95 wall and mean CPU ms per query."""
     def cell(v: dict | None) -> str:
-        return "n/a" if v is None else f"{v['p50_ms']:.1f} / {v['p95_ms']:.1f} ({v['cpu_ms_mean']:.1f})"
+        if v is None:
+            return "n/a"
+        digits = 2 if v["p50_ms"] < 1 else 1  # sub-millisecond cells would all read 0.2 / 0.3
+        return f"{v['p50_ms']:.{digits}f} / {v['p95_ms']:.{digits}f} ({v['cpu_ms_mean']:.{digits}f})"
 
     ann_keys = sorted({key for r in results["sizes"] for key in r if key.startswith("ivf_pq")},
                       key=lambda key: [int(x) for x in key.removeprefix("ivf_pq_nprobes").split("_refine")])
     head = ["demos (~ frames)", "numpy float32 floor", "reference brute force", "exact, M in RAM",
-            "exact, RAM / floor (CPU)", "first query (CPU)", "exact, LanceDB searches"]
+            "exact, RAM / floor (CPU)", "quick certificate alone", "first query (CPU)", "exact, LanceDB searches"]
     head += [f"IVF_PQ {key.removeprefix('ivf_pq_').replace('_', ' ')}: recall@k (min)" for key in ann_keys]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in results["sizes"]:
         row = [f"{r['demos']:,} (~{r['frame_equivalent']:.0e})", cell(r["numpy_float32_floor"]),
                cell(r["numpy_reference_brute_force"]), cell(r["exact_ram"]),
                f"{r['exact_ram']['cpu_ms_mean'] / r['numpy_float32_floor']['cpu_ms_mean']:.2f}x",
+               (f"{r['exact_ram']['quick_certified']} / {r['exact_ram']['queries']}"
+                if "quick_certified" in r["exact_ram"] else "n/a"),
                f"{r['exact_first_query']['wall_ms']:.0f} ms ({r['exact_first_query']['cpu_ms']:.0f})",
                cell(r["exact_lancedb"])]
         row += ["n/a" if key not in r else f"{cell(r[key])}: {r[key]['recall_at_k']:.3f} ({r[key]['min_recall_at_k']:.3f})"

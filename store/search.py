@@ -11,6 +11,7 @@ ties broken by demo id.
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -46,12 +47,19 @@ def l2_distances(vectors: np.ndarray, query: np.ndarray) -> np.ndarray:
             f"l2_distances needs vectors (N, D) and a query (D,); got {vectors.shape} and {query.shape}"
         )
     q64 = query.astype(np.float64)
+    if len(vectors) <= _BLOCK_ROWS:
+        return _row_distances(vectors, q64)
     out = np.empty(len(vectors), np.float64)
     # Blocks of rows keep the float64 copy in cache; each row's arithmetic is unchanged.
     for start in range(0, len(vectors), _BLOCK_ROWS):
-        diff = vectors[start:start + _BLOCK_ROWS].astype(np.float64) - q64
-        out[start:start + _BLOCK_ROWS] = np.einsum("ij,ij->i", diff, diff)
-    return np.sqrt(out)
+        out[start:start + _BLOCK_ROWS] = _row_distances(vectors[start:start + _BLOCK_ROWS], q64)
+    return out
+
+
+def _row_distances(vectors: np.ndarray, q64: np.ndarray) -> np.ndarray:
+    """The float64 arithmetic of ``l2_distances`` for one block of rows (no checks)."""
+    diff = vectors.astype(np.float64) - q64
+    return np.sqrt(np.einsum("ij,ij->i", diff, diff))
 
 
 def check_retrieval_weights(alpha_v: float, alpha_l: float) -> None:
@@ -150,6 +158,10 @@ class RetrievalMatrix:
     lang_embs: np.ndarray  #: (N, Dl) float32, C-contiguous
     scene_norms: np.ndarray  #: (N,) float64 Euclidean norms of the rows
     lang_norms: np.ndarray  #: (N,) float64
+    scene_norms_sq: np.ndarray  #: (N,) float64, ``scene_norms ** 2``
+    lang_norms_sq: np.ndarray  #: (N,) float64
+    scene_norm_max: float  #: the largest of ``scene_norms``
+    lang_norm_max: float
 
     @classmethod
     def build(cls, demo_ids: Sequence[str], scene_keys: np.ndarray, lang_embs: np.ndarray) -> "RetrievalMatrix":
@@ -165,35 +177,94 @@ class RetrievalMatrix:
             raise ValidationError("RetrievalMatrix: demo ids are not unique")
         if not (np.isfinite(keys).all() and np.isfinite(langs).all()):
             raise ValidationError("RetrievalMatrix: vectors contain NaN or inf")
-        return cls(ids, keys, langs, l2_distances(keys, np.zeros(keys.shape[1], np.float32)),
-                   l2_distances(langs, np.zeros(langs.shape[1], np.float32)))
+        scene_norms = l2_distances(keys, np.zeros(keys.shape[1], np.float32))
+        lang_norms = l2_distances(langs, np.zeros(langs.shape[1], np.float32))
+        return cls(ids, keys, langs, scene_norms, lang_norms, scene_norms * scene_norms, lang_norms * lang_norms,
+                   float(scene_norms.max()), float(lang_norms.max()))
 
     def __len__(self) -> int:
         return len(self.demo_ids)
 
     @property
     def nbytes(self) -> int:
-        return int(self.scene_keys.nbytes + self.lang_embs.nbytes + self.scene_norms.nbytes + self.lang_norms.nbytes)
+        return int(self.scene_keys.nbytes + self.lang_embs.nbytes + 2 * (self.scene_norms.nbytes + self.lang_norms.nbytes))
+
+
+def _squared_distance_error(width: int, norms, norms_sq, q_sq: float):
+    """A certified bound on |d^2 - (|x|^2 + |q|^2 - 2 x.q)| when x.q is one float32 dot product of
+    length ``width`` and the rest is float64: a float32 dot product summed in any order is within
+    gamma_n |x| |q| of the exact one (gamma_n = n u / (1 - n u), u = 2^-24); twice that (a
+    safety factor of 2) plus a float64 term.  Works on arrays of norms and on scalars."""
+    gamma = width * _F32_UNIT_ROUNDOFF / (1.0 - width * _F32_UNIT_ROUNDOFF)
+    return 4.0 * gamma * norms * math.sqrt(q_sq) + 1e-12 * (norms_sq + q_sq)
 
 
 def l2_distance_bounds(vectors: np.ndarray, norms: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Certified (lower, upper) bounds on the L2 distance of each row of ``vectors`` (float32) to
-    ``query``, from one float32 matrix-vector product: d^2 = |x|^2 + |q|^2 - 2 x.q.
-
-    A float32 dot product of length n, summed in any order, is within gamma_n * |x| |q| of the
-    exact one (gamma_n = n u / (1 - n u), u = 2^-24); the bounds widen d^2 by twice that
-    (a safety factor of 2) plus a float64 term, so the exact distance always lies inside.
+    ``query``, from one float32 matrix-vector product: d^2 = |x|^2 + |q|^2 - 2 x.q, widened by
+    ``_squared_distance_error``, so the exact distance always lies inside.
     """
     q = np.asarray(query, dtype=np.float32)
     dots = (vectors @ q).astype(np.float64)
     q64 = q.astype(np.float64)
     q_sq = float(q64 @ q64)
-    n = vectors.shape[1]
-    gamma = n * _F32_UNIT_ROUNDOFF / (1.0 - n * _F32_UNIT_ROUNDOFF)
     norms_sq = norms * norms
     d_sq = norms_sq + q_sq - 2.0 * dots
-    err = 4.0 * gamma * norms * np.sqrt(q_sq) + 1e-12 * (norms_sq + q_sq)
+    err = _squared_distance_error(vectors.shape[1], norms, norms_sq, q_sq)
     return np.sqrt(np.maximum(d_sq - err, 0.0)), np.sqrt(np.maximum(d_sq + err, 0.0))
+
+
+#: How many rows beyond k ``screened_top_k`` ranks exactly before it tries its quick certificate.
+QUICK_EXTRA_ROWS = 4
+
+
+def quick_top_k(matrix: RetrievalMatrix, scene_q: np.ndarray, lang_q: np.ndarray, k: int,
+                 alpha_v: float, alpha_l: float) -> list[Retrieved] | None:
+    """The exact top-k from the k + ``QUICK_EXTRA_ROWS`` rows of smallest estimated D_R, or None
+    when that cannot be certified (then ``screened_top_k`` screens every row).  The caller has
+    checked the inputs as ``screened_top_k`` does: float32 queries of the matrix's widths, valid
+    weights, 1 <= k <= len(matrix).
+
+    Each weighted column's float32 product gives every row an estimate d' of its distance, with
+    |d^2 - d'^2| <= E (``_squared_distance_error`` at the largest norm).  Then d >= d' - g, with
+    g = d_min - sqrt(d_min^2 - E) for d_min, the column's smallest d', when d_min^2 > E (the
+    bound is largest at the smallest d'), and g = sqrt(E) otherwise.  So every row outside the
+    m rows of smallest estimate has D_R >= (the m-th smallest estimate) - sum_j alpha_j g_j.
+    When the exact k-th distance among the m rows is strictly below that, no other row can
+    enter or tie into the top-k.  Per row this is the work of an uncertified float32 top-k.
+    """
+    n = len(matrix)
+    m = k + QUICK_EXTRA_ROWS
+    if m >= n:
+        return None
+    estimate = np.zeros(n)
+    slack = 0.0
+    with _one_blas_thread():
+        for alpha, vectors, norms_sq, norm_max, query in (
+                (alpha_v, matrix.scene_keys, matrix.scene_norms_sq, matrix.scene_norm_max, scene_q),
+                (alpha_l, matrix.lang_embs, matrix.lang_norms_sq, matrix.lang_norm_max, lang_q)):
+            if alpha <= 0:
+                continue
+            q64 = query.astype(np.float64)
+            q_sq = float(q64 @ q64)
+            d = np.sqrt(np.maximum(norms_sq + q_sq - 2.0 * (vectors @ query), 0.0))
+            estimate += float(alpha) * d
+            err = _squared_distance_error(vectors.shape[1], norm_max, norm_max * norm_max, q_sq)
+            d_min = float(d.min())
+            slack += float(alpha) * (d_min - math.sqrt(d_min * d_min - err) if d_min * d_min > err else math.sqrt(err))
+    rows = np.argpartition(estimate, m - 1)[:m]
+    # float64 rounding of the estimate itself: a relative 1e-12 margin covers it
+    outside_lower = float(estimate[rows].max()) * (1.0 - 1e-12) - slack
+    # retrieval_distance's own arithmetic, row by row, without its checks (done by the caller)
+    d_v = _row_distances(matrix.scene_keys[rows], scene_q.astype(np.float64))
+    d_l = _row_distances(matrix.lang_embs[rows], lang_q.astype(np.float64))
+    d_r = float(alpha_v) * d_v + float(alpha_l) * d_l
+    ids = matrix.demo_ids[rows]
+    order = np.lexsort((ids, d_r))[:k]  # (distance, id), as rank_by_distance
+    if not d_r[order[-1]] < outside_lower:
+        return None
+    return [Retrieved(i, r, v, lg) for i, r, v, lg in
+            zip(ids[order].tolist(), d_r[order].tolist(), d_v[order].tolist(), d_l[order].tolist())]
 
 
 def screened_top_k(
@@ -210,7 +281,8 @@ def screened_top_k(
     Certified bounds (``l2_distance_bounds``) give each demo an interval [lo, hi] around its D_R.
     Every demo of the exact top-k (ties at the boundary included) has lo <= the k-th smallest hi,
     so those demos are the only candidates; they are ranked with ``retrieval_distance``, the
-    reference's own arithmetic.
+    reference's own arithmetic.  A quicker certificate over the few rows of smallest estimate
+    (``quick_top_k``) is tried first; it gives the same answer whenever it applies.
     """
     if k < 1:
         raise ValidationError(f"k must be >= 1; got {k}")
@@ -221,6 +293,9 @@ def screened_top_k(
                               f"memory widths ({matrix.scene_keys.shape[1]}, {matrix.lang_embs.shape[1]})")
     check_retrieval_weights(alpha_v, alpha_l)
     k = min(k, len(matrix))
+    quick = quick_top_k(matrix, scene_q, lang_q, k, alpha_v, alpha_l)
+    if quick is not None:
+        return quick
     lo = np.zeros(len(matrix))
     hi = np.zeros(len(matrix))
     with _one_blas_thread():

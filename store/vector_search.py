@@ -137,14 +137,23 @@ class RetrievalCache:
                 self._exact_default = exact
             return self._exact_default
 
-    def matrix(self, tables: StoreTables, among: Sequence[str], ram_budget_bytes: int) -> RetrievalMatrix | None:
-        """M's retrieval vectors in RAM (held from the last query on this M, else read now), or
-        None when they would take more than ``ram_budget_bytes``.  The same list of ids in the
-        same order (a run passes its M on every query) is recognised element by element, without
-        hashing them all; any other sequence of the same ids compares as a set."""
+    def held(self, among: Sequence[str]) -> RetrievalMatrix | None:
+        """The held ``RetrievalMatrix`` when ``among`` is the same list of ids, in the same order,
+        as the query that read it (a run passes its M on every query), compared element by
+        element without hashing them all and without touching the tables; else None."""
         with self._lock:
             if self._matrix is not None and isinstance(among, list) and among == self._among_list:
                 return self._matrix
+            return None
+
+    def matrix(self, tables: StoreTables, among: Sequence[str], ram_budget_bytes: int) -> RetrievalMatrix | None:
+        """M's retrieval vectors in RAM (held from the last query on this M, else read now), or
+        None when they would take more than ``ram_budget_bytes``.  The same list of ids is
+        recognised as in ``held``; any other sequence of the same ids compares as a set."""
+        held = self.held(among)
+        if held is not None:
+            return held
+        with self._lock:
             wanted = frozenset(among)
             if self._matrix is not None and self._among == wanted:
                 return self._matrix
@@ -171,6 +180,12 @@ def column_candidates(tables: StoreTables, column: str, query: np.ndarray, c: in
     return search.to_arrow()
 
 
+def check_query_widths(scene_q: np.ndarray, lang_q: np.ndarray, scene_width: int, lang_width: int) -> None:
+    if scene_q.shape[0] != scene_width or lang_q.shape[0] != lang_width:
+        raise ValidationError(f"retrieve: query widths ({scene_q.shape[0]}, {lang_q.shape[0]}) != store widths "
+                              f"({scene_width}, {lang_width})")
+
+
 def retrieve(
     tables: StoreTables,
     scene_emb: np.ndarray,
@@ -193,18 +208,20 @@ def retrieve(
     ``cache``, exact queries on an M within ``ram_budget_bytes`` are answered from RAM."""
     if k < 1:
         raise ValidationError(f"k must be >= 1; got {k}")
+    scene_q = np.asarray(scene_emb, dtype=np.float32).reshape(-1)
+    lang_q = np.asarray(lang_emb, dtype=np.float32).reshape(-1)
+    if not (np.isfinite(scene_q).all() and np.isfinite(lang_q).all()):
+        raise ValidationError("retrieve: query contains NaN or inf")
+    if exact and cache is not None:
+        # A held M answers without reading the tables (its widths are the store's: it was read from it).
+        held = cache.held(among)
+        if held is not None:
+            check_query_widths(scene_q, lang_q, held.scene_keys.shape[1], held.lang_embs.shape[1])
+            return screened_top_k(held, scene_q, lang_q, k, alpha_v, alpha_l)
     dims = tables.dims()
     if dims is None:
         raise StoreError(f"memory store at {tables.uri!r} is empty (nothing ingested yet)")
-    scene_q = np.asarray(scene_emb, dtype=np.float32).reshape(-1)
-    lang_q = np.asarray(lang_emb, dtype=np.float32).reshape(-1)
-    if scene_q.shape[0] != dims["agentview"] or lang_q.shape[0] != dims["language"]:
-        raise ValidationError(
-            f"retrieve: query widths ({scene_q.shape[0]}, {lang_q.shape[0]}) != store widths "
-            f"({dims['agentview']}, {dims['language']})"
-        )
-    if not (np.isfinite(scene_q).all() and np.isfinite(lang_q).all()):
-        raise ValidationError("retrieve: query contains NaN or inf")
+    check_query_widths(scene_q, lang_q, dims["agentview"], dims["language"])
     if not isinstance(among, (list, tuple)):
         among = list(among)  # read more than once below
     if exact is None:  # only the default needs the table version (an index built since switches it)

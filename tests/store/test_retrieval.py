@@ -13,7 +13,7 @@ import pytest
 from pipeline.core.config import StoreConfig
 from pipeline.core.errors import StoreError, ValidationError
 from pipeline.lifelong.ingest import arrival_stream
-from store import vector_search
+from store import search, vector_search
 from store.memory import MemoryStore
 from store.search import (
     RetrievalMatrix,
@@ -129,6 +129,75 @@ def test_screened_top_k_equals_brute_force(case):
             for k in (1, 8, 500):
                 assert screened_top_k(matrix, sq, lq, k, a_v, a_l) == brute_force_top_k(
                     ids, keys.astype(np.float32), langs.astype(np.float32), sq, lq, k, a_v, a_l), (case, a_v, a_l, k)
+
+
+def _counting_quick(monkeypatch) -> list[bool]:
+    """Record, for each ``screened_top_k`` call, whether its quick certificate answered."""
+    answered: list[bool] = []
+    original = search.quick_top_k
+
+    def counted(*args):
+        out = original(*args)
+        answered.append(out is not None)
+        return out
+
+    monkeypatch.setattr(search, "quick_top_k", counted)
+    return answered
+
+
+def test_quick_certificate_answers_separated_queries(monkeypatch):
+    rng = np.random.default_rng(2)
+    keys, langs = rng.normal(size=(400, 64)), rng.normal(size=(400, 16))
+    ids = [f"demo-{i:04d}" for i in range(400)]
+    matrix = RetrievalMatrix.build(ids, keys, langs)
+    answered = _counting_quick(monkeypatch)
+    for q in range(20):
+        sq, lq = keys[q] + 0.3 * rng.normal(size=64), rng.normal(size=16)
+        for k in (1, 8):
+            assert screened_top_k(matrix, sq, lq, k, 1.0, 0.5) == brute_force_top_k(
+                ids, keys.astype(np.float32), langs.astype(np.float32), sq, lq, k, 1.0, 0.5)
+    assert answered == [True] * 40
+
+
+def test_quick_certificate_declines_what_it_cannot_certify(monkeypatch):
+    rng = np.random.default_rng(4)
+    n = 60
+    # two distinct rows, 30 copies each: the k-th distance ties with rows beyond the quick ones
+    keys, langs = rng.normal(size=(2, 8))[np.arange(n) % 2], np.tile(rng.normal(size=4), (n, 1))
+    ids = [f"demo-{i:04d}" for i in rng.permutation(n)]
+    matrix = RetrievalMatrix.build(ids, keys, langs)
+    answered = _counting_quick(monkeypatch)
+    ref = lambda k, a_v, a_l: brute_force_top_k(ids, keys.astype(np.float32), langs.astype(np.float32),
+                                                keys[0], langs[0], k, a_v, a_l)
+    assert screened_top_k(matrix, keys[0], langs[0], 8, 1.0, 0.5) == ref(8, 1.0, 0.5)
+    assert screened_top_k(matrix, keys[0], langs[0], 8, 0.0, 0.0) == ref(8, 0.0, 0.0)  # every distance 0
+    assert screened_top_k(matrix, keys[0], langs[0], n - 2, 1.0, 0.5) == ref(n - 2, 1.0, 0.5)  # k + extra > M
+    assert answered == [False, False, False]
+
+
+def test_quick_certificate_needs_its_rounding_slack(monkeypatch):
+    """Near rows of large norm, where the float32 estimates mis-order the rows: without the
+    slack the quick answer is wrong on some queries (so these queries test it); with it, the
+    quick path declines or answers exactly, and screened_top_k is always exact."""
+    rng = np.random.default_rng(3)
+    n = 400
+    base = 30 * rng.normal(size=64)
+    keys = base + 0.05 * rng.normal(size=(n, 64))
+    langs = rng.normal(size=(n, 16))
+    ids = [f"demo-{i:04d}" for i in range(n)]
+    matrix = RetrievalMatrix.build(ids, keys, langs)
+    queries = [(np.float32(base + 0.05 * rng.normal(size=64)), np.float32(langs[q])) for q in range(30)]
+    truth = [brute_force_top_k(ids, keys.astype(np.float32), langs.astype(np.float32), sq, lq, 8, 1.0, 0.0)
+             for sq, lq in queries]
+    for (sq, lq), ref in zip(queries, truth):
+        quick = search.quick_top_k(matrix, sq, lq, 8, 1.0, 0.0)
+        assert quick is None or quick == ref
+        assert screened_top_k(matrix, sq, lq, 8, 1.0, 0.0) == ref
+    error = search._squared_distance_error
+    monkeypatch.setattr(search, "_squared_distance_error", lambda *a: 0.0 * error(*a))
+    wrong = sum(1 for (sq, lq), ref in zip(queries, truth)
+                if search.quick_top_k(matrix, sq, lq, 8, 1.0, 0.0) not in (None, ref))
+    assert wrong > 0
 
 
 def test_retrieval_matrix_refuses_bad_input():
@@ -460,6 +529,29 @@ def test_exact_queries_on_one_memory_read_it_once(tmp_path, monkeypatch):
     got = store.retrieve(new.agentview_emb[0], new.language_emb, k=1, among=grown)
     assert len(reads) == 3 and got[0].demo_id == new_id
     assert got == _reference(new.agentview_emb[0], new.language_emb, 1, 1.0, 0.5, _vectors(store, grown))
+
+
+def test_exact_query_on_the_held_list_does_not_touch_the_tables(tmp_path, monkeypatch):
+    """The same list of ids as the query that read M answers from RAM without a table read (not
+    even the widths); a wrong width is still refused, and the default ``exact=None`` still asks
+    for the version."""
+    store, m = _memory(tmp_path, 30, seed=5)
+    rng = np.random.default_rng(6)
+    sq, lq = rng.normal(size=DV), rng.normal(size=DL)
+    m = list(m)
+    first = store.retrieve(sq, lq, k=5, among=m, exact=True)
+    assert first == _reference(sq, lq, 5, 1.0, 0.5, _vectors(store, m))
+
+    def no_read(*_a, **_kw):
+        raise AssertionError("read the tables")
+
+    monkeypatch.setattr(store.tables, "dims", no_read)
+    monkeypatch.setattr(store.tables, "demos", no_read)
+    assert store.retrieve(sq, lq, k=5, among=m, exact=True) == first
+    with pytest.raises(ValidationError, match="widths"):
+        store.retrieve(sq[:-1], lq, k=5, among=m, exact=True)
+    with pytest.raises(AssertionError, match="read the tables"):
+        store.retrieve(sq, lq, k=5, among=m)
 
 
 def test_memories_over_the_ram_budget_search_lancedb(tmp_path, monkeypatch):
