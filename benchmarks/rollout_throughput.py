@@ -2,17 +2,20 @@
 workers, for each render profile (``EnvConfig.render_profile``) side by side.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/rollout_throughput.py [--suite libero_object] [--steps 60] \
-        [--render-profiles full lowpoly]
+        [--render-profiles full lowpoly] [--substep-skips on|off|both]
 
-Three measurements in one run, all with both 128x128 cameras rendered every step and the same
-number of steps per episode (the policy is the paper's architecture with random weights, so
-episodes never end early; reset time is included in every figure):
+Four measurements in one run, all but the first with both 128x128 cameras rendered every step,
+all with the same number of steps per episode (the policy is the paper's architecture with random
+weights, so episodes never end early; reset time is included in every figure):
 
+0. sim only: ``LiberoEnv`` without cameras, the same actions as 1 (what experts and demo
+   generation step);
 1. bare: ``LiberoEnv.reset`` + ``step`` with small random actions (sim + render only);
 2. closed loop, 1 worker in-process: + EfficientNet-Lite0 on both cameras + BC transformer;
 3. closed loop, 2 worker processes (spawn), warm pool (env and models already loaded).
 
-Prints steps/s and the ratios loop/bare, 2-workers/1-worker and each profile against the first.
+Prints steps/s and the ratios loop/bare, 2-workers/1-worker and each arm (profile, and with
+``--substep-skips both`` ``EnvConfig.skip_redundant_substep_work`` off then on) against the first.
 On a shared machine the numbers move with the load; the script prints the 1-minute load average
 next to them.
 """
@@ -43,10 +46,11 @@ from pipeline.lifelong.rollout import RolloutPool, run_episodes  # noqa: E402
 from pipeline.sim.envs import LiberoEnv  # noqa: E402
 
 
-def bare_steps_per_s(suite: str, task: int, inits: list[int], steps: int, cfg) -> float:
+def bare_steps_per_s(suite: str, task: int, inits: list[int], steps: int, cfg, cameras: bool = True) -> float:
     rng = np.random.default_rng(0)
-    with LiberoEnv(suite, task, camera_size=cfg.env.camera_size, msaa_samples=cfg.env.render_msaa_samples,
-                   settle_steps=cfg.env.settle_steps, render_profile=cfg.env.render_profile) as env:  # fmt: skip
+    with LiberoEnv(suite, task, cameras=cameras, camera_size=cfg.env.camera_size, msaa_samples=cfg.env.render_msaa_samples,
+                   settle_steps=cfg.env.settle_steps, render_profile=cfg.env.render_profile,
+                   skip_redundant_substep_work=cfg.env.skip_redundant_substep_work) as env:  # fmt: skip
         env.reset(inits[0])  # warm-up (first reset builds GL buffers)
         start = time.perf_counter()
         for i in inits:
@@ -69,7 +73,9 @@ def measure_profile(source, args, cfg, encoder_id: str) -> dict[str, tuple[float
     """name -> (steps/s, 1-min load average) of the three measurements under ``cfg``'s profile."""
     inits = cfg.env.deploy_init_states[: args.episodes]
     source_id = rollout_image_source_id(encoder_id, cfg)
-    out = {"bare sim + render (1 process)": (bare_steps_per_s(args.suite, args.task, inits, args.steps, cfg),
+    out = {"sim only, no cameras (1 process)": (bare_steps_per_s(args.suite, args.task, inits, args.steps, cfg,
+                                                                 cameras=False), os.getloadavg()[0]),
+           "bare sim + render (1 process)": (bare_steps_per_s(args.suite, args.task, inits, args.steps, cfg),
                                              os.getloadavg()[0])}
     for workers in (1, 2):
         with RolloutPool(workers, num_threads=1) as pool:
@@ -86,7 +92,10 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--episodes", type=int, default=4, help="episodes per measurement")
     parser.add_argument("--render-profiles", nargs="+", default=[p.value for p in RenderProfile],
                         choices=RenderProfile.values())
+    parser.add_argument("--substep-skips", choices=["on", "off", "both"], default="on",
+                        help="EnvConfig.skip_redundant_substep_work; 'both' measures each profile without, then with")
     args = parser.parse_args(argv)
+    skips = {"on": [True], "off": [False], "both": [False, True]}[args.substep_skips]
 
     torch.set_num_threads(1)
     cfg = RunConfig(suite=args.suite)
@@ -106,18 +115,21 @@ def main(argv: list[str] | None = None) -> int:
         print(f"{args.suite} task {args.task}: {args.episodes} episodes x {args.steps} steps, "
               f"{cfg.env.camera_size}px, msaa {cfg.env.render_msaa_samples}, cpu cores {os.cpu_count()}")  # fmt: skip
         for profile in args.render_profiles:
-            cfg.env.render_profile = profile
-            results[profile] = measure_profile(source, args, cfg, encoder.encoder_id)
-    first = args.render_profiles[0]
-    print(f"{'profile':<8} {'setting':<42} {'steps/s':>8} {'ms/step':>8} {'load1':>6} {'x ' + first:>9}")
+            for skip in skips:
+                cfg.env.render_profile, cfg.env.skip_redundant_substep_work = profile, skip
+                arm = profile if len(skips) == 1 else f"{profile}, skip {'on' if skip else 'off'}"
+                results[arm] = measure_profile(source, args, cfg, encoder.encoder_id)
+    first = next(iter(results))
+    width = max(len(arm) for arm in results)
+    print(f"{'arm':<{width}} {'setting':<42} {'steps/s':>8} {'ms/step':>8} {'load1':>6}  x {first}")
     for profile, rows in results.items():
         for name, (value, load) in rows.items():
             ratio = value / results[first][name][0]
-            print(f"{profile:<8} {name:<42} {value:8.2f} {1000 / value:8.1f} {load:6.1f} {ratio:9.2f}")
+            print(f"{profile:<{width}} {name:<42} {value:8.2f} {1000 / value:8.1f} {load:6.1f} {ratio:9.2f}")
     for profile, rows in results.items():
         values = [v for v, _ in rows.values()]
-        print(f"{profile}: ratio closed loop / bare (1 worker) {values[1] / values[0]:.2f}, "
-              f"2 workers / 1 worker {values[2] / values[1]:.2f}")
+        print(f"{profile}: ratio closed loop / bare (1 worker) {values[2] / values[1]:.2f}, "
+              f"2 workers / 1 worker {values[3] / values[2]:.2f}")
     return 0
 
 

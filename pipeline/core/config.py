@@ -71,6 +71,10 @@ class EnvConfig(ModeFields):
     #: that of official LIBERO demo files and of every run measured before profiles existed (a
     #: lowpoly-trained policy was measured no worse, on one training per arm).
     render_profile: RenderProfile = RenderProfile.FULL
+    #: Skip two pieces of robosuite's per-substep work that change nothing (``LiberoEnv``: the
+    #: controller's repeated ``mj_forward``, the loop over disabled observables): the same sim
+    #: states bit for bit, faster steps.  Off only to measure what it saves.
+    skip_redundant_substep_work: bool = True
     #: Zero-action steps after ``set_init_state``: LIBERO's init states are off equilibrium and
     #: objects settle within ~4 steps.  Used identically for demos and rollouts.
     settle_steps: int = 10

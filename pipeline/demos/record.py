@@ -193,6 +193,7 @@ class DemoRecorder:
             msaa_samples=self.cfg.env.render_msaa_samples,
             settle_steps=self.cfg.env.settle_steps,
             render_profile=self.cfg.env.render_profile,
+            skip_redundant_substep_work=self.cfg.env.skip_redundant_substep_work,
         )
 
     @property

@@ -127,6 +127,91 @@ def _register_atexit_close() -> None:
         _ATEXIT_REGISTERED = True
 
 
+class _SubstepSkips:
+    """Skips two pieces of robosuite's per-substep work that change nothing.
+
+    robosuite's step loop runs, at each of a control step's 25 physics substeps, ``sim.forward()``,
+    the action, ``sim.step()`` and ``_update_observables()``.
+
+    - The OSC controller's ``update`` (from ``set_goal`` / ``run_controller``) runs
+      ``sim.forward()`` again before anything has moved (libero_pro's
+      ``_modern_controller_update``).  ``mj_forward`` is a function of the state, and the
+      controller reads only kinematics, velocities, Jacobians and the mass matrix, so the repeat
+      recomputes the same numbers.  ``sim.forward`` is wrapped to note the qpos / qvel it ran on;
+      a controller update that finds them unchanged runs with ``sim.forward`` a no-op.  Any state
+      change in between (a reset, ``set_state``) makes the update forward as before.
+    - ``_update_observables()`` loops over every observable, and a disabled one does nothing.
+      ``LiberoEnv`` keeps them all disabled while stepping (``_observe`` samples them itself, with
+      ``force``), so an unforced call is skipped while ``observables_on`` is False.
+
+    Sim states stay bit-identical (tested on whole expert episodes)."""
+
+    def __init__(self, sim) -> None:
+        self.sim = sim
+        self._forward = sim.forward
+        self._qpos: np.ndarray | None = None
+        self._qvel: np.ndarray | None = None
+        self._skip = False
+        self.skipped = 0  #: forwards skipped so far
+        self.observables_on = False  #: set by ``LiberoEnv._set_observables_enabled``
+
+    def forward(self) -> None:
+        if self._skip:
+            self.skipped += 1
+            return
+        self._forward()
+        data = self.sim.data
+        self._qpos, self._qvel = data.qpos.copy(), data.qvel.copy()
+
+    def fresh(self) -> bool:
+        data = self.sim.data
+        return (self._qpos is not None and np.array_equal(data.qpos, self._qpos)
+                and np.array_equal(data.qvel, self._qvel))
+
+    def wrap_update(self, controller) -> None:
+        """Replace ``controller.update`` (on the instance) by one that skips a repeated forward."""
+        update = type(controller).update
+
+        def skipping_update(force: bool = False) -> None:
+            if (controller.new_update or force) and self.fresh():
+                self._skip = True
+                try:
+                    return update(controller, force)
+                finally:
+                    self._skip = False
+            return update(controller, force)
+
+        skipping_update.skips_repeated_forward = True
+        controller.update = skipping_update
+
+    def wrap_observables(self, raw_env) -> None:
+        """Replace ``raw_env._update_observables`` (on the instance) by one that skips unforced
+        calls while every observable is disabled."""
+        update = type(raw_env)._update_observables
+
+        def skipping_update(force: bool = False) -> None:
+            if force or self.observables_on:
+                update(raw_env, force)
+
+        raw_env._update_observables = skipping_update
+
+    @classmethod
+    def install(cls, raw_env) -> "_SubstepSkips":
+        """Install on ``raw_env``'s sim, arm controllers and observables (idempotent: a reset that
+        rebuilt a controller gets it again)."""
+        sim = raw_env.sim
+        skips = getattr(sim.forward, "__self__", None)
+        if not isinstance(skips, cls):
+            skips = cls(sim)
+            sim.forward = skips.forward
+            skips.wrap_observables(raw_env)
+        for robot in raw_env.robots:
+            controller = getattr(robot, "controller", None)
+            if controller is not None and not getattr(controller.update, "skips_repeated_forward", False):
+                skips.wrap_update(controller)
+        return skips
+
+
 def fixture_layout_seed(task: TaskInfo, init_state_index: int) -> int:
     """The seed of the fixture layout LIBERO samples at every reset, fixed per (task, init state).
 
@@ -166,6 +251,7 @@ class LiberoEnv:
         shadows: bool = True,
         reflections: bool = True,
         render_profile: RenderProfile | str = RenderProfile.FULL,
+        skip_redundant_substep_work: bool = True,
     ) -> None:
         self.task: TaskInfo = get_task(suite, task)
         self.render_profile = parse_mode(RenderProfile, render_profile, "render_profile")
@@ -178,6 +264,9 @@ class LiberoEnv:
         self.cameras = cameras
         self.camera_size = camera_size
         self.settle_steps = settle_steps
+        #: ``_SubstepSkips`` (after the first reset) or None when ``skip_redundant_substep_work`` is off
+        self.substep_skips: _SubstepSkips | None = None
+        self._skip_substep_work = skip_redundant_substep_work
         ControlEnv, OffScreenRenderEnv = _import_libero()
         kwargs = dict(
             bddl_file_name=self.task.bddl_file,
@@ -241,6 +330,8 @@ class LiberoEnv:
     def _set_observables_enabled(self, enabled: bool) -> None:
         for observable in self.raw.env._observables.values():
             observable.set_enabled(enabled)
+        if self.substep_skips is not None:
+            self.substep_skips.observables_on = enabled
 
     def _observe(self) -> Observation:
         """Observe the current sim state exactly (all sensors and cameras sampled now).
@@ -271,6 +362,8 @@ class LiberoEnv:
             fixture_layout_seed(self.task, init_state_index)
         ):
             self.raw.reset()
+        if self._skip_substep_work:
+            self.substep_skips = _SubstepSkips.install(self.raw.env)
         # The gripper's command integrator (PandaGripper.current_action) lives on the gripper
         # model, which only a hard reset rebuilds; zero it so a reset is history-free like one.
         for robot in self.raw.env.robots:
@@ -312,8 +405,7 @@ class LiberoEnv:
                 f"{self.task.suite}/{self.task.name}: sim state must have shape {expected}; got {state.shape}"
             )
         self.raw.set_state(state)
-        self.sim.forward()
-        return self._observe()
+        return self._observe()  # it runs the forward pass
 
     def close(self) -> None:
         if getattr(self, "_closed", True):

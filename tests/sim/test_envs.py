@@ -5,8 +5,10 @@ from __future__ import annotations
 import numpy as np
 import pytest
 
+from pipeline.core.config import DemoConfig
 from pipeline.sim.envs import LiberoEnv, Observation, quat_xyzw_to_axis_angle, to_upright
 from pipeline.core.errors import InitStateOutOfRangeError, UnknownSuiteError, UnknownTaskError, ValidationError
+from pipeline.sim.experts import make_expert
 
 
 def test_to_upright_flips_both_image_axes():
@@ -118,3 +120,26 @@ def test_fixture_layout_is_fixed_per_init_state_and_leaves_numpy_rng_alone():
         before = layout(first)[0]
         first.reset(2)  # another init state gets its own layout
         assert not np.array_equal(layout(first)[0], before)
+
+
+@pytest.mark.sim
+def test_substep_skips_keep_every_state_bit_identical():
+    """110 steps of an expert episode, through the grasp, with and without the substep skips: the
+    same sim state after every step; one forward per physics substep was skipped."""
+    def episode(skip: bool) -> tuple[np.ndarray, LiberoEnv]:
+        env = LiberoEnv("libero_object", 0, cameras=False, settle_steps=4, skip_redundant_substep_work=skip)
+        env.reset(0)
+        expert = make_expert(env, np.random.default_rng(0), DemoConfig(), max_steps=110)
+        states = []
+        for _ in range(110):
+            env.step(expert.act())
+            states.append(env.get_sim_state())
+        env.close()
+        return np.array(states), env
+
+    plain, plain_env = episode(False)
+    skipped, skip_env = episode(True)
+    assert plain_env.substep_skips is None
+    np.testing.assert_array_equal(skipped, plain)
+    # 110 steps of 25 substeps (plus the settle steps): every substep's repeat was skipped
+    assert skip_env.substep_skips.skipped >= 110 * 25
