@@ -53,6 +53,7 @@ SQUARE_REGION_TOLERANCE = 0.005
 #: tilted site a higher point also lies further out sideways (the wine rack's, 62 degrees).
 UNDER_AIM_Z = 0.03
 UNDER_AIM_XY_Z = 0.015
+UNHELD_CONFIRM_CHECKS = 2  #: ``post_ready`` checks in a row that must find a held object let go
 
 
 class PickPlaceExpert(ScriptedExpert):
@@ -75,13 +76,13 @@ class PickPlaceExpert(ScriptedExpert):
         self._failed_yaws: list[float] = []
         #: those among them that a kept-off fixture blocked (``keep_off_geoms``): ruled out
         self._blocked_yaws: list[float] = []
-        #: the held object has been lowered to its release height (``post_ready``)
-        self.lowered = False
+        #: the held object has been lowered to its release height; ``post_ready`` checks in a row
+        #: that found it not held
+        self.lowered, self._unheld_checks = False, 0
         #: the object's height when last grasped from rest (``insert_from_side``)
         self.rest_height: float | None = None
-        #: collision geoms of a fixture that can overhang the object (an opened drawer,
-        #: ``DrawerThenPlaceExpert``): a hand resting on them ends the grasp attempt, that side is
-        #: ruled out, and a held object is slid out from under them before it rises
+        #: collision geoms of a fixture that can overhang the object (an opened drawer, ``DrawerThenPlaceExpert``):
+        #: a hand resting on them ends the grasp, that side is ruled out, a held object slides out before rising
         self.keep_off_geoms: set[int] = set()
 
     # ------------------------------------------------------------------ state
@@ -483,8 +484,13 @@ class PickPlaceExpert(ScriptedExpert):
 
     def post_ready(self) -> bool:
         # the goal region is often entered on the way down (a basket, a bowl): finish lowering
-        # before releasing, a tall object dropped from there tips over
-        return self.lowered or not self.holding()
+        # first (a tall object dropped from there tips over); a one-step contact flicker is not
+        # a release (libero_90 77 let go of a book 6 cm above the floor on one)
+        if self.lowered or self.holding():
+            self._unheld_checks = 0
+            return self.lowered
+        self._unheld_checks += 1
+        return self._unheld_checks >= UNHELD_CONFIRM_CHECKS
 
     def post_success_script(self) -> Iterator[np.ndarray]:
         # the goal often starts to hold while the hand is opening (the object settles onto its
