@@ -130,6 +130,19 @@ def test_dispatch_picks_pick_place_for_on_and_in_goals():
             assert "open" in str(exc)
 
 
+def test_post_ready_waits_out_a_one_step_contact_flicker(monkeypatch):
+    """While the held object is lowered, one check that reads it as not held (a finger-contact
+    flicker) does not start the post-success phase; two in a row do, and so does ``lowered``."""
+    with LiberoEnv("libero_object", 1, cameras=False, settle_steps=0) as env:
+        env.reset(0)
+        expert = PickPlaceExpert(env, goal_of(env)[0], ExpertContext(env, np.random.default_rng(0), DemoConfig()))
+        held = iter([True, False, True, False, False])
+        monkeypatch.setattr(expert, "holding", lambda: next(held))
+        assert [expert.post_ready() for _ in range(5)] == [False, False, False, False, True]
+        expert.lowered = True
+        assert expert.post_ready()
+
+
 # ----------------------------------------------------------------------------- real sim
 
 
