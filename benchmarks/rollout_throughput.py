@@ -70,7 +70,7 @@ def loop_steps_per_s(source, suite: str, task: int, inits: list[int], cfg, pool,
 
 
 def measure_profile(source, args, cfg, encoder_id: str) -> dict[str, tuple[float, float]]:
-    """name -> (steps/s, 1-min load average) of the three measurements under ``cfg``'s profile."""
+    """name -> (steps/s, 1-min load average) of the four measurements under ``cfg``'s profile."""
     inits = cfg.env.deploy_init_states[: args.episodes]
     source_id = rollout_image_source_id(encoder_id, cfg)
     out = {"sim only, no cameras (1 process)": (bare_steps_per_s(args.suite, args.task, inits, args.steps, cfg,

@@ -239,13 +239,13 @@ def quick_top_k(matrix: RetrievalMatrix, scene_q: np.ndarray, lang_q: np.ndarray
         return None
     estimate = np.zeros(n)
     slack = 0.0
+    scene_q64, lang_q64 = scene_q.astype(np.float64), lang_q.astype(np.float64)
     with _one_blas_thread():
-        for alpha, vectors, norms_sq, norm_max, query in (
-                (alpha_v, matrix.scene_keys, matrix.scene_norms_sq, matrix.scene_norm_max, scene_q),
-                (alpha_l, matrix.lang_embs, matrix.lang_norms_sq, matrix.lang_norm_max, lang_q)):
+        for alpha, vectors, norms_sq, norm_max, query, q64 in (
+                (alpha_v, matrix.scene_keys, matrix.scene_norms_sq, matrix.scene_norm_max, scene_q, scene_q64),
+                (alpha_l, matrix.lang_embs, matrix.lang_norms_sq, matrix.lang_norm_max, lang_q, lang_q64)):
             if alpha <= 0:
                 continue
-            q64 = query.astype(np.float64)
             q_sq = float(q64 @ q64)
             d = np.sqrt(np.maximum(norms_sq + q_sq - 2.0 * (vectors @ query), 0.0))
             estimate += float(alpha) * d
@@ -256,8 +256,8 @@ def quick_top_k(matrix: RetrievalMatrix, scene_q: np.ndarray, lang_q: np.ndarray
     # float64 rounding of the estimate itself: a relative 1e-12 margin covers it
     outside_lower = float(estimate[rows].max()) * (1.0 - 1e-12) - slack
     # retrieval_distance's own arithmetic, row by row, without its checks (done by the caller)
-    d_v = _row_distances(matrix.scene_keys[rows], scene_q.astype(np.float64))
-    d_l = _row_distances(matrix.lang_embs[rows], lang_q.astype(np.float64))
+    d_v = _row_distances(matrix.scene_keys[rows], scene_q64)
+    d_l = _row_distances(matrix.lang_embs[rows], lang_q64)
     d_r = float(alpha_v) * d_v + float(alpha_l) * d_l
     ids = matrix.demo_ids[rows]
     order = np.lexsort((ids, d_r))[:k]  # (distance, id), as rank_by_distance
