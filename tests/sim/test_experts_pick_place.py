@@ -131,14 +131,27 @@ def test_dispatch_picks_pick_place_for_on_and_in_goals():
 
 
 def test_post_ready_waits_out_a_one_step_contact_flicker(monkeypatch):
-    """While the held object is lowered, one check that reads it as not held (a finger-contact
-    flicker) does not start the post-success phase; two in a row do, and so does ``lowered``."""
+    """While the held object is lowered, one step that reads it as not held (a finger-contact
+    flicker) does not start the post-success phase; two steps in a row do, and so does ``lowered``.
+    Steps count, not calls: a ``SequenceExpert`` asks its running part, and the part's own ``act``
+    asks again in the same step."""
     with LiberoEnv("libero_object", 1, cameras=False, settle_steps=0) as env:
         env.reset(0)
         expert = PickPlaceExpert(env, goal_of(env)[0], ExpertContext(env, np.random.default_rng(0), DemoConfig()))
         held = iter([True, False, True, False, False])
         monkeypatch.setattr(expert, "holding", lambda: next(held))
-        assert [expert.post_ready() for _ in range(5)] == [False, False, False, False, True]
+        ready = []
+        for step in range(5):
+            expert.n_steps = step
+            ready.append(expert.post_ready())
+        assert ready == [False, False, False, False, True]
+        # a flicker on one step, asked twice on that step, is still one step
+        held = iter([True, False, False, True])
+        answers = []
+        for step in (10, 11, 11, 12):
+            expert.n_steps = step
+            answers.append(expert.post_ready())
+        assert answers == [False, False, False, False]
         expert.lowered = True
         assert expert.post_ready()
 

@@ -53,7 +53,7 @@ SQUARE_REGION_TOLERANCE = 0.005
 #: tilted site a higher point also lies further out sideways (the wine rack's, 62 degrees).
 UNDER_AIM_Z = 0.03
 UNDER_AIM_XY_Z = 0.015
-UNHELD_CONFIRM_CHECKS = 2  #: ``post_ready`` checks in a row that must find a held object let go
+UNHELD_CONFIRM_STEPS = 2  #: steps in a row on which ``post_ready`` must find a held object let go
 
 
 class PickPlaceExpert(ScriptedExpert):
@@ -76,9 +76,9 @@ class PickPlaceExpert(ScriptedExpert):
         self._failed_yaws: list[float] = []
         #: those among them that a kept-off fixture blocked (``keep_off_geoms``): ruled out
         self._blocked_yaws: list[float] = []
-        #: the held object has been lowered to its release height; ``post_ready`` checks in a row
-        #: that found it not held
-        self.lowered, self._unheld_checks = False, 0
+        #: the held object has been lowered to its release height; the step since which
+        #: ``post_ready`` has found it not held (None: held when last checked)
+        self.lowered, self._unheld_since = False, None
         #: the object's height when last grasped from rest (``insert_from_side``)
         self.rest_height: float | None = None
         #: collision geoms of a fixture that can overhang the object (an opened drawer, ``DrawerThenPlaceExpert``):
@@ -483,14 +483,14 @@ class PickPlaceExpert(ScriptedExpert):
         yield from move_to(ctx, target, GRIPPER_OPEN, tol=0.003, max_steps=8, max_speed=0.2)
 
     def post_ready(self) -> bool:
-        # the goal region is often entered on the way down (a basket, a bowl): finish lowering
-        # first (a tall object dropped from there tips over); a one-step contact flicker is not
-        # a release (libero_90 77 let go of a book 6 cm above the floor on one)
+        # the goal region is often entered on the way down (a basket, a bowl): finish lowering first
+        # (a tall object dropped from there tips over); a one-step contact flicker is no release (libero_90
+        # 77 dropped a book on one); count steps, not calls (a SequenceExpert and its part both ask)
         if self.lowered or self.holding():
-            self._unheld_checks = 0
+            self._unheld_since = None
             return self.lowered
-        self._unheld_checks += 1
-        return self._unheld_checks >= UNHELD_CONFIRM_CHECKS
+        self._unheld_since = self.n_steps if self._unheld_since is None else self._unheld_since
+        return self.n_steps - self._unheld_since >= UNHELD_CONFIRM_STEPS - 1
 
     def post_success_script(self) -> Iterator[np.ndarray]:
         # the goal often starts to hold while the hand is opening (the object settles onto its
