@@ -27,10 +27,13 @@ from pipeline.sim.experts.geometry import (
     yaw_of_finger_axis,
 )
 from pipeline.sim.experts.goals import GoalPredicate, achievement_order, goal_of, parse_goal
-from pipeline.sim.experts.grasp import HeldBy, overhead_escape, pinched_extent
+from pipeline.sim.experts.grasp import GraspPlan, HeldBy, overhead_escape, pinched_extent
 from pipeline.sim.experts.pick_place import PickPlaceExpert
 from pipeline.sim.experts import primitives
 from pipeline.sim.experts.primitives import ExpertContext, Pose, RestingOn, pose_action
+from pipeline.sim.experts.roofed import (BOARD_CLEARANCE, FINGER_HALF_V, PALM_UNDERSIDE, RoofedRegion,
+                                         grip_for_side_insertion, hand_reach, length_in_turn, needed_depth,
+                                         slide_bottom)
 from pipeline.sim.experts.scene import RobotState, body_pos
 from pipeline.sim.suites import get_task
 
@@ -466,6 +469,85 @@ def test_the_pan_slides_into_a_shelf_layer_from_its_open_side(task):
         assert np.allclose(region.out, [0.0, 1.0, 0.0])  # the shelf opens toward +y
     expert, success, _ = _run("libero_90", task, 0)
     assert expert.succeeded and success
+
+
+def _shelf_layer() -> RoofedRegion:
+    """libero_90 88's top layer (init state 0): 13.5 cm between the board under it and the 5 mm
+    board over it, whose edge lies 1 cm before the region's open face; it opens toward -y."""
+    return RoofedRegion(centre=np.array([-0.2, 0.3036, 1.0237]), half=np.array([0.15, 0.0856, 0.0674]),
+                        out=np.array([0.0, -1.0, 0.0]), floor=0.958, roof=1.0927, roof_top=1.0976, roof_edge=0.2078)
+
+
+def test_a_standing_object_slides_under_a_board_only_with_room_above_it():
+    layer = _shelf_layer()
+    assert slide_bottom(layer, 0.05) == pytest.approx(layer.floor + 0.015)  # a pan: 1.5 cm above the floor
+    # the 12.2 cm book (1.35 cm of room): held as high as 4 mm under the board allows
+    assert slide_bottom(layer, 0.1222) == pytest.approx(layer.roof - 0.004 - 0.1222)
+    assert slide_bottom(layer, 0.1344) is None  # the 13.4 cm book: 0.3 mm of room
+
+
+def test_the_hand_reaches_under_a_board_only_as_far_as_its_fingers_or_palm_stay_in_front():
+    layer = _shelf_layer()
+    across = np.array([1.0, 0.0, 0.0])  # the finger axis across the way in
+    high = layer.roof_top + BOARD_CLEARANCE - PALM_UNDERSIDE + 0.001  # the palm passes over the board
+    assert hand_reach(layer, across, 0.024, high) == pytest.approx(layer.roof_edge - FINGER_HALF_V - BOARD_CLEARANCE)
+    low = hand_reach(layer, across, 0.024, high - 0.01)  # the palm at the board's height stays out
+    assert low < hand_reach(layer, across, 0.024, high) - 0.02
+    along = hand_reach(layer, np.array([0.0, 1.0, 0.0]), 0.024, high)  # the fingers one behind the other
+    assert along < hand_reach(layer, across, 0.024, high)
+    tall = RoofedRegion(layer.centre, layer.half, layer.out, 0.9, 1.3, 1.31, 0.2)  # a roof 40 cm up
+    assert hand_reach(tall, across, 0.024, 1.0) == math.inf
+
+
+def test_a_book_for_a_shelf_layer_is_grasped_near_its_end_under_its_top():
+    """The 12.2 cm book standing with its 9.8 cm length along x: grasped at its centre, 3 cm under
+    its top, the hand would have to pass under the board to put it in.  The grasp moves toward an
+    end, as far as the fingers allow, and up, so that the palm passes over the board; turned with
+    its length pointing in, the origin then gets inside the region's open face."""
+    layer = _shelf_layer()
+    corners = _box([0.0, 0.0, 0.887 + 0.0611], [0.049, 0.0118, 0.0611])[None]
+    top = 0.887 + 0.1222
+    centred = GraspPlan(np.array([0.0, 0.0, top - 0.03]), 0.0, False, np.array([0.0, 0.0, 0.948]), depth=0.03)
+    plan = grip_for_side_insertion(layer, centred, corners, np.array([0.0, 0.0, 0.887]))
+    assert plan.steady and plan.yaw == centred.yaw
+    lead = abs(plan.pos[0])  # the origin this far ahead of the grip once turned
+    assert plan.pos[1] == pytest.approx(0.0) and lead == pytest.approx(0.049 - FINGER_HALF_V - 0.003)
+    assert plan.depth < 0.03 and plan.pos[2] == pytest.approx(top - plan.depth)
+    bottom = slide_bottom(layer, 0.1222)
+    assert bottom + 0.1222 - plan.depth + PALM_UNDERSIDE >= layer.roof_top + BOARD_CLEARANCE  # over the board
+    reach = hand_reach(layer, np.array([1.0, 0.0, 0.0]), 0.0236, bottom + 0.1222 - plan.depth)
+    assert reach + lead >= needed_depth(layer)
+    # the 13.4 cm book does not fit under the board: the grasp stays as it was
+    tall = _box([0.0, 0.0, 0.887 + 0.0672], [0.055, 0.0143, 0.0672])[None]
+    assert grip_for_side_insertion(layer, centred, tall, np.array([0.0, 0.0, 0.887])) is centred
+    # a 5 cm box whose centred grasp already gets in (the palm at the board's height, it is short
+    # and the hand goes in up to the board's edge): unchanged too
+    deep = RoofedRegion(layer.centre, layer.half, layer.out, layer.floor, layer.roof, layer.roof_top, 0.35)
+    small = _box([0.0, 0.0, 0.912], [0.02, 0.02, 0.025])[None]
+    plan_small = GraspPlan(np.array([0.0, 0.0, 0.917]), 0.0, False, np.array([0.0, 0.0, 0.912]), depth=0.02)
+    assert grip_for_side_insertion(deep, plan_small, small, np.array([0.0, 0.0, 0.887])) is plan_small
+
+
+def test_the_hand_turns_the_held_length_in_with_the_origin_ahead():
+    din = np.array([0.0, 1.0])
+    # fingers along the way in, origin 3 cm to the hand's -x: a quarter turn clockwise
+    turn = length_in_turn(np.array([-0.03, 0.0]), np.array([0.0, 1.0]), din)
+    assert turn == pytest.approx(-math.pi / 2)
+    # fingers already across, origin behind the hand: half a turn
+    assert abs(length_in_turn(np.array([0.0, -0.03]), np.array([1.0, 0.0]), din)) == pytest.approx(math.pi)
+    assert length_in_turn(np.array([0.0, 0.03]), np.array([1.0, 0.0]), din) == pytest.approx(0.0)
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_book_goes_onto_a_shelf_layer_held_near_its_end_with_the_palm_over_the_board():
+    """libero_90 88: the yellow book (12.2 cm) into a 13.5 cm layer.  Grasped at its centre the
+    hand would have to pass under the board (0 of 10 before).  Grasped near its end, under its
+    top by as little as lets the palm pass over the board, it is slid in with the fingers in front
+    of the board's edge and set down on the floor before the hand opens."""
+    expert, success, _ = _run("libero_90", "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_on_the_cabinet_shelf", 0)
+    assert expert.succeeded and success
+    assert expert.plan is not None and expert.plan.steady
 
 
 @pytest.mark.sim

@@ -63,6 +63,8 @@ class GraspPlan:
     depth: float = 0.0  #: solid grasps: grip point below the object's top
     cost: float = 0.0  #: planning cost (collision overlap * 1e5 + preferences)
     about_origin: bool = False  #: rim planned around the body origin (a handle skews the bounds)
+    #: placed on the object to the millimetre (near an end, ``roofed``): no waypoint jitter
+    steady: bool = False
 
 
 def rim_top(corners: np.ndarray, centre: np.ndarray, phi: float, radius: float) -> float:
@@ -288,7 +290,7 @@ def track_grasp(env, obj: str, plan: GraspPlan, corners: np.ndarray) -> GraspPla
         pos = plan.pos + shift
         if plan.depth > 0:
             pos[2] = hi[2] - plan.depth
-    return GraspPlan(pos, plan.yaw, plan.rim, centre, plan.phi, plan.radius, plan.depth, plan.cost, plan.about_origin)
+    return GraspPlan(pos, plan.yaw, plan.rim, centre, plan.phi, plan.radius, plan.depth, plan.cost, plan.about_origin, plan.steady)
 
 
 #: Horizontal shifts (m) tried, nearest first, to bring a held object out from under an overhang.

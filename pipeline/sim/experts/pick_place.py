@@ -37,8 +37,8 @@ from pipeline.sim.experts.primitives import (
     set_gripper,
 )
 from pipeline.sim.experts.registry import register_expert
-from pipeline.sim.experts.roofed import RoofedRegion, insert_from_side, roofed_region
-from pipeline.sim.experts.scene import (body_pos, collision_geoms, contact_geom_pairs, geom_corners, obstacle_corners,
+from pipeline.sim.experts.roofed import RoofedRegion, grip_for_side_insertion, insert_from_side, roofed_region
+from pipeline.sim.experts.scene import (body_pos, collision_geoms, contact_geom_pairs, corridor_height, geom_corners, obstacle_corners,
                                         site_pos, site_rot, surface_height)
 from pipeline.sim.experts.tip import tip_over, tip_plan
 
@@ -125,9 +125,13 @@ class PickPlaceExpert(ScriptedExpert):
 
     # ------------------------------------------------------------------ grasp planning
     def plan_grasp(self) -> GraspPlan:
-        """The grasp for the object as it lies now (``grasp.plan_grasp``), avoiding failed ones."""
-        return plan_grasp(self.env, self.obj, self.obj_corners(), current_yaw(self.ctx.state().ee_rot), self._failed_yaws,
+        """The grasp for the object as it lies now (``grasp.plan_grasp``), avoiding failed ones; for a
+        region under a board, moved so that the hand can stay in front of it (``roofed``)."""
+        corners = self.obj_corners()
+        plan = plan_grasp(self.env, self.obj, corners, current_yaw(self.ctx.state().ee_rot), self._failed_yaws,
                           blocked=self._blocked_yaws)
+        roofed = self.roofed_target()
+        return plan if roofed is None else grip_for_side_insertion(roofed, plan, corners, body_pos(self.env, self.obj))
 
     # ------------------------------------------------------------------ place planning
     def _under_point(self, above: float = UNDER_AIM_Z) -> np.ndarray | None:
@@ -220,20 +224,7 @@ class PickPlaceExpert(ScriptedExpert):
 
     def clear_height(self, start_xy: np.ndarray, goal_xy: np.ndarray, margin: float) -> float:
         """Highest obstacle top in the corridor between two points (xy) of half-width ``margin``."""
-        obstacles = obstacle_corners(self.env, exclude=[self.obj])
-        if len(obstacles) == 0:
-            return 0.9
-        seg = goal_xy - start_xy
-        length = float(np.linalg.norm(seg))
-        u = seg / length if length > 1e-6 else np.array([1.0, 0.0])
-        mid = (start_xy + goal_xy) / 2
-        rel = obstacles[..., :2] - mid
-        v = np.array([-u[1], u[0]])
-        cu, cv = rel @ u, rel @ v
-        inside = (cu.max(1) > -length / 2 - margin) & (cu.min(1) < length / 2 + margin) & (cv.max(1) > -margin) & (cv.min(1) < margin)
-        if not inside.any():
-            return 0.9
-        return float(obstacles[inside][..., 2].max())
+        return corridor_height(self.env, [self.obj], start_xy, goal_xy, margin)
 
     # ------------------------------------------------------------------ the script
     def script(self) -> Iterator[np.ndarray]:
@@ -258,7 +249,7 @@ class PickPlaceExpert(ScriptedExpert):
             yield from move_to(ctx, Pose(st.ee_pos + np.array([0, 0, hi[2] + 0.06 - st.ee_pos[2]]), st.ee_rot), GRIPPER_OPEN, tol=0.015, max_steps=20)
         self.plan = self.plan_grasp()
         self.rest_height = float(hi[2] - lo[2])
-        jitter = ctx.jitter_xy()
+        jitter = ctx.jitter_xy() * (0.0 if self.plan.steady else 1.0)
         hover = 0.05 + 0.02 * ctx.rng.random()
 
         def above() -> Pose:

@@ -2,7 +2,14 @@
 
 ``roofed_region`` says whether a region has a board over it and which side is open;
 ``insert_from_side`` is the pick-and-place expert's transport for such a region (the expert is
-passed in: ``SidePlacer`` lists what it uses).
+passed in: ``SidePlacer`` lists what it uses), and ``grip_for_side_insertion`` moves a top-down
+grasp so that the hand can stay in front of the board while the object goes under it.
+
+The hand must never pass under the board: a board is thin, so a palm carried above it may
+overhang it, but the fingers, which reach down to the object, stay in front of its edge
+(``hand_reach``).  A standing object taller than the hand's reach into the layer (a book on a
+shelf: the grip is above its top) is therefore grasped near its end that will face the open
+side, low enough under its top for the palm to pass over the board.
 """
 
 from __future__ import annotations
@@ -13,8 +20,9 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from pipeline.sim.experts.geometry import rotz
+from pipeline.sim.experts.geometry import PALM_HALF_U, PALM_HALF_V, PALM_Z_HI, aabb, finger_axis, rotz, width_along
 from pipeline.sim.experts.goals import TargetInfo
+from pipeline.sim.experts.grasp import GraspPlan
 from pipeline.sim.experts.primitives import GRIPPER_CLOSE, GRIPPER_OPEN, ExpertContext, Pose, hold, move_to, retreat, set_gripper
 from pipeline.sim.experts.scene import body_pos, collision_geoms, geom_corners, robot_base, site_pos, site_rot, surface_height
 
@@ -27,7 +35,27 @@ class RoofedRegion:
     half: np.ndarray  #: world half extents (3,)
     out: np.ndarray  #: unit horizontal direction out of the open side (3,)
     floor: float  #: height of the surface inside
-    roof: float  #: height of the board above
+    roof: float  #: height of the board above (its underside)
+    roof_top: float = math.inf  #: height of that board's top face
+    #: how far along the insertion direction (-``out``) the board's edge nearest the open side is
+    roof_edge: float = math.inf
+
+
+#: Hand geometry for passing a board (the Panda's collision geoms in the grip site's frame): the
+#: palm's underside above the grip site, the fingers' half width across the finger axis, and
+#: their reach along it beyond the object they close on.
+PALM_UNDERSIDE, FINGER_HALF_V, FINGER_BEYOND = 0.026, 0.011, 0.03
+#: Clearance (m) kept between the hand and the board.
+BOARD_CLEARANCE = 0.004
+#: Least room (m) between the floor and the board beyond a standing object's height for it to be
+#: slid in; the gap kept below it while it slides (at most), and above it (at least: the higher
+#: it is held, the higher the palm passes over the board).
+MIN_SLIDE_SLACK, SLIDE_GAP, TOP_GAP = 0.008, 0.015, 0.004
+#: How far (m) inside the region's open face a released origin must be.
+ORIGIN_INSIDE = 0.007
+#: Shallowest grip (m) below an object's top, what is kept between a finger and its end, and the
+#: grip's height error allowed for (the fingers close a little lower than planned).
+MIN_GRIP_DEPTH, END_MARGIN, GRIP_ERROR = 0.008, 0.003, 0.002
 
 
 class SidePlacer(Protocol):
@@ -38,6 +66,7 @@ class SidePlacer(Protocol):
     obj: str
     rest_height: float | None
     lowered: bool
+    plan: GraspPlan | None
 
     def obj_bounds(self) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -69,7 +98,8 @@ def roofed_region(env, t: TargetInfo, exclude_geoms: set[int]) -> RoofedRegion |
     roofs = (cover > 0.5 * area) & (g_lo[:, 2] > centre[2]) & (g_lo[:, 2] < r_hi[2] + 0.05)
     if not roofs.any():
         return None
-    roof = float(g_lo[roofs, 2].min())
+    board = int(np.flatnonzero(roofs)[np.argmin(g_lo[roofs, 2])])
+    roof = float(g_lo[board, 2])
     floor = surface_height(env, centre[:2], roof - 0.005, exclude_geoms)
     if floor is None:
         return None
@@ -94,7 +124,87 @@ def roofed_region(env, t: TargetInfo, exclude_geoms: set[int]) -> RoofedRegion |
                 best = (towards_robot, out)
     if best is None:
         return None
-    return RoofedRegion(centre, half, best[1], float(floor), roof)
+    out = best[1]
+    edge = float((per_geom[board][:, :2] @ -out[:2]).min())
+    return RoofedRegion(centre, half, out, float(floor), roof, float(g_hi[board, 2]), edge)
+
+
+def slide_bottom(region: RoofedRegion, height: float) -> float | None:
+    """Height of the object's bottom while it slides under the board (None: a standing object of
+    that ``height`` does not fit under it)."""
+    slack = region.roof - region.floor - height
+    return None if slack < MIN_SLIDE_SLACK else region.floor + min(SLIDE_GAP, slack - TOP_GAP)
+
+
+def hand_reach(region: RoofedRegion, u: np.ndarray, opening: float, grip_z: float) -> float:
+    """Deepest position along the insertion direction (-``out``) of the grip site, at height
+    ``grip_z`` with the finger axis ``u`` opened to ``opening``, at which the hand stays in front of
+    the board: the fingers when the palm passes over it, else the palm."""
+    din = -region.out[:2]
+    cu = abs(float(np.asarray(u)[:2] @ din))
+    cv = math.sqrt(max(0.0, 1.0 - cu * cu))
+    if grip_z + PALM_Z_HI < region.roof - BOARD_CLEARANCE:
+        return math.inf  # the whole hand fits under the board
+    if grip_z + PALM_UNDERSIDE >= region.roof_top + BOARD_CLEARANCE:
+        extent = cu * (opening / 2 + FINGER_BEYOND) + cv * FINGER_HALF_V
+    else:
+        extent = cu * PALM_HALF_U + cv * PALM_HALF_V
+    return region.roof_edge - extent - BOARD_CLEARANCE
+
+
+def needed_depth(region: RoofedRegion) -> float:
+    """Least position of a released origin along the insertion direction (inside the open face)."""
+    din = -region.out[:2]
+    return float(region.centre[:2] @ din - region.half[:2] @ np.abs(din)) + ORIGIN_INSIDE
+
+
+def grip_for_side_insertion(region: RoofedRegion, plan: GraspPlan, corners: np.ndarray, origin: np.ndarray) -> GraspPlan:
+    """``plan`` (a top-down grasp at the centre of an object with bounding-box ``corners`` and body
+    ``origin``) moved so that the object, turned with its origin ahead, can be slid far enough
+    under ``region``'s board with the hand in front of it (``hand_reach``): shallow enough under
+    its top for the palm to pass over the board, toward the end of its length across the finger
+    axis.  Returned unchanged when the centred grasp reaches, or when nothing reaches (a rim or
+    handle grasp, an object that does not fit under the board, one too short for the hand)."""
+    lo, hi = aabb(corners)
+    height = float(hi[2] - lo[2])
+    bottom = slide_bottom(region, height)
+    if plan.rim or plan.depth <= 0 or bottom is None or float(np.linalg.norm(plan.pos[:2] - plan.centre[:2])) > 1e-6:
+        return plan
+    u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
+    opening = width_along(corners, u)
+    needed = needed_depth(region)
+    din = -region.out[:2]
+    if hand_reach(region, u, opening, bottom + height - plan.depth) + float((origin[:2] - plan.pos[:2]) @ din) >= needed:
+        return plan
+    depth = min(plan.depth, bottom + height + PALM_UNDERSIDE - region.roof_top - BOARD_CLEARANCE - GRIP_ERROR)
+    if depth < MIN_GRIP_DEPTH:
+        return plan  # the palm cannot pass over the board
+    # once turned the object's length (across the finger axis) lies along the insertion direction
+    v = np.array([math.cos(plan.yaw), math.sin(plan.yaw), 0.0])
+    reach = hand_reach(region, np.array([-din[1], din[0], 0.0]), opening, bottom + height - depth)
+    half_length = width_along(corners, v) / 2
+    longest = half_length - FINGER_HALF_V - END_MARGIN  # the origin at most this far ahead of the grip site
+    if needed - reach > longest:
+        return plan  # the fingers would have to grip beyond its end
+    lead = longest  # as far ahead as the fingers allow: the object may shift as they close
+    # the end whose way in needs the smaller turn of the hand
+    toward = -v if float(v[:2] @ din) > 0 else v
+    pos = plan.pos + toward * max(lead, 0.0)
+    pos[2] = hi[2] - depth
+    return GraspPlan(pos, plan.yaw, False, plan.centre, depth=depth, cost=plan.cost, steady=True)
+
+
+def length_in_turn(lead: np.ndarray, u: np.ndarray, din: np.ndarray) -> float:
+    """The smallest yaw turn (rad) of the hand that sets its finger axis ``u`` (xy) across the
+    direction ``din`` (xy) with the held object's origin, ``lead`` (xy) from the hand, ahead."""
+    best: tuple[float, float] | None = None
+    for sign in (-1.0, 1.0):
+        want = sign * np.array([-din[1], din[0]])
+        turn = math.remainder(math.atan2(want[1], want[0]) - math.atan2(u[1], u[0]), 2 * math.pi)
+        ahead = float((rotz(turn)[:2, :2] @ lead) @ din)
+        if ahead > 0 and (best is None or abs(turn) < abs(best[1])):
+            best = (ahead, turn)
+    return 0.0 if best is None else best[1]
 
 
 def insert_from_side(expert: "SidePlacer", region: RoofedRegion) -> Iterator[np.ndarray]:
@@ -106,16 +216,20 @@ def insert_from_side(expert: "SidePlacer", region: RoofedRegion) -> Iterator[np.
     out = region.out
     st = ctx.state()
     origin = body_pos(expert.env, expert.obj)
-    # turn the hand so that the object's origin lies ahead of it (into the region)
+    # turn the hand so that the object's origin lies ahead of it (into the region); held near an
+    # end (``grip_for_side_insertion``), so that its length, across the fingers, points in
     lead = origin[:2] - st.ee_pos[:2]
     turn = 0.0
-    if float(np.linalg.norm(lead)) > 0.02:
+    if expert.plan is not None and expert.plan.steady:
+        turn = length_in_turn(lead, finger_axis(st.ee_rot)[:2], -out[:2])
+    elif float(np.linalg.norm(lead)) > 0.02:
         turn = math.remainder(math.atan2(-out[1], -out[0]) - math.atan2(lead[1], lead[0]), 2 * math.pi)
     rot = rotz(turn) @ st.ee_rot
     lo, hi = expert.obj_bounds()
     # its height as it stood before the grasp (held by one end it droops and looks taller)
     height = expert.rest_height if expert.rest_height is not None else float(hi[2] - lo[2])
-    if region.floor + 0.01 + height > region.roof - 0.005:
+    slide_at = slide_bottom(region, height)
+    if slide_at is None:
         return  # it does not fit under the board standing as it is
     offset_z = float(st.ee_pos[2] - lo[2])  # grip site above the object's bottom (now)
 
@@ -131,8 +245,12 @@ def insert_from_side(expert: "SidePlacer", region: RoofedRegion) -> Iterator[np.
 
     hand_rel, ahead = rotated_offsets()
     # origin target: the region centre, moved toward the open side so the far end stays inside
+    # and the hand in front of the board
     far_face = float(region.centre[:2] @ -out[:2] + region.half[:2] @ np.abs(out[:2]))
-    depth = min(float(region.centre[:2] @ -out[:2]), far_face - ahead - 0.01)
+    reach = hand_reach(region, finger_axis(rot), st.gripper_width, slide_at + offset_z) - float(hand_rel @ -out[:2])
+    depth = min(float(region.centre[:2] @ -out[:2]), far_face - ahead - 0.01, reach)
+    if depth < needed_depth(region):
+        return  # held as it is, the hand would have to pass under the board
     target_origin = region.centre[:2] + (-out[:2]) * (depth - float(region.centre[:2] @ -out[:2]))
     open_face = float(region.centre[:2] @ out[:2] + region.half[:2] @ np.abs(out[:2]))
     entry_origin = target_origin + out[:2] * (open_face - float(target_origin @ out[:2]) + ahead + 0.04)
@@ -151,12 +269,15 @@ def insert_from_side(expert: "SidePlacer", region: RoofedRegion) -> Iterator[np.
 
         return pose
 
-    slide_bottom = region.floor + 0.015
     yield from move_to(ctx, Pose(np.array([st.ee_pos[0], st.ee_pos[1], carry]), st.ee_rot), GRIPPER_CLOSE, tol=0.02, max_steps=40)
     yield from move_to(ctx, at(entry_origin + hand_rel, carry), GRIPPER_CLOSE, tol=0.015, rot_tol=0.08, max_steps=90)
-    yield from move_to(ctx, bottom_at(entry_origin + hand_rel, slide_bottom), GRIPPER_CLOSE, tol=0.01, rot_tol=0.08, max_steps=60, max_speed=0.6)
-    yield from move_to(ctx, bottom_at(target_origin + hand_rel, slide_bottom), GRIPPER_CLOSE, tol=0.01, rot_tol=0.08, max_steps=90, max_speed=0.4)
-    yield from move_to(ctx, bottom_at(target_origin + hand_rel, region.floor + 0.004), GRIPPER_CLOSE, tol=0.006, max_steps=20, max_speed=0.3)
+    yield from move_to(ctx, bottom_at(entry_origin + hand_rel, slide_at), GRIPPER_CLOSE, tol=0.01, rot_tol=0.08, max_steps=60, max_speed=0.6)
+    yield from move_to(ctx, bottom_at(target_origin + hand_rel, slide_at), GRIPPER_CLOSE, tol=0.01, rot_tol=0.08, max_steps=90, max_speed=0.4)
+    if expert.plan is not None and expert.plan.steady:
+        # held near its end, it overhangs the open side: set it down on the floor, not dropped
+        yield from move_to(ctx, bottom_at(target_origin + hand_rel, region.floor + 0.001), GRIPPER_CLOSE, tol=0.002, max_steps=30, max_speed=0.2)
+    else:
+        yield from move_to(ctx, bottom_at(target_origin + hand_rel, region.floor + 0.004), GRIPPER_CLOSE, tol=0.006, max_steps=20, max_speed=0.3)
     expert.lowered = True
     yield from hold(ctx, 2)
     st = ctx.state()

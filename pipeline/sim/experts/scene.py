@@ -12,6 +12,7 @@ Every function reads the current sim state and changes nothing:
     ``obstacle_corners(env, exclude) -> (G, 8, 3)`` every collision geom except robot, floor,
                                                 table tops and the excluded bodies
     ``surface_height(env, xy, z_from, exclude_geoms)``  first surface below a point (ray cast)
+    ``corridor_height(env, exclude, start_xy, goal_xy, margin)``  highest obstacle top between two points
     ``contact_geom_pairs(env)``, ``in_contact(env, geoms_a, geoms_b) -> bool``  contacts now
 """
 
@@ -163,6 +164,21 @@ def obstacle_corners(env, exclude: Sequence[str] = ()) -> np.ndarray:
         and not _table_like(model, g)
     ]
     return geom_corners(env, ids)
+
+
+def corridor_height(env, exclude: Sequence[str], start_xy: np.ndarray, goal_xy: np.ndarray, margin: float) -> float:
+    """Highest obstacle top (``obstacle_corners`` without ``exclude``) in the corridor of half-width
+    ``margin`` between two points (xy); 0.9 (the tables' height) when the corridor is empty."""
+    obstacles = obstacle_corners(env, exclude=exclude)
+    if len(obstacles) == 0:
+        return 0.9
+    seg = goal_xy - start_xy
+    length = float(np.linalg.norm(seg))
+    u = seg / length if length > 1e-6 else np.array([1.0, 0.0])
+    rel = obstacles[..., :2] - (start_xy + goal_xy) / 2
+    cu, cv = rel @ u, rel @ np.array([-u[1], u[0]])
+    inside = (cu.max(1) > -length / 2 - margin) & (cu.min(1) < length / 2 + margin) & (cv.max(1) > -margin) & (cv.min(1) < margin)
+    return float(obstacles[inside][..., 2].max()) if inside.any() else 0.9
 
 
 def surface_height(env, xy: np.ndarray, z_from: float, exclude_geoms: set[int]) -> float | None:
