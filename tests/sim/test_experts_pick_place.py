@@ -517,6 +517,11 @@ def test_a_book_for_a_shelf_layer_is_grasped_near_its_end_under_its_top():
     assert bottom + 0.1222 - plan.depth + PALM_UNDERSIDE >= layer.roof_top + BOARD_CLEARANCE  # over the board
     reach = hand_reach(layer, np.array([1.0, 0.0, 0.0]), 0.0236, bottom + 0.1222 - plan.depth)
     assert reach + lead >= needed_depth(layer)
+    # lying on its edge, a book's origin (its bottom face's centre) is at one end of its length:
+    # the grasp goes to the other end, and the origin leads by more than half the length
+    origin_end = np.array([0.049, 0.0, 0.887 + 0.0611])
+    plan_edge = grip_for_side_insertion(layer, centred, corners, origin_end)
+    assert plan_edge.steady and plan_edge.pos[0] == pytest.approx(-lead)
     # the 13.4 cm book does not fit under the board: the grasp stays as it was
     tall = _box([0.0, 0.0, 0.887 + 0.0672], [0.055, 0.0143, 0.0672])[None]
     assert grip_for_side_insertion(layer, centred, tall, np.array([0.0, 0.0, 0.887])) is centred
@@ -548,6 +553,17 @@ def test_a_book_goes_onto_a_shelf_layer_held_near_its_end_with_the_palm_over_the
     expert, success, _ = _run("libero_90", "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_on_the_cabinet_shelf", 0)
     assert expert.succeeded and success
     assert expert.plan is not None and expert.plan.steady
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_book_too_tall_for_a_shelf_layer_is_laid_on_its_edge_first():
+    """libero_90 86: the black book stands 13.4 cm tall, 0.4 mm short of its layer; on its edge it
+    is 11 cm (0 of 10 before).  Pushed near its top along its length, it falls onto its edge, is
+    grasped at the end away from its origin and slid in like the shorter book."""
+    expert, success, _ = _run("libero_90", "STUDY_SCENE4_pick_up_the_book_in_the_middle_and_place_it_on_the_cabinet_shelf", 0)
+    assert expert.succeeded and success
+    assert expert.plan is not None and expert.plan.steady and expert.rest_height < 0.12
 
 
 @pytest.mark.sim

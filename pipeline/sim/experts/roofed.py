@@ -20,11 +20,14 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from pipeline.sim.experts.geometry import PALM_HALF_U, PALM_HALF_V, PALM_Z_HI, aabb, finger_axis, rotz, width_along
+from pipeline.sim.experts.geometry import (PALM_HALF_U, PALM_HALF_V, PALM_Z_HI, aabb, box_overlap, finger_axis,
+                                           footprint_widths, nearest_equivalent_yaw, rotz, width_along, yaw_of_finger_axis)
 from pipeline.sim.experts.goals import TargetInfo
-from pipeline.sim.experts.grasp import GraspPlan
+from pipeline.sim.experts.grasp import GRASPABLE_WIDTH, GraspPlan
 from pipeline.sim.experts.primitives import GRIPPER_CLOSE, GRIPPER_OPEN, ExpertContext, Pose, hold, move_to, retreat, set_gripper
-from pipeline.sim.experts.scene import body_pos, collision_geoms, geom_corners, robot_base, site_pos, site_rot, surface_height
+from pipeline.sim.experts.scene import (body_pos, collision_geoms, geom_corners, obstacle_corners, robot_base, site_pos,
+                                        site_rot, surface_height)
+from pipeline.sim.experts.tip import TipPlan
 
 
 @dataclass
@@ -51,11 +54,17 @@ BOARD_CLEARANCE = 0.004
 #: slid in; the gap kept below it while it slides (at most), and above it (at least: the higher
 #: it is held, the higher the palm passes over the board).
 MIN_SLIDE_SLACK, SLIDE_GAP, TOP_GAP = 0.008, 0.015, 0.004
+#: Room (m) kept around where a toppled object will lie; where the hand pushes it (fraction of its
+#: height) and how much it rises while it pushes (``tip.TipPlan``).
+TOPPLE_ROOM, TOPPLE_AT, TOPPLE_RISE = 0.01, 0.9, 0.03
 #: How far (m) inside the region's open face a released origin must be.
 ORIGIN_INSIDE = 0.007
-#: Shallowest grip (m) below an object's top, what is kept between a finger and its end, and the
-#: grip's height error allowed for (the fingers close a little lower than planned).
-MIN_GRIP_DEPTH, END_MARGIN, GRIP_ERROR = 0.008, 0.003, 0.002
+#: An origin further than this (m) from the centre along the length is at one end (a book's is
+#: at its bottom face: lying on its edge, at one end): the grasp goes to the other end.
+ORIGIN_OFF_CENTRE = 0.01
+#: Shallowest and deepest grip (m) below an object's top, what is kept between a finger and its
+#: end, and the grip's height error allowed for (the fingers close a little lower than planned).
+MIN_GRIP_DEPTH, MAX_GRIP_DEPTH, END_MARGIN, GRIP_ERROR = 0.008, 0.03, 0.003, 0.002
 
 
 class SidePlacer(Protocol):
@@ -129,11 +138,42 @@ def roofed_region(env, t: TargetInfo, exclude_geoms: set[int]) -> RoofedRegion |
     return RoofedRegion(centre, half, out, float(floor), roof, float(g_hi[board, 2]), edge)
 
 
-def slide_bottom(region: RoofedRegion, height: float) -> float | None:
+def slide_bottom(region: RoofedRegion, height: float, high: bool = False) -> float | None:
     """Height of the object's bottom while it slides under the board (None: a standing object of
-    that ``height`` does not fit under it)."""
+    that ``height`` does not fit under it): ``SLIDE_GAP`` above the floor at most, or, ``high``
+    (held near its top, the palm passing over the board), as near the board as ``TOP_GAP``."""
     slack = region.roof - region.floor - height
-    return None if slack < MIN_SLIDE_SLACK else region.floor + min(SLIDE_GAP, slack - TOP_GAP)
+    if slack < MIN_SLIDE_SLACK:
+        return None
+    return region.floor + (slack - TOP_GAP if high else min(SLIDE_GAP, slack - TOP_GAP))
+
+
+def topple_for_side_insertion(env, obj: str, corners: np.ndarray, region: RoofedRegion) -> TipPlan | None:
+    """For an object standing too tall to slide under ``region``'s board that would fit lying on
+    its long edge (a book on its spine: the length of its footprint becomes its height): the
+    push that lays it down that way, along its length, toward the side where less stands in the
+    way of its fall.  None when it fits standing, would not fit on its edge, or is not standing."""
+    lo, hi = aabb(corners)
+    height = float(hi[2] - lo[2])
+    # its length lies across its thinnest direction (the widest is a diagonal of the footprint)
+    angles, widths = footprint_widths(corners, 180)
+    k = int(np.argmin(widths))
+    along = np.array([-math.sin(angles[k]), math.cos(angles[k]), 0.0])
+    length, thickness = width_along(corners, along), float(widths[k])
+    if height <= length or slide_bottom(region, height) is not None or slide_bottom(region, length, high=True) is None:
+        return None
+    obstacles = obstacle_corners(env, exclude=[obj])
+    mid = (lo + hi) / 2
+    best: tuple[float, np.ndarray] | None = None
+    for d in (along, -along):
+        # it pivots on its far bottom edge and comes to lie beyond it, as long as it stood tall
+        fallen = mid + d * (length + height) / 2
+        blocked = box_overlap(obstacles, fallen, d, height / 2 + TOPPLE_ROOM, thickness / 2 + TOPPLE_ROOM,
+                              float(lo[2]) + 0.005, float(lo[2]) + length)
+        if best is None or blocked < best[0]:
+            best = (blocked, d)
+    # its centre of mass passes over the pivot once the pushed point has moved about its length
+    return TipPlan(best[1], height, push=length + TOPPLE_ROOM, at=TOPPLE_AT, rise=TOPPLE_RISE)
 
 
 def hand_reach(region: RoofedRegion, u: np.ndarray, opening: float, grip_z: float) -> float:
@@ -159,39 +199,50 @@ def needed_depth(region: RoofedRegion) -> float:
 
 
 def grip_for_side_insertion(region: RoofedRegion, plan: GraspPlan, corners: np.ndarray, origin: np.ndarray) -> GraspPlan:
-    """``plan`` (a top-down grasp at the centre of an object with bounding-box ``corners`` and body
-    ``origin``) moved so that the object, turned with its origin ahead, can be slid far enough
-    under ``region``'s board with the hand in front of it (``hand_reach``): shallow enough under
-    its top for the palm to pass over the board, toward the end of its length across the finger
-    axis.  Returned unchanged when the centred grasp reaches, or when nothing reaches (a rim or
-    handle grasp, an object that does not fit under the board, one too short for the hand)."""
+    """The grasp of an object (bounding-box ``corners``, body ``origin``) to be slid under
+    ``region``'s board: ``plan`` (the planner's) when, held that way, it gets far enough in with
+    the hand in front of the board (``hand_reach``); else a top-down grasp across its thinnest
+    direction near one end of its length, shallow enough under its top for the palm to pass over
+    the board.  Turned with its length pointing in, the origin then leads: the end away from an
+    origin that sits at one end (a book's bottom face, the book lying on its edge), else the end
+    needing the smaller turn (the planner may take a book on its edge for a hollow object and
+    plan a rim grasp).  ``plan`` is kept when nothing reaches: an object that does not fit under
+    the board, one too thick for the hand (a pan, a mug) or too short."""
     lo, hi = aabb(corners)
     height = float(hi[2] - lo[2])
     bottom = slide_bottom(region, height)
-    if plan.rim or plan.depth <= 0 or bottom is None or float(np.linalg.norm(plan.pos[:2] - plan.centre[:2])) > 1e-6:
+    if bottom is None:
         return plan
-    u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
-    opening = width_along(corners, u)
-    needed = needed_depth(region)
     din = -region.out[:2]
-    if hand_reach(region, u, opening, bottom + height - plan.depth) + float((origin[:2] - plan.pos[:2]) @ din) >= needed:
+    needed = needed_depth(region)
+    u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
+    if hand_reach(region, u, width_along(corners, u), bottom + float(plan.pos[2] - lo[2])) + float((origin[:2] - plan.pos[:2]) @ din) >= needed:
         return plan
-    depth = min(plan.depth, bottom + height + PALM_UNDERSIDE - region.roof_top - BOARD_CLEARANCE - GRIP_ERROR)
+    angles, widths = footprint_widths(corners, 180)
+    k = int(np.argmin(widths))
+    thin = np.array([math.cos(angles[k]), math.sin(angles[k]), 0.0])
+    if widths[k] > GRASPABLE_WIDTH:
+        return plan
+    v = np.array([-thin[1], thin[0], 0.0])  # its length
+    high = slide_bottom(region, height, high=True)
+    depth = min(MAX_GRIP_DEPTH, high + height + PALM_UNDERSIDE - region.roof_top - BOARD_CLEARANCE - GRIP_ERROR)
     if depth < MIN_GRIP_DEPTH:
         return plan  # the palm cannot pass over the board
-    # once turned the object's length (across the finger axis) lies along the insertion direction
-    v = np.array([math.cos(plan.yaw), math.sin(plan.yaw), 0.0])
-    reach = hand_reach(region, np.array([-din[1], din[0], 0.0]), opening, bottom + height - depth)
-    half_length = width_along(corners, v) / 2
-    longest = half_length - FINGER_HALF_V - END_MARGIN  # the origin at most this far ahead of the grip site
-    if needed - reach > longest:
+    # once turned its length lies along the insertion direction, across the finger axis
+    reach = hand_reach(region, np.array([-din[1], din[0], 0.0]), float(widths[k]), high + height - depth)
+    shift = width_along(corners, v) / 2 - FINGER_HALF_V - END_MARGIN  # as near the end as the fingers allow
+    centre = (lo + hi) / 2
+    off = float((origin - centre)[:2] @ v[:2])  # the origin along the length from the centre
+    if abs(off) > ORIGIN_OFF_CENTRE:
+        toward = -v if off > 0 else v  # the end away from the origin, which then leads
+    else:
+        toward = -v if float(v[:2] @ din) > 0 else v  # the end whose way in needs the smaller turn
+    if shift < 0 or needed - reach > shift + abs(off):
         return plan  # the fingers would have to grip beyond its end
-    lead = longest  # as far ahead as the fingers allow: the object may shift as they close
-    # the end whose way in needs the smaller turn of the hand
-    toward = -v if float(v[:2] @ din) > 0 else v
-    pos = plan.pos + toward * max(lead, 0.0)
+    pos = centre + toward * shift
     pos[2] = hi[2] - depth
-    return GraspPlan(pos, plan.yaw, False, plan.centre, depth=depth, cost=plan.cost, steady=True)
+    yaw = nearest_equivalent_yaw(yaw_of_finger_axis(thin), plan.yaw)
+    return GraspPlan(pos, yaw, False, centre, depth=depth, cost=plan.cost, steady=True)
 
 
 def length_in_turn(lead: np.ndarray, u: np.ndarray, din: np.ndarray) -> float:
@@ -228,7 +279,8 @@ def insert_from_side(expert: "SidePlacer", region: RoofedRegion) -> Iterator[np.
     lo, hi = expert.obj_bounds()
     # its height as it stood before the grasp (held by one end it droops and looks taller)
     height = expert.rest_height if expert.rest_height is not None else float(hi[2] - lo[2])
-    slide_at = slide_bottom(region, height)
+    steady = expert.plan is not None and expert.plan.steady
+    slide_at = slide_bottom(region, height, high=steady)
     if slide_at is None:
         return  # it does not fit under the board standing as it is
     offset_z = float(st.ee_pos[2] - lo[2])  # grip site above the object's bottom (now)
@@ -273,7 +325,7 @@ def insert_from_side(expert: "SidePlacer", region: RoofedRegion) -> Iterator[np.
     yield from move_to(ctx, at(entry_origin + hand_rel, carry), GRIPPER_CLOSE, tol=0.015, rot_tol=0.08, max_steps=90)
     yield from move_to(ctx, bottom_at(entry_origin + hand_rel, slide_at), GRIPPER_CLOSE, tol=0.01, rot_tol=0.08, max_steps=60, max_speed=0.6)
     yield from move_to(ctx, bottom_at(target_origin + hand_rel, slide_at), GRIPPER_CLOSE, tol=0.01, rot_tol=0.08, max_steps=90, max_speed=0.4)
-    if expert.plan is not None and expert.plan.steady:
+    if steady:
         # held near its end, it overhangs the open side: set it down on the floor, not dropped
         yield from move_to(ctx, bottom_at(target_origin + hand_rel, region.floor + 0.001), GRIPPER_CLOSE, tol=0.002, max_steps=30, max_speed=0.2)
     else:

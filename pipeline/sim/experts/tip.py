@@ -50,6 +50,13 @@ class Placer(Protocol):
 class TipPlan:
     direction: np.ndarray  #: (3,) horizontal unit vector the object falls toward
     height: float  #: the object's standing height (m)
+    #: how far (m) the hand pushes past the trailing face (None: ``PUSH_LENGTH`` heights); an
+    #: object long along ``direction`` must be pushed further before it falls
+    push: float | None = None
+    #: where it pushes (fraction of the height), and how much (m) it rises on the way: held at one
+    #: height on a long push, the hand rides up the tilting face and presses it back down
+    at: float = PUSH_AT
+    rise: float = 0.0
 
 
 def tip_plan(expert: Placer) -> TipPlan | None:
@@ -88,7 +95,7 @@ def tip_over(expert: Placer, plan: TipPlan) -> Iterator[np.ndarray]:
     mid = (lo + hi) / 2
     d = plan.direction
     behind = float(np.abs((hi - lo)[:2]) @ np.abs(d[:2])) / 2 + START_BEHIND
-    push_z = lo[2] + PUSH_AT * plan.height
+    push_z = lo[2] + plan.at * plan.height
     st = ctx.state()
     # the closed fingertips push as a 2 cm block at any yaw: the hand keeps its own (a turn of
     # the wrist on the way threw the hand off its path)
@@ -100,8 +107,11 @@ def tip_over(expert: Placer, plan: TipPlan) -> Iterator[np.ndarray]:
     yield from move_to(ctx, Pose(start + np.array([0.0, 0.0, hi[2] + 0.05 - push_z]), rot), GRIPPER_CLOSE,
                        tol=0.012, rot_tol=0.1, max_steps=40)
     yield from move_to(ctx, Pose(start, rot), GRIPPER_CLOSE, tol=0.008, max_steps=30, max_speed=0.5)
-    end = start + d * (PUSH_LENGTH * plan.height + START_BEHIND)
-    yield from move_to(ctx, Pose(end, rot), GRIPPER_CLOSE, tol=0.01, max_steps=40, max_speed=0.4)
+    push = (PUSH_LENGTH * plan.height if plan.push is None else plan.push) + START_BEHIND
+    # ~2.5 mm a step at this speed: a push of a given length gets the steps it needs
+    steps = 40 if plan.push is None else max(40, int(push / 0.0025))
+    end = start + d * push + np.array([0.0, 0.0, plan.rise])
+    yield from move_to(ctx, Pose(end, rot), GRIPPER_CLOSE, tol=0.01, max_steps=steps, max_speed=0.4)
     yield from hold(ctx, 6)
     st = ctx.state()
     yield from move_to(ctx, Pose(st.ee_pos + np.array([0.0, 0.0, 0.08]), st.ee_rot), GRIPPER_CLOSE, tol=0.015, max_steps=20)
