@@ -33,7 +33,7 @@ from pipeline.sim.experts import primitives
 from pipeline.sim.experts.primitives import ExpertContext, Pose, RestingOn, pose_action
 from pipeline.sim.experts.roofed import (BOARD_CLEARANCE, FINGER_HALF_V, PALM_UNDERSIDE, RoofedRegion,
                                          grip_for_side_insertion, hand_reach, length_in_turn, needed_depth,
-                                         slide_bottom)
+                                         slide_bottom, topple_plan)
 from pipeline.sim.experts.scene import RobotState, body_pos
 from pipeline.sim.suites import get_task
 
@@ -533,6 +533,24 @@ def test_a_book_for_a_shelf_layer_is_grasped_near_its_end_under_its_top():
     assert grip_for_side_insertion(deep, plan_small, small, np.array([0.0, 0.0, 0.887])) is plan_small
 
 
+def test_a_book_for_a_low_layer_is_laid_flat_across_its_thickness_out_of_the_open_side():
+    """libero_90 89's bottom layer is 6.9 cm high (the table to the board): the 12.2 cm book fits
+    neither standing nor on its 9.8 cm edge, only flat (2.4 cm).  It is pushed over across its
+    thickness, toward the open side (-y), so that its bottom face, where its origin is, stays on
+    the region's side; the hand turns across the push.  A book that fits standing is not laid
+    down, nor is one already lying."""
+    low = RoofedRegion(centre=np.array([-0.19, 0.3, 0.896]), half=np.array([0.15, 0.085, 0.04]),
+                       out=np.array([0.0, -1.0, 0.0]), floor=0.887, roof=0.956, roof_top=0.958, roof_edge=0.208)
+    standing = _box([-0.2, 0.0, 0.887 + 0.0611], [0.049, 0.0118, 0.0611])[None]  # thickness along y
+    plan = topple_plan(None, "book", standing, low)
+    assert plan is not None and plan.across
+    assert np.allclose(plan.direction, [0.0, -1.0, 0.0]) and plan.reach == pytest.approx(0.0118)
+    assert plan.push == pytest.approx(0.0236 + 0.01) and plan.height == pytest.approx(0.1222)
+    assert topple_plan(None, "book", standing, _shelf_layer()) is None  # it fits the top layer standing
+    lying = _box([-0.2, 0.0, 0.887 + 0.0118], [0.049, 0.0611, 0.0118])[None]
+    assert topple_plan(None, "book", lying, low) is None
+
+
 def test_the_hand_turns_the_held_length_in_with_the_origin_ahead():
     din = np.array([0.0, 1.0])
     # fingers along the way in, origin 3 cm to the hand's -x: a quarter turn clockwise
@@ -564,6 +582,16 @@ def test_a_book_too_tall_for_a_shelf_layer_is_laid_on_its_edge_first():
     expert, success, _ = _run("libero_90", "STUDY_SCENE4_pick_up_the_book_in_the_middle_and_place_it_on_the_cabinet_shelf", 0)
     assert expert.succeeded and success
     assert expert.plan is not None and expert.plan.steady and expert.rest_height < 0.12
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_book_for_the_bottom_layer_is_laid_flat_and_pushed_in():
+    """libero_90 89: the 12.2 cm book under the shelf, into its 6.9 cm bottom layer (0 of 10
+    before).  Laid flat across its thickness out of the open side, too wide to grasp lying, it
+    is pushed in along the table with its bottom face (its origin) leading."""
+    expert, success, _ = _run("libero_90", "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_under_the_cabinet_shelf", 0)
+    assert expert.succeeded and success
 
 
 @pytest.mark.sim

@@ -37,8 +37,8 @@ from pipeline.sim.experts.primitives import (
     set_gripper,
 )
 from pipeline.sim.experts.registry import register_expert
-from pipeline.sim.experts.roofed import (RoofedRegion, grip_for_side_insertion, insert_from_side, roofed_region,
-                                         topple_for_side_insertion)
+from pipeline.sim.experts.roofed import (RoofedRegion, grip_for_side_insertion, insert_from_side, lay_down_for_side_insertion,
+                                         roofed_region)
 from pipeline.sim.experts.scene import (body_pos, collision_geoms, contact_geom_pairs, corridor_height, geom_corners, obstacle_corners,
                                         site_pos, site_rot, surface_height)
 from pipeline.sim.experts.tip import tip_over, tip_plan
@@ -231,8 +231,8 @@ class PickPlaceExpert(ScriptedExpert):
     def script(self) -> Iterator[np.ndarray]:
         for _ in range(self.max_attempts):
             if not self.holding():
-                if (roofed := self.roofed_target()) is not None and (lay := topple_for_side_insertion(self.env, self.obj, self.obj_corners(), roofed)):
-                    yield from tip_over(self, lay)  # too tall to slide in standing: laid on its long edge first
+                if (roofed := self.roofed_target()) is not None and (yield from lay_down_for_side_insertion(self, roofed)):
+                    continue  # too tall for the layer standing, and pushed in lying flat
                 grasped = yield from self.grasp()
                 if not grasped:
                     continue

@@ -16,18 +16,19 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass
-from typing import Iterator, Protocol
+from typing import Callable, Generator, Iterator, Protocol
 
 import numpy as np
 
 from pipeline.sim.experts.geometry import (PALM_HALF_U, PALM_HALF_V, PALM_Z_HI, aabb, box_overlap, finger_axis,
                                            footprint_widths, nearest_equivalent_yaw, rotz, width_along, yaw_of_finger_axis)
-from pipeline.sim.experts.goals import TargetInfo
+from pipeline.sim.experts.goals import GoalPredicate, TargetInfo
 from pipeline.sim.experts.grasp import GRASPABLE_WIDTH, GraspPlan
 from pipeline.sim.experts.primitives import GRIPPER_CLOSE, GRIPPER_OPEN, ExpertContext, Pose, hold, move_to, retreat, set_gripper
 from pipeline.sim.experts.scene import (body_pos, collision_geoms, geom_corners, obstacle_corners, robot_base, site_pos,
                                         site_rot, surface_height)
-from pipeline.sim.experts.tip import TipPlan
+from pipeline.sim.experts.push import PushExpert
+from pipeline.sim.experts.tip import TipPlan, tip_over
 
 
 @dataclass
@@ -57,6 +58,11 @@ MIN_SLIDE_SLACK, SLIDE_GAP, TOP_GAP = 0.008, 0.015, 0.004
 #: Room (m) kept around where a toppled object will lie; where the hand pushes it (fraction of its
 #: height) and how much it rises while it pushes (``tip.TipPlan``).
 TOPPLE_ROOM, TOPPLE_AT, TOPPLE_RISE = 0.01, 0.9, 0.03
+#: Shifts (m) tried to make room for an object to be laid flat and pushed, and the room the
+#: pushing hand needs beyond its far end.
+FLAT_SHIFTS, PUSH_ROOM = (0.02, 0.04, 0.06, 0.08, 0.10, 0.12), 0.03
+#: How close (m) to the region's floor an object must lie to be pushed in along it.
+FLOOR_TOLERANCE = 0.01
 #: How far (m) inside the region's open face a released origin must be.
 ORIGIN_INSIDE = 0.007
 #: An origin further than this (m) from the centre along the length is at one end (a book's is
@@ -76,6 +82,13 @@ class SidePlacer(Protocol):
     rest_height: float | None
     lowered: bool
     plan: GraspPlan | None
+    pred: GoalPredicate
+    goal_check: Callable[[], bool]
+    max_steps: int
+    n_steps: int
+    _obj_geom_set: set[int]
+
+    def grasp(self) -> Generator[np.ndarray, None, bool]: ...
 
     def obj_bounds(self) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -148,32 +161,104 @@ def slide_bottom(region: RoofedRegion, height: float, high: bool = False) -> flo
     return region.floor + (slack - TOP_GAP if high else min(SLIDE_GAP, slack - TOP_GAP))
 
 
-def topple_for_side_insertion(env, obj: str, corners: np.ndarray, region: RoofedRegion) -> TipPlan | None:
-    """For an object standing too tall to slide under ``region``'s board that would fit lying on
-    its long edge (a book on its spine: the length of its footprint becomes its height): the
-    push that lays it down that way, along its length, toward the side where less stands in the
-    way of its fall.  None when it fits standing, would not fit on its edge, or is not standing."""
+def topple_plan(env, obj: str, corners: np.ndarray, region: RoofedRegion) -> TipPlan | None:
+    """How to lay a standing object down before it goes under ``region``'s board: onto its long
+    edge when it fits under the board that way but not standing (a book on its spine: the length
+    of its footprint becomes its height), pushed along its length toward the side where less
+    stands in the way of its fall; else flat, pushed across its thinnest direction out of the
+    region's open side, when it fits only lying flat (a bottom layer: a book's origin, at its
+    bottom face, then stays on the region's side and leads the push in).  None when it fits
+    standing, is not standing, or fits no way."""
     lo, hi = aabb(corners)
     height = float(hi[2] - lo[2])
     # its length lies across its thinnest direction (the widest is a diagonal of the footprint)
     angles, widths = footprint_widths(corners, 180)
     k = int(np.argmin(widths))
-    along = np.array([-math.sin(angles[k]), math.cos(angles[k]), 0.0])
+    thin = np.array([math.cos(angles[k]), math.sin(angles[k]), 0.0])
+    along = np.array([-thin[1], thin[0], 0.0])
     length, thickness = width_along(corners, along), float(widths[k])
-    if height <= length or slide_bottom(region, height) is not None or slide_bottom(region, length, high=True) is None:
+    if height <= length or slide_bottom(region, height) is not None:
         return None
+    if slide_bottom(region, length, high=True) is not None:
+        obstacles = obstacle_corners(env, exclude=[obj])
+        mid = (lo + hi) / 2
+        best: tuple[float, np.ndarray] | None = None
+        for d in (along, -along):
+            # it pivots on its far bottom edge and comes to lie beyond it, as long as it stood tall
+            fallen = mid + d * (length + height) / 2
+            blocked = box_overlap(obstacles, fallen, d, height / 2 + TOPPLE_ROOM, thickness / 2 + TOPPLE_ROOM,
+                                  float(lo[2]) + 0.005, float(lo[2]) + length)
+            if best is None or blocked < best[0]:
+                best = (blocked, d)
+        # its centre of mass passes over the pivot once the pushed point has moved about its length
+        return TipPlan(best[1], height, push=length + TOPPLE_ROOM, at=TOPPLE_AT, rise=TOPPLE_RISE, reach=length / 2)
+    if slide_bottom(region, thickness) is not None:
+        d = thin if float(thin[:2] @ region.out[:2]) >= 0 else -thin
+        # a short push across its thickness: the hand keeps its height (rising, it would pass over the top)
+        return TipPlan(d, height, push=thickness + TOPPLE_ROOM, reach=thickness / 2, across=True)
+    return None
+
+
+def room_to_lie_flat(env, obj: str, corners: np.ndarray, plan: TipPlan) -> float | None:
+    """How far (m) to move the standing object back from ``plan.direction`` first so that, laid
+    flat along it, it and the hand that then pushes it from its far end are clear of everything
+    else (0: there is room already; None: no shift in ``FLAT_SHIFTS`` makes room)."""
     obstacles = obstacle_corners(env, exclude=[obj])
-    mid = (lo + hi) / 2
-    best: tuple[float, np.ndarray] | None = None
-    for d in (along, -along):
-        # it pivots on its far bottom edge and comes to lie beyond it, as long as it stood tall
-        fallen = mid + d * (length + height) / 2
-        blocked = box_overlap(obstacles, fallen, d, height / 2 + TOPPLE_ROOM, thickness / 2 + TOPPLE_ROOM,
-                              float(lo[2]) + 0.005, float(lo[2]) + length)
-        if best is None or blocked < best[0]:
-            best = (blocked, d)
-    # its centre of mass passes over the pivot once the pushed point has moved about its length
-    return TipPlan(best[1], height, push=length + TOPPLE_ROOM, at=TOPPLE_AT, rise=TOPPLE_RISE)
+    lo, hi = aabb(corners)
+    mid, d = (lo + hi) / 2, plan.direction
+    across = width_along(corners, np.array([-d[1], d[0], 0.0])) / 2
+    for shift in (0.0, *FLAT_SHIFTS):
+        at = mid - d * shift
+        # lying, it reaches a height beyond the near face; the hand needs room past its far end
+        lying = at + d * (plan.reach + (plan.height + PUSH_ROOM) / 2)
+        standing = box_overlap(obstacles, at, d, plan.reach, across, float(lo[2]) + 0.005, float(hi[2])) if shift else 0.0
+        flat = box_overlap(obstacles, lying, d, (plan.height + PUSH_ROOM) / 2, across + TOPPLE_ROOM,
+                           float(lo[2]) + 0.005, float(lo[2]) + 2 * plan.reach + 0.05)
+        if standing + flat <= 0.0:
+            return shift
+    return None
+
+
+def set_down_shifted(expert: "SidePlacer", offset: np.ndarray) -> Iterator[np.ndarray]:
+    """Carry the just-grasped object by ``offset`` (xy) and set it down there, 3 mm above the
+    surface under it, upright; then open and rise."""
+    ctx = expert.ctx
+    st = ctx.state()
+    yield from move_to(ctx, Pose(st.ee_pos + offset, st.ee_rot), GRIPPER_CLOSE, tol=0.006, max_steps=40, max_speed=0.4)
+    lo, hi = expert.obj_bounds()
+    support = surface_height(expert.env, (lo[:2] + hi[:2]) / 2, float(lo[2]), expert._obj_geom_set)
+    if support is not None:
+        st = ctx.state()
+        down = Pose(st.ee_pos - np.array([0.0, 0.0, max(0.0, float(lo[2]) - support - 0.003)]), st.ee_rot)
+        yield from move_to(ctx, down, GRIPPER_CLOSE, tol=0.004, max_steps=30, max_speed=0.3)
+    yield from set_gripper(ctx, close=False, n=4, settle=8)
+    yield from retreat(ctx, dz=0.08, max_steps=20)
+
+
+def lay_down_for_side_insertion(expert: "SidePlacer", region: RoofedRegion) -> Generator[np.ndarray, None, bool]:
+    """Lay the held-to-be object down when it goes under the board only lying (``topple_plan``);
+    then, if as it lies now it fits under the board but is too wide for the hand (a book lying
+    flat) and it lies on the floor the region has, push it in along that floor
+    (``push.PushExpert``, up to the expert's step budget).  Returns whether it pushed."""
+    plan = topple_plan(expert.env, expert.obj, expert.obj_corners(), region)
+    if plan is not None and plan.push is not None and plan.reach is not None and plan.reach < plan.height / 4:
+        # laid flat, it must then be pushed from its far end: make room there first
+        shift = room_to_lie_flat(expert.env, expert.obj, expert.obj_corners(), plan)
+        if shift and (yield from expert.grasp()):  # (no shift makes room: laid down where it is)
+            yield from set_down_shifted(expert, -plan.direction * shift)
+            plan = topple_plan(expert.env, expert.obj, expert.obj_corners(), region)
+    if plan is not None:
+        yield from tip_over(expert, plan)
+    corners = expert.obj_corners()
+    lo, hi = aabb(corners)
+    _, widths = footprint_widths(corners, 90)
+    if float(widths.min()) <= GRASPABLE_WIDTH or slide_bottom(region, float(hi[2] - lo[2])) is None or abs(float(lo[2]) - region.floor) > FLOOR_TOLERANCE:
+        return False
+    pusher = PushExpert(expert.env, expert.pred, expert.ctx, goal_check=expert.goal_check,
+                        max_steps=max(1, expert.max_steps - expert.n_steps))
+    while not pusher.finished:
+        yield pusher.act()
+    return True
 
 
 def hand_reach(region: RoofedRegion, u: np.ndarray, opening: float, grip_z: float) -> float:

@@ -15,7 +15,7 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from pipeline.sim.experts.geometry import current_yaw, top_down_rotation
+from pipeline.sim.experts.geometry import current_yaw, nearest_equivalent_yaw, top_down_rotation, yaw_of_finger_axis
 from pipeline.sim.experts.goals import TargetInfo
 from pipeline.sim.experts.primitives import GRIPPER_CLOSE, ExpertContext, Pose, hold, move_to, set_gripper
 from pipeline.sim.experts.scene import body_pos, site_pos, surface_height
@@ -57,6 +57,12 @@ class TipPlan:
     #: height on a long push, the hand rides up the tilting face and presses it back down
     at: float = PUSH_AT
     rise: float = 0.0
+    #: the object's extent (m) from its centre back to its trailing face (None: its axis-aligned
+    #: bounds' along ``direction``, which overstate it for a thin object turned on the table)
+    reach: float | None = None
+    #: turn the finger axis across ``direction`` first (the palm's long side out of the way of
+    #: what stands beyond the object); otherwise the hand keeps its yaw
+    across: bool = False
 
 
 def tip_plan(expert: Placer) -> TipPlan | None:
@@ -94,12 +100,15 @@ def tip_over(expert: Placer, plan: TipPlan) -> Iterator[np.ndarray]:
     lo, hi = expert.obj_bounds()
     mid = (lo + hi) / 2
     d = plan.direction
-    behind = float(np.abs((hi - lo)[:2]) @ np.abs(d[:2])) / 2 + START_BEHIND
+    behind = (float(np.abs((hi - lo)[:2]) @ np.abs(d[:2])) / 2 if plan.reach is None else plan.reach) + START_BEHIND
     push_z = lo[2] + plan.at * plan.height
     st = ctx.state()
     # the closed fingertips push as a 2 cm block at any yaw: the hand keeps its own (a turn of
     # the wrist on the way threw the hand off its path)
-    rot = top_down_rotation(current_yaw(st.ee_rot))
+    yaw = current_yaw(st.ee_rot)
+    if plan.across:
+        yaw = nearest_equivalent_yaw(yaw_of_finger_axis(np.array([-d[1], d[0], 0.0])), yaw)
+    rot = top_down_rotation(yaw)
     start = np.array([*(mid[:2] - d[:2] * behind), push_z])
     yield from set_gripper(ctx, close=True, n=3, settle=3)
     above = Pose(np.array([st.ee_pos[0], st.ee_pos[1], max(st.ee_pos[2], hi[2] + 0.05)]), rot)
