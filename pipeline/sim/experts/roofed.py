@@ -20,10 +20,10 @@ from typing import Callable, Generator, Iterator, Protocol
 
 import numpy as np
 
-from pipeline.sim.experts.geometry import (PALM_HALF_U, PALM_HALF_V, PALM_Z_HI, aabb, box_overlap, finger_axis,
+from pipeline.sim.experts.geometry import (MAX_GRIPPER_WIDTH, PALM_HALF_U, PALM_HALF_V, PALM_Z_HI, aabb, box_overlap, finger_axis,
                                            footprint_widths, nearest_equivalent_yaw, rotz, width_along, yaw_of_finger_axis)
 from pipeline.sim.experts.goals import GoalPredicate, TargetInfo
-from pipeline.sim.experts.grasp import GRASPABLE_WIDTH, GraspPlan
+from pipeline.sim.experts.grasp import GRASPABLE_WIDTH, GraspPlan, pinched_extent
 from pipeline.sim.experts.primitives import GRIPPER_CLOSE, GRIPPER_OPEN, ExpertContext, Pose, hold, move_to, retreat, set_gripper
 from pipeline.sim.experts.scene import (body_pos, collision_geoms, geom_corners, obstacle_corners, robot_base, site_pos,
                                         site_rot, surface_height)
@@ -89,6 +89,8 @@ class SidePlacer(Protocol):
     _obj_geom_set: set[int]
 
     def grasp(self) -> Generator[np.ndarray, None, bool]: ...
+
+    def plan_grasp(self) -> GraspPlan: ...
 
     def obj_bounds(self) -> tuple[np.ndarray, np.ndarray]: ...
 
@@ -236,9 +238,9 @@ def set_down_shifted(expert: "SidePlacer", offset: np.ndarray) -> Iterator[np.nd
 
 
 def lay_down_for_side_insertion(expert: "SidePlacer", region: RoofedRegion) -> Generator[np.ndarray, None, bool]:
-    """Lay the held-to-be object down when it goes under the board only lying (``topple_plan``);
-    then, if as it lies now it fits under the board but is too wide for the hand (a book lying
-    flat) and it lies on the floor the region has, push it in along that floor
+    """Lay the object down when it goes under the board only lying (``topple_plan``); then, if as
+    it lies now it fits under the board, lies on the floor the region has and no top-down grasp
+    fits it (a book lying flat, wider than the open hand), push it in along that floor
     (``push.PushExpert``, up to the expert's step budget).  Returns whether it pushed."""
     plan = topple_plan(expert.env, expert.obj, expert.obj_corners(), region)
     if plan is not None and plan.push is not None and plan.reach is not None and plan.reach < plan.height / 4:
@@ -249,11 +251,13 @@ def lay_down_for_side_insertion(expert: "SidePlacer", region: RoofedRegion) -> G
             plan = topple_plan(expert.env, expert.obj, expert.obj_corners(), region)
     if plan is not None:
         yield from tip_over(expert, plan)
-    corners = expert.obj_corners()
-    lo, hi = aabb(corners)
-    _, widths = footprint_widths(corners, 90)
-    if float(widths.min()) <= GRASPABLE_WIDTH or slide_bottom(region, float(hi[2] - lo[2])) is None or abs(float(lo[2]) - region.floor) > FLOOR_TOLERANCE:
+    lo, hi = expert.obj_bounds()
+    if slide_bottom(region, float(hi[2] - lo[2])) is None or abs(float(lo[2]) - region.floor) > FLOOR_TOLERANCE:
         return False
+    grasp = expert.plan_grasp()
+    pinched_lo, pinched_hi, _ = pinched_extent(expert.obj_corners(), grasp.pos, np.array([-math.sin(grasp.yaw), math.cos(grasp.yaw), 0.0]))
+    if pinched_lo <= pinched_hi and pinched_hi - pinched_lo < MAX_GRIPPER_WIDTH - 0.004:
+        return False  # the hand closes around it as it lies (a pan by its handle): carried in, not pushed
     pusher = PushExpert(expert.env, expert.pred, expert.ctx, goal_check=expert.goal_check,
                         max_steps=max(1, expert.max_steps - expert.n_steps))
     while not pusher.finished:
