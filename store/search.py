@@ -199,16 +199,18 @@ def _squared_distance_error(width: int, norms, norms_sq, q_sq: float):
     return 4.0 * gamma * norms * math.sqrt(q_sq) + 1e-12 * (norms_sq + q_sq)
 
 
-def l2_distance_bounds(vectors: np.ndarray, norms: np.ndarray, query: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+def l2_distance_bounds(vectors: np.ndarray, norms: np.ndarray, query: np.ndarray,
+                       norms_sq: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Certified (lower, upper) bounds on the L2 distance of each row of ``vectors`` (float32) to
     ``query``, from one float32 matrix-vector product: d^2 = |x|^2 + |q|^2 - 2 x.q, widened by
-    ``_squared_distance_error``, so the exact distance always lies inside.
+    ``_squared_distance_error``, so the exact distance always lies inside.  ``norms_sq`` (the
+    squares of ``norms``, as a ``RetrievalMatrix`` holds them) saves squaring them per query.
     """
     q = np.asarray(query, dtype=np.float32)
     dots = (vectors @ q).astype(np.float64)
     q64 = q.astype(np.float64)
     q_sq = float(q64 @ q64)
-    norms_sq = norms * norms
+    norms_sq = norms * norms if norms_sq is None else norms_sq
     d_sq = norms_sq + q_sq - 2.0 * dots
     err = _squared_distance_error(vectors.shape[1], norms, norms_sq, q_sq)
     return np.sqrt(np.maximum(d_sq - err, 0.0)), np.sqrt(np.maximum(d_sq + err, 0.0))
@@ -299,10 +301,11 @@ def screened_top_k(
     lo = np.zeros(len(matrix))
     hi = np.zeros(len(matrix))
     with _one_blas_thread():
-        for alpha, vectors, norms, query in ((alpha_v, matrix.scene_keys, matrix.scene_norms, scene_q),
-                                             (alpha_l, matrix.lang_embs, matrix.lang_norms, lang_q)):
+        for alpha, vectors, norms, norms_sq, query in (
+                (alpha_v, matrix.scene_keys, matrix.scene_norms, matrix.scene_norms_sq, scene_q),
+                (alpha_l, matrix.lang_embs, matrix.lang_norms, matrix.lang_norms_sq, lang_q)):
             if alpha > 0:
-                d_lo, d_hi = l2_distance_bounds(vectors, norms, query)
+                d_lo, d_hi = l2_distance_bounds(vectors, norms, query, norms_sq)
                 lo += float(alpha) * d_lo
                 hi += float(alpha) * d_hi
     kth_upper = np.partition(hi, k - 1)[k - 1]

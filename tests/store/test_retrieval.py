@@ -88,9 +88,13 @@ def test_metrics():
 
 
 def _bounds_hold(x: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    lo, hi = l2_distance_bounds(x, np.sqrt((x.astype(np.float64) ** 2).sum(1)), q)
+    norms = np.sqrt((x.astype(np.float64) ** 2).sum(1))
+    lo, hi = l2_distance_bounds(x, norms, q)
     exact = l2_distances(x, q)
     assert (lo <= exact).all() and (exact <= hi).all()
+    # the squares passed in (as a RetrievalMatrix holds them) give the same bounds
+    lo_sq, hi_sq = l2_distance_bounds(x, norms, q, norms * norms)
+    assert np.array_equal(lo, lo_sq) and np.array_equal(hi, hi_sq)
     return lo, hi, exact
 
 
