@@ -28,6 +28,7 @@ from pipeline.sim.experts.geometry import (
 )
 from pipeline.sim.experts.goals import GoalPredicate, achievement_order, goal_of, parse_goal
 from pipeline.sim.experts.grasp import GraspPlan, HeldBy, overhead_escape, pinched_extent
+from pipeline.sim.experts.lean import lean_plan, wedge_angle
 from pipeline.sim.experts.pick_place import PickPlaceExpert
 from pipeline.sim.experts import primitives
 from pipeline.sim.experts.primitives import ExpertContext, Pose, RestingOn, pose_action
@@ -591,6 +592,44 @@ def test_a_book_for_the_bottom_layer_is_laid_flat_and_pushed_in():
     before).  Laid flat across its thickness out of the open side, too wide to grasp lying, it
     is pushed in along the table with its bottom face (its origin) leading."""
     expert, success, _ = _run("libero_90", "STUDY_SCENE4_pick_up_the_book_on_the_right_and_place_it_under_the_cabinet_shelf", 0)
+    assert expert.succeeded and success
+
+
+def test_the_wedge_angle_puts_the_heel_on_the_tall_wall_and_the_face_on_the_low_walls_edge():
+    """libero_90 77's back compartment: 6.03 cm between the back wall and the divider, the divider
+    8.48 cm above the floor, the black book 2.87 cm thick: wedged at ~21.6 degrees, toe on the
+    floor, heel on the back wall and face on the divider's edge (the pose the earlier trace set
+    by hand at 20.3 degrees stayed)."""
+    a = wedge_angle(0.0603, 0.0848, 0.0287)
+    assert a is not None and math.degrees(a) == pytest.approx(21.6, abs=0.2)
+    assert 0.0848 * math.tan(a) + 0.0287 * math.cos(a) == pytest.approx(0.0603, abs=1e-9)
+    assert wedge_angle(0.02, 0.0848, 0.0287) is None  # narrower than the book: it cannot lean
+    assert wedge_angle(0.5, 0.0848, 0.0287) is None  # too far to reach the low wall
+
+
+@pytest.mark.sim
+def test_a_book_is_leaned_only_where_standing_it_would_not_be_inside():
+    """The caddy's back compartment (libero_90 77) accepts a book leaning on the divider, not one
+    standing on its floor; its right compartment (75) accepts a standing one: no lean there."""
+    for task, leans in (("STUDY_SCENE2_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy", True),
+                        ("STUDY_SCENE2_pick_up_the_book_and_place_it_in_the_right_compartment_of_the_caddy", False)):
+        with LiberoEnv("libero_90", task, cameras=False) as env:
+            env.reset(0)
+            probe = PickPlaceExpert(env, goal_of(env)[0], ExpertContext.create(env, np.random.default_rng(0), DemoConfig()),
+                                    goal_check=lambda: False)
+            plan = lean_plan(probe)
+            assert (plan is not None) == leans
+            if leans:
+                assert math.degrees(plan.angle) == pytest.approx(21.6, abs=1.5) and abs(plan.direction[0]) == 1.0
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_book_is_leaned_on_the_divider_of_the_caddys_back_compartment():
+    """libero_90 77 (= libero_different_scenes 17): standing on the compartment's floor, the
+    book's origin is under LIBERO's accepted box (0/10, then 2/10 by lucky perches).  Tilted in
+    the hand and let go just short of the wedged pose, it leans on the divider and stays."""
+    expert, success, _ = _run("libero_90", "STUDY_SCENE2_pick_up_the_book_and_place_it_in_the_back_compartment_of_the_caddy", 0)
     assert expert.succeeded and success
 
 

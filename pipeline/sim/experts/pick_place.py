@@ -36,6 +36,7 @@ from pipeline.sim.experts.primitives import (
     retreat,
     set_gripper,
 )
+from pipeline.sim.experts.lean import lean_place, lean_plan
 from pipeline.sim.experts.registry import register_expert
 from pipeline.sim.experts.roofed import (RoofedRegion, grip_for_side_insertion, insert_from_side, lay_down_for_side_insertion,
                                          roofed_region)
@@ -308,6 +309,9 @@ class PickPlaceExpert(ScriptedExpert):
         roofed = self.roofed_target()
         if roofed is not None:
             yield from insert_from_side(self, roofed)
+            return
+        if (lean := lean_plan(self)) is not None:  # standing on the floor it would not be inside
+            yield from lean_place(self, lean)
             return
         lo, hi = self.obj_bounds()
         fit = abs(self.fit_yaw_change()) > 1e-6  # a narrow region the object must be turned into
