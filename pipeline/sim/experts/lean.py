@@ -35,7 +35,7 @@ LEDGE_ABOVE_FLOOR, LEDGE_BELOW_TOP = 0.03, 0.02
 #: Where the object is let go: its toe this far (m) above the floor and toward the low wall from
 #: the wedged pose's, and its tilt this much (rad) shallower, so that it falls onto the low wall's
 #: edge (steeper, its face would be inside that wall).
-RELEASE_ABOVE, RELEASE_TOWARD, RELEASE_SHALLOWER = 0.004, 0.002, math.radians(3.0)
+RELEASE_ABOVE, RELEASE_TOWARD, RELEASE_SHALLOWER = 0.004, 0.004, math.radians(3.0)
 
 
 @dataclass(frozen=True)
@@ -157,8 +157,10 @@ def lean_place(expert: Leaner, plan: LeanPlan) -> Iterator[np.ndarray]:
     carry = max(expert.clear_height(st.ee_pos[:2], grip[:2], 0.1) + 0.05 + float(st.ee_pos[2] - lo[2]), float(st.ee_pos[2]))
     yield from move_to(ctx, Pose(np.array([st.ee_pos[0], st.ee_pos[1], carry]), st.ee_rot), GRIPPER_CLOSE, tol=0.02, max_steps=40)
     yield from move_to(ctx, Pose(np.array([grip[0], grip[1], carry]), rot_turned), GRIPPER_CLOSE, tol=0.01, rot_tol=0.05, max_steps=90)
-    high = grip + np.array([0.0, 0.0, 0.06])
-    yield from move_to(ctx, Pose(high, rot), GRIPPER_CLOSE, tol=0.008, rot_tol=0.03, max_steps=60, max_speed=0.4)
+    # tilted above the walls, then straight down: tilting inside, its bottom swings into the tall
+    # wall and the book turns in the pinch (libero_different_scenes 17, init state 5)
+    yield from move_to(ctx, Pose(np.array([grip[0], grip[1], carry]), rot), GRIPPER_CLOSE, tol=0.008, rot_tol=0.03, max_steps=60, max_speed=0.4)
+    yield from move_to(ctx, Pose(grip + np.array([0.0, 0.0, 0.03]), rot), GRIPPER_CLOSE, tol=0.006, rot_tol=0.03, max_steps=60, max_speed=0.4)
     yield from move_to(ctx, Pose(grip, rot), GRIPPER_CLOSE, tol=0.003, rot_tol=0.03, max_steps=60, max_speed=0.2)
     yield from hold(ctx, 3, Pose(grip, rot))
     yield from set_gripper(ctx, close=False, n=4, target=Pose(grip, rot), settle=10)
