@@ -633,6 +633,16 @@ def test_a_book_is_leaned_on_the_divider_of_the_caddys_back_compartment():
     assert expert.succeeded and success
 
 
+@pytest.mark.slow
+@pytest.mark.sim
+def test_a_leaning_book_is_let_go_only_once_it_touches_the_low_wall():
+    """libero_different_scenes 17, init state 21 with the benchmark's seed: held at the release
+    pose the book was 1-2 mm short of the divider's edge, and let go there it righted itself on
+    its toe (01325d2).  Moved toward the divider until it touches, it stays leaning."""
+    expert, success, _ = _run("libero_different_scenes", 17, 21, seed=[0, 17, 21])
+    assert expert.succeeded and success
+
+
 @pytest.mark.sim
 def test_open_regions_have_no_roof():
     """A basket's region has nothing over it: the usual top-down place."""

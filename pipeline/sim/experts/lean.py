@@ -22,7 +22,7 @@ import numpy as np
 from pipeline.sim.experts.geometry import footprint_widths, rotation_about_axis, rotz, width_along
 from pipeline.sim.experts.goals import TargetInfo
 from pipeline.sim.experts.primitives import GRIPPER_CLOSE, ExpertContext, Pose, hold, move_to, set_gripper
-from pipeline.sim.experts.scene import body_pos, collision_geoms, geom_corners, site_pos, surface_height
+from pipeline.sim.experts.scene import body_pos, collision_geoms, geom_corners, in_contact, site_pos, surface_height
 
 #: Margin (m) inside the accepted box that the leaning origin must keep (LIBERO's 1 cm lowering
 #: of the box's bottom is counted).
@@ -36,6 +36,9 @@ LEDGE_ABOVE_FLOOR, LEDGE_BELOW_TOP = 0.03, 0.02
 #: the wedged pose's, and its tilt this much (rad) shallower, so that it falls onto the low wall's
 #: edge (steeper, its face would be inside that wall).
 RELEASE_ABOVE, RELEASE_TOWARD, RELEASE_SHALLOWER = 0.004, 0.004, math.radians(3.0)
+#: From there the hand moves toward the low wall in steps this long (m), at most this many, until the
+#: object touches it: let go a millimetre or two short of the edge, a book rights itself on its toe.
+SEEK_STEP, SEEK_STEPS = 0.002, 6
 
 
 @dataclass(frozen=True)
@@ -44,6 +47,7 @@ class LeanPlan:
     angle: float  #: the wedged tilt (rad) from upright, its top toward ``direction``
     toe: np.ndarray  #: (3,) where the object's bottom edge on the low wall's side rests, wedged
     floor: float  #: the region's floor height (m)
+    low_wall: int  #: the collision geom id of the low wall the object leans on
 
 
 class Leaner(Protocol):
@@ -100,10 +104,11 @@ def lean_plan(expert: Leaner) -> LeanPlan | None:
     thickness = float(widths.min())
     axis = int(np.argmin(half[:2]))  # its thinnest direction is turned onto the region's narrow axis
     other = 1 - axis
-    pieces = geom_corners(expert.env, collision_geoms(expert.env, expert.target.body))
+    geoms = collision_geoms(expert.env, expert.target.body)
+    pieces = geom_corners(expert.env, geoms)
     p_lo, p_hi = pieces.min(axis=1), pieces.max(axis=1)
     span = np.clip(np.minimum(p_hi[:, other], centre[other] + half[other]) - np.maximum(p_lo[:, other], centre[other] - half[other]), 0, None)
-    walls: dict[float, tuple[float, float]] = {}  # side -> (face coordinate, top)
+    walls: dict[float, tuple[float, float, int]] = {}  # side -> (face coordinate, top, geom id)
     for side in (-1.0, 1.0):
         face = float(centre[axis] + side * half[axis])
         near = side * p_lo[:, axis] if side > 0 else -p_hi[:, axis]  # the pieces' faces toward the region
@@ -111,7 +116,7 @@ def lean_plan(expert: Leaner) -> LeanPlan | None:
         standing = beyond & (span > WALL_SPAN * 2 * half[other]) & (p_hi[:, 2] > floor + LEDGE_ABOVE_FLOOR)
         if standing.any():
             k = int(np.flatnonzero(standing)[np.argmin(near[standing])])
-            walls[side] = (float(p_lo[k, axis] if side > 0 else p_hi[k, axis]), float(p_hi[k, 2]))
+            walls[side] = (float(p_lo[k, axis] if side > 0 else p_hi[k, axis]), float(p_hi[k, 2]), int(geoms[k]))
     if len(walls) < 2:
         return None
     low_side = min(walls, key=lambda sd: walls[sd][1])
@@ -130,13 +135,14 @@ def lean_plan(expert: Leaner) -> LeanPlan | None:
     toe = np.array(centre, dtype=np.float64)
     toe[axis] = walls[low_side][0] - low_side * ledge * math.tan(angle)
     toe[2] = floor
-    return LeanPlan(direction, angle, toe, float(floor))
+    return LeanPlan(direction, angle, toe, float(floor), walls[low_side][2])
 
 
 def lean_place(expert: Leaner, plan: LeanPlan) -> Iterator[np.ndarray]:
     """Turn the held object's thinnest direction onto the plan's, carry it above the region, tilt
     it (the hand pitches with it) and lower it until its toe is just above the wedged pose's, a
-    little shallower; then open and rise."""
+    little shallower; move it toward the low wall until it touches it (``SEEK_STEPS`` at most);
+    then open and rise."""
     ctx = expert.ctx
     d = plan.direction
     st = ctx.state()
@@ -163,6 +169,13 @@ def lean_place(expert: Leaner, plan: LeanPlan) -> Iterator[np.ndarray]:
     yield from move_to(ctx, Pose(grip + np.array([0.0, 0.0, 0.03]), rot), GRIPPER_CLOSE, tol=0.006, rot_tol=0.03, max_steps=60, max_speed=0.4)
     yield from move_to(ctx, Pose(grip, rot), GRIPPER_CLOSE, tol=0.003, rot_tol=0.03, max_steps=60, max_speed=0.2)
     yield from hold(ctx, 3, Pose(grip, rot))
+    # let go free of the low wall, the book fell on its toe and righted itself (libero_different_scenes
+    # 17, init states 4, 15, 21, 35 and 46: held 1-2 mm short of the divider's edge)
+    for _ in range(SEEK_STEPS):
+        if in_contact(expert.env, expert._obj_geom_set, {plan.low_wall}):
+            break
+        grip = grip + d * SEEK_STEP
+        yield from move_to(ctx, Pose(grip, rot), GRIPPER_CLOSE, tol=0.002, rot_tol=0.03, max_steps=5, max_speed=0.2)
     yield from set_gripper(ctx, close=False, n=4, target=Pose(grip, rot), settle=10)
     st = ctx.state()
     yield from move_to(ctx, Pose(st.ee_pos + np.array([0.0, 0.0, 0.08]), st.ee_rot), tol=0.015, max_steps=25)
