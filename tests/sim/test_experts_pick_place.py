@@ -156,6 +156,14 @@ def test_post_ready_waits_out_a_one_step_contact_flicker(monkeypatch):
             expert.n_steps = step
             answers.append(expert.post_ready())
         assert answers == [False, False, False, False]
+        # two unheld checks with steps between them (the goal broke, then held again) are two
+        # separate flickers, not two steps in a row
+        held = iter([False, False, False])
+        answers = []
+        for step in (20, 30, 31):
+            expert.n_steps = step
+            answers.append(expert.post_ready())
+        assert answers == [False, False, True]
         expert.lowered = True
         assert expert.post_ready()
 
@@ -482,7 +490,7 @@ def _shelf_layer() -> RoofedRegion:
 def test_a_standing_object_slides_under_a_board_only_with_room_above_it():
     layer = _shelf_layer()
     assert slide_bottom(layer, 0.05) == pytest.approx(layer.floor + 0.015)  # a pan: 1.5 cm above the floor
-    # the 12.2 cm book (1.35 cm of room): held as high as 4 mm under the board allows
+    # the 12.2 cm book (1.25 cm of room): held as high as 4 mm under the board allows
     assert slide_bottom(layer, 0.1222) == pytest.approx(layer.roof - 0.004 - 0.1222)
     assert slide_bottom(layer, 0.1344) is None  # the 13.4 cm book: 0.3 mm of room
 
@@ -577,7 +585,7 @@ def test_a_book_goes_onto_a_shelf_layer_held_near_its_end_with_the_palm_over_the
 @pytest.mark.slow
 @pytest.mark.sim
 def test_a_book_too_tall_for_a_shelf_layer_is_laid_on_its_edge_first():
-    """libero_90 86: the black book stands 13.4 cm tall, 0.4 mm short of its layer; on its edge it
+    """libero_90 86: the black book stands 13.4 cm tall, 0.3 mm short of its layer; on its edge it
     is 11 cm (0 of 10 before).  Pushed near its top along its length, it falls onto its edge, is
     grasped at the end away from its origin and slid in like the shorter book."""
     expert, success, _ = _run("libero_90", "STUDY_SCENE4_pick_up_the_book_in_the_middle_and_place_it_on_the_cabinet_shelf", 0)
@@ -602,7 +610,12 @@ def test_the_wedge_angle_puts_the_heel_on_the_tall_wall_and_the_face_on_the_low_
     by hand at 20.3 degrees stayed)."""
     a = wedge_angle(0.0603, 0.0848, 0.0287)
     assert a is not None and math.degrees(a) == pytest.approx(21.6, abs=0.2)
-    assert 0.0848 * math.tan(a) + 0.0287 * math.cos(a) == pytest.approx(0.0603, abs=1e-9)
+    # the box tilted by a about its toe (rotation matrix, toe at the origin): its heel corner is on
+    # the tall wall and its +x face crosses the low wall's top edge, gap further on
+    rot = np.array([[math.cos(a), math.sin(a)], [-math.sin(a), math.cos(a)]])  # (x, z): top toward +x
+    heel, up = rot @ np.array([-0.0287, 0.0]), rot @ np.array([0.0, 1.0])
+    face_at_ledge = up * (0.0848 / up[1])
+    assert face_at_ledge[0] - heel[0] == pytest.approx(0.0603, abs=1e-6) and heel[1] > 0
     assert wedge_angle(0.02, 0.0848, 0.0287) is None  # narrower than the book: it cannot lean
     assert wedge_angle(0.5, 0.0848, 0.0287) is None  # too far to reach the low wall
 

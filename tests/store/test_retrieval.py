@@ -92,9 +92,10 @@ def _bounds_hold(x: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray, 
     lo, hi = l2_distance_bounds(x, norms, q)
     exact = l2_distances(x, q)
     assert (lo <= exact).all() and (exact <= hi).all()
-    # the squares passed in (as a RetrievalMatrix holds them) give the same bounds
-    lo_sq, hi_sq = l2_distance_bounds(x, norms, q, norms * norms)
-    assert np.array_equal(lo, lo_sq) and np.array_equal(hi, hi_sq)
+    # a RetrievalMatrix's own norms and squares (what screened_top_k passes) certify the same
+    matrix = RetrievalMatrix.build([str(i) for i in range(len(x))], x, np.zeros((len(x), 1), np.float32))
+    lo_m, hi_m = l2_distance_bounds(matrix.scene_keys, matrix.scene_norms, q, matrix.scene_norms_sq)
+    assert (lo_m <= exact).all() and (exact <= hi_m).all()
     return lo, hi, exact
 
 

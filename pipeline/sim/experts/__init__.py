@@ -15,7 +15,8 @@ Modules: ``goals`` (the BDDL goal as data), ``geometry`` (pure rotation / hand m
 (privileged sim reads), ``articulation`` (fixture joints), ``primitives`` (skills and the
 ``ScriptedExpert`` base), ``registry``; the experts ``pick_place`` (with ``grasp`` planning,
 ``roofed`` for regions under a board, ``aside`` for putting an object out of a fixture's way,
-``tip`` for laying down an object too tall for its region),
+``tip`` for laying down an object too tall for its region, ``lean`` for leaning a thin object
+on a region's low wall),
 ``drawer``, ``hinge`` and ``push``.
 """
 

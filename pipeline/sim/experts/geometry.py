@@ -30,6 +30,7 @@ Point sets (``corners``: (G, 8, 3) geom bounding-box corners, see ``scene.geom_c
                                                 geoms with an oriented box (collision scoring)
     ``width_along(corners, direction) -> float`` horizontal extent along a direction
     ``footprint_widths(corners, n_angles)``     extents along evenly spread directions
+    ``thinnest_direction(corners, n_angles)``   the thinnest of those: angle, unit vector, extent
 """
 
 from __future__ import annotations
@@ -278,3 +279,11 @@ def footprint_widths(corners: np.ndarray, n_angles: int) -> tuple[np.ndarray, np
     angles = np.linspace(0, math.pi, n_angles, endpoint=False)
     widths = np.array([width_along(corners, np.array([math.cos(a), math.sin(a), 0.0])) for a in angles])
     return angles, widths
+
+
+def thinnest_direction(corners: np.ndarray, n_angles: int) -> tuple[float, np.ndarray, float]:
+    """The horizontal direction, among ``n_angles`` evenly spread over [0, pi), along which
+    ``corners`` are thinnest: its angle, its unit vector, and their extent along it."""
+    angles, widths = footprint_widths(corners, n_angles)
+    k = int(np.argmin(widths))
+    return float(angles[k]), np.array([math.cos(angles[k]), math.sin(angles[k]), 0.0]), float(widths[k])

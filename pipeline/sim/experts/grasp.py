@@ -63,7 +63,8 @@ class GraspPlan:
     depth: float = 0.0  #: solid grasps: grip point below the object's top
     cost: float = 0.0  #: planning cost (collision overlap * 1e5 + preferences)
     about_origin: bool = False  #: rim planned around the body origin (a handle skews the bounds)
-    #: placed on the object to the millimetre (near an end, ``roofed``): no waypoint jitter
+    #: placed on the object to the millimetre (near an end, ``roofed``): no waypoint jitter, and
+    #: ``insert_from_side`` slides it in high and sets it down before opening
     steady: bool = False
 
 

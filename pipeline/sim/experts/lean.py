@@ -1,14 +1,13 @@
 """Leaning a thin object on a low wall of its ``In`` region (a book in a caddy's compartment).
 
 LIBERO's ``In`` test reads the object's body origin as a point and lowers the region's bottom by
-1 cm.  A book's origin is 2 mm under its bottom face, and in libero_90 77's back compartment the
-accepted box starts 1 mm above the compartment's floor: a book standing there is never inside.
-Tilted across its thickness its bottom face's centre rises.  Between a low wall (the divider,
-8.5 cm) and a tall one (the back wall) 6 cm apart, a book 2.9 cm thick that leans on the low
-wall's top edge, its toe on the floor and its heel against the tall wall, is wedged at one angle
-(``wedge_angle``), whatever the exact pose it was let go in.  ``lean_plan`` finds that pose when
-the object standing would not be inside and leaning it would; ``lean_place`` carries the object
-there tilted with the hand (the top pinch holds a book pitched 30 degrees: measured) and opens.
+1 cm.  Where the region's accepted box starts above the origin of the object standing on the
+floor (a book's origin lies just under its bottom face), tilting it across its thickness raises
+that origin.  Between a low wall and a tall one, an object that leans on the low wall's top edge,
+its toe on the floor and its heel against the tall wall, is wedged at one angle (``wedge_angle``).
+``lean_plan`` finds that pose when the object standing would not be inside and leaning it would;
+``lean_place`` carries the object there tilted with the hand, brings it against the low wall
+and lets go.  Measurements: docs/experts.md ("A book leaned on the low wall").
 """
 
 from __future__ import annotations
@@ -19,14 +18,17 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from pipeline.sim.experts.geometry import footprint_widths, rotation_about_axis, rotz, width_along
+from pipeline.sim.experts.geometry import rotation_about_axis, rotz, thinnest_direction, width_along
 from pipeline.sim.experts.goals import TargetInfo
 from pipeline.sim.experts.primitives import GRIPPER_CLOSE, ExpertContext, Pose, hold, move_to, set_gripper
 from pipeline.sim.experts.scene import body_pos, collision_geoms, geom_corners, in_contact, site_pos, surface_height
 
-#: Margin (m) inside the accepted box that the leaning origin must keep (LIBERO's 1 cm lowering
-#: of the box's bottom is counted).
+#: How far (m) LIBERO's ``In`` test lowers a region's bottom (``SiteObject.in_box``).
+IN_BOX_LOWERING = 0.01
+#: Margin (m) inside the accepted box that the leaning origin must keep.
 ORIGIN_MARGIN = 0.001
+#: The widest tilt (rad) ``wedge_angle`` considers, and its bisection's iterations.
+MAX_WEDGE_ANGLE, WEDGE_BISECTIONS = math.radians(60.0), 60
 #: A wall counts when its face is this close (m) to the region's face, and it spans this much of
 #: the region's other side.
 WALL_GAP, WALL_SPAN = 0.015, 0.5
@@ -72,12 +74,12 @@ class Leaner(Protocol):
 def wedge_angle(gap: float, ledge: float, thickness: float) -> float | None:
     """The tilt (rad) at which a box ``thickness`` thick, its toe on the floor and its heel against
     a wall, leans on the top edge of a wall ``ledge`` high standing ``gap`` from it:
-    ``gap = ledge * tan(a) + thickness * cos(a)``.  None when no tilt below 60 degrees fits."""
+    ``gap = ledge * tan(a) + thickness * cos(a)``.  None when no tilt below ``MAX_WEDGE_ANGLE`` fits."""
     f = lambda a: ledge * math.tan(a) + thickness * math.cos(a) - gap  # noqa: E731
-    lo, hi = 0.0, math.radians(60.0)
+    lo, hi = 0.0, MAX_WEDGE_ANGLE
     if f(lo) >= 0 or f(hi) <= 0:
         return None
-    for _ in range(60):
+    for _ in range(WEDGE_BISECTIONS):
         mid = (lo + hi) / 2
         lo, hi = (mid, hi) if f(mid) < 0 else (lo, mid)
     return (lo + hi) / 2
@@ -92,7 +94,7 @@ def lean_plan(expert: Leaner) -> LeanPlan | None:
     if half is None or expert.target is None or expert.target.body is None:
         return None
     centre = site_pos(expert.env, expert.target.name)
-    bottom, top = float(centre[2] - half[2] - 0.01), float(centre[2] + half[2])
+    bottom, top = float(centre[2] - half[2] - IN_BOX_LOWERING), float(centre[2] + half[2])
     lo, hi = expert.obj_bounds()
     height = expert.rest_height if expert.rest_height is not None else float(hi[2] - lo[2])
     below = float(body_pos(expert.env, expert.obj)[2] - lo[2])  # the origin above its bottom (< 0 for a book)
@@ -100,8 +102,7 @@ def lean_plan(expert: Leaner) -> LeanPlan | None:
     if floor is None or floor + below > bottom + ORIGIN_MARGIN:
         return None  # standing on the floor it would be inside (or nothing to stand on)
     corners = expert.obj_corners()
-    angles, widths = footprint_widths(corners, 90)
-    thickness = float(widths.min())
+    _, _, thickness = thinnest_direction(corners, 90)
     axis = int(np.argmin(half[:2]))  # its thinnest direction is turned onto the region's narrow axis
     other = 1 - axis
     geoms = collision_geoms(expert.env, expert.target.body)
@@ -147,8 +148,7 @@ def lean_place(expert: Leaner, plan: LeanPlan) -> Iterator[np.ndarray]:
     d = plan.direction
     st = ctx.state()
     corners = expert.obj_corners()
-    angles, widths = footprint_widths(corners, 90)
-    a = float(angles[int(np.argmin(widths))])
+    a, _, _ = thinnest_direction(corners, 90)
     turn = math.remainder(math.atan2(d[1], d[0]) - a, math.pi)
     rot_turned = rotz(turn) @ st.ee_rot
     lo, hi = expert.obj_bounds()
@@ -164,13 +164,13 @@ def lean_place(expert: Leaner, plan: LeanPlan) -> Iterator[np.ndarray]:
     yield from move_to(ctx, Pose(np.array([st.ee_pos[0], st.ee_pos[1], carry]), st.ee_rot), GRIPPER_CLOSE, tol=0.02, max_steps=40)
     yield from move_to(ctx, Pose(np.array([grip[0], grip[1], carry]), rot_turned), GRIPPER_CLOSE, tol=0.01, rot_tol=0.05, max_steps=90)
     # tilted above the walls, then straight down: tilting inside, its bottom swings into the tall
-    # wall and the book turns in the pinch (libero_different_scenes 17, init state 5)
+    # wall and the object turns in the pinch
     yield from move_to(ctx, Pose(np.array([grip[0], grip[1], carry]), rot), GRIPPER_CLOSE, tol=0.008, rot_tol=0.03, max_steps=60, max_speed=0.4)
     yield from move_to(ctx, Pose(grip + np.array([0.0, 0.0, 0.03]), rot), GRIPPER_CLOSE, tol=0.006, rot_tol=0.03, max_steps=60, max_speed=0.4)
     yield from move_to(ctx, Pose(grip, rot), GRIPPER_CLOSE, tol=0.003, rot_tol=0.03, max_steps=60, max_speed=0.2)
     yield from hold(ctx, 3, Pose(grip, rot))
-    # let go free of the low wall, the book fell on its toe and righted itself (libero_different_scenes
-    # 17, init states 4, 15, 21, 35 and 46: held 1-2 mm short of the divider's edge)
+    # let go a millimetre or two short of the low wall's edge, the object lands on its toe and
+    # rights itself
     for _ in range(SEEK_STEPS):
         if in_contact(expert.env, expert._obj_geom_set, {plan.low_wall}):
             break

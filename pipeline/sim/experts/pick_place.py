@@ -20,7 +20,8 @@ from typing import Iterator
 
 import numpy as np
 
-from pipeline.sim.experts.geometry import MAX_GRIPPER_WIDTH, aabb, current_yaw, finger_axis, footprint_widths, rotz, top_down_rotation, width_along
+from pipeline.sim.experts.geometry import (MAX_GRIPPER_WIDTH, aabb, current_yaw, finger_axis, footprint_widths, rotz, thinnest_direction,
+                                           top_down_rotation, width_along)
 from pipeline.sim.experts.goals import GoalPredicate, TargetInfo, describe_target
 from pipeline.sim.experts.grasp import FINGER_Z_LO, GraspPlan, HeldBy, overhead_escape, plan_grasp, track_grasp
 from pipeline.sim.experts.primitives import (
@@ -78,9 +79,9 @@ class PickPlaceExpert(ScriptedExpert):
         self._failed_yaws: list[float] = []
         #: those among them that a kept-off fixture blocked (``keep_off_geoms``): ruled out
         self._blocked_yaws: list[float] = []
-        #: the held object has been lowered to its release height; the step since which
-        #: ``post_ready`` has found it not held (None: held when last checked)
-        self.lowered, self._unheld_since = False, None
+        #: lowered to its release height; since which step ``post_ready`` found it not held in a
+        #: row (None: held when last checked), and the step it last checked
+        self.lowered, self._unheld_since, self._unheld_checked = False, None, -2
         #: the object's height when last grasped from rest (``insert_from_side``)
         self.rest_height: float | None = None
         #: collision geoms of a fixture that can overhang the object (an opened drawer, ``DrawerThenPlaceExpert``):
@@ -182,8 +183,7 @@ class PickPlaceExpert(ScriptedExpert):
         """Yaw (rad, resolution pi / ``n_angles``) that turns the held object's thinnest horizontal
         direction onto the narrow axis of a region of world half extent ``half`` (onto the nearer
         axis of a square one)."""
-        angles, widths = footprint_widths(self.obj_corners(), n_angles)
-        thin = float(angles[int(np.argmin(widths))])
+        thin, _, _ = thinnest_direction(self.obj_corners(), n_angles)
         if abs(half[0] - half[1]) < SQUARE_REGION_TOLERANCE:
             return math.remainder(-thin, math.pi / 2)
         narrow_axis = 0.0 if half[0] < half[1] else math.pi / 2
@@ -233,7 +233,7 @@ class PickPlaceExpert(ScriptedExpert):
         for _ in range(self.max_attempts):
             if not self.holding():
                 if (roofed := self.roofed_target()) is not None and (yield from lay_down_for_side_insertion(self, roofed)):
-                    continue  # too tall for the layer standing, and pushed in lying flat
+                    continue  # laid down for the layer (on its edge, or flat and pushed in)
                 grasped = yield from self.grasp()
                 if not grasped:
                     continue
@@ -306,6 +306,7 @@ class PickPlaceExpert(ScriptedExpert):
 
     def transport_and_place(self) -> Iterator[np.ndarray]:
         ctx = self.ctx
+        self.lowered = False  # a failed attempt's place must not count for this one
         roofed = self.roofed_target()
         if roofed is not None:
             yield from insert_from_side(self, roofed)
@@ -377,7 +378,6 @@ class PickPlaceExpert(ScriptedExpert):
                 z = max(z, ctx.state().ee_pos[2])
             return Pose(np.array([xy[0], xy[1], z]), rot_now())
 
-        self.lowered = False
         # out from under a kept-off fixture first (an opened drawer over the object): straight up hits it
         held_lo, held_hi = self.obj_bounds()
         st = ctx.state()
@@ -487,7 +487,9 @@ class PickPlaceExpert(ScriptedExpert):
         if self.lowered or self.holding():
             self._unheld_since = None
             return self.lowered
-        self._unheld_since = self.n_steps if self._unheld_since is None else self._unheld_since
+        if self._unheld_since is None or self.n_steps - self._unheld_checked > 1:
+            self._unheld_since = self.n_steps  # a new run: the last check was not the step before
+        self._unheld_checked = self.n_steps
         return self.n_steps - self._unheld_since >= UNHELD_CONFIRM_STEPS - 1
 
     def post_success_script(self) -> Iterator[np.ndarray]:

@@ -4,6 +4,8 @@
 ``insert_from_side`` is the pick-and-place expert's transport for such a region (the expert is
 passed in: ``SidePlacer`` lists what it uses), and ``grip_for_side_insertion`` moves a top-down
 grasp so that the hand can stay in front of the board while the object goes under it.
+``lay_down_for_side_insertion`` first lays down a standing object that fits the layer only on
+its edge (toppled by a push) or lying flat (pushed over, then pushed in along the floor).
 
 The hand must never pass under the board: a board is thin, so a palm carried above it may
 overhang it, but the fingers, which reach down to the object, stay in front of its edge
@@ -21,7 +23,7 @@ from typing import Callable, Generator, Iterator, Protocol
 import numpy as np
 
 from pipeline.sim.experts.geometry import (MAX_GRIPPER_WIDTH, PALM_HALF_U, PALM_HALF_V, PALM_Z_HI, aabb, box_overlap, finger_axis,
-                                           footprint_widths, nearest_equivalent_yaw, rotz, width_along, yaw_of_finger_axis)
+                                           nearest_equivalent_yaw, rotz, thinnest_direction, width_along, yaw_of_finger_axis)
 from pipeline.sim.experts.goals import GoalPredicate, TargetInfo
 from pipeline.sim.experts.grasp import GRASPABLE_WIDTH, GraspPlan, pinched_extent
 from pipeline.sim.experts.primitives import GRIPPER_CLOSE, GRIPPER_OPEN, ExpertContext, Pose, hold, move_to, retreat, set_gripper
@@ -74,7 +76,8 @@ MIN_GRIP_DEPTH, MAX_GRIP_DEPTH, END_MARGIN, GRIP_ERROR = 0.008, 0.03, 0.003, 0.0
 
 
 class SidePlacer(Protocol):
-    """What ``insert_from_side`` uses of the pick-and-place expert holding the object."""
+    """What ``insert_from_side``, ``grip_for_side_insertion`` and ``lay_down_for_side_insertion``
+    use of the pick-and-place expert."""
 
     env: object
     ctx: ExpertContext
@@ -174,11 +177,9 @@ def topple_plan(env, obj: str, corners: np.ndarray, region: RoofedRegion) -> Tip
     lo, hi = aabb(corners)
     height = float(hi[2] - lo[2])
     # its length lies across its thinnest direction (the widest is a diagonal of the footprint)
-    angles, widths = footprint_widths(corners, 180)
-    k = int(np.argmin(widths))
-    thin = np.array([math.cos(angles[k]), math.sin(angles[k]), 0.0])
+    _, thin, thickness = thinnest_direction(corners, 180)
     along = np.array([-thin[1], thin[0], 0.0])
-    length, thickness = width_along(corners, along), float(widths[k])
+    length = width_along(corners, along)
     if height <= length or slide_bottom(region, height) is not None:
         return None
     if slide_bottom(region, length, high=True) is not None:
@@ -307,10 +308,8 @@ def grip_for_side_insertion(region: RoofedRegion, plan: GraspPlan, corners: np.n
     u = np.array([-math.sin(plan.yaw), math.cos(plan.yaw), 0.0])
     if hand_reach(region, u, width_along(corners, u), bottom + float(plan.pos[2] - lo[2])) + float((origin[:2] - plan.pos[:2]) @ din) >= needed:
         return plan
-    angles, widths = footprint_widths(corners, 180)
-    k = int(np.argmin(widths))
-    thin = np.array([math.cos(angles[k]), math.sin(angles[k]), 0.0])
-    if widths[k] > GRASPABLE_WIDTH:
+    _, thin, thickness = thinnest_direction(corners, 180)
+    if thickness > GRASPABLE_WIDTH:
         return plan
     v = np.array([-thin[1], thin[0], 0.0])  # its length
     high = slide_bottom(region, height, high=True)
@@ -318,7 +317,7 @@ def grip_for_side_insertion(region: RoofedRegion, plan: GraspPlan, corners: np.n
     if depth < MIN_GRIP_DEPTH:
         return plan  # the palm cannot pass over the board
     # once turned its length lies along the insertion direction, across the finger axis
-    reach = hand_reach(region, np.array([-din[1], din[0], 0.0]), float(widths[k]), high + height - depth)
+    reach = hand_reach(region, np.array([-din[1], din[0], 0.0]), thickness, high + height - depth)
     shift = width_along(corners, v) / 2 - FINGER_HALF_V - END_MARGIN  # as near the end as the fingers allow
     centre = (lo + hi) / 2
     off = float((origin - centre)[:2] @ v[:2])  # the origin along the length from the centre
@@ -350,8 +349,11 @@ def length_in_turn(lead: np.ndarray, u: np.ndarray, din: np.ndarray) -> float:
 def insert_from_side(expert: "SidePlacer", region: RoofedRegion) -> Iterator[np.ndarray]:
     """Carry the held object in front of the region's open side, turned so that its body leads
     and low enough to pass under the board, slide it in until its origin is inside (its far end
-    1 cm short of the back), set it down, release and withdraw the way it came.  Nothing happens
-    when it does not fit under the board standing as it was (``expert.rest_height``)."""
+    1 cm short of the back), set it down, release and withdraw the way it came.  A grasp placed
+    to the millimetre (``GraspPlan.steady``: an end grasp) slides in high, turns by the object's
+    length and sets the object down before opening.  Nothing happens when it does not fit under
+    the board standing as it was (``expert.rest_height``), or when the hand cannot reach far
+    enough in to bring the origin inside (``hand_reach``)."""
     ctx = expert.ctx
     out = region.out
     st = ctx.state()

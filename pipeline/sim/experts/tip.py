@@ -28,6 +28,8 @@ ORIGIN_MARGIN = 0.005
 #: How far (m) the hand starts behind the object's trailing face, and the push's length (in
 #: object heights, past that face).
 START_BEHIND, PUSH_LENGTH = 0.03, 0.6
+#: How far (m) the hand moves in one control step during the push (``max_speed=0.4``: measured).
+PUSH_STEP_LENGTH = 0.0025
 
 
 class Placer(Protocol):
@@ -95,7 +97,9 @@ def tip_plan(expert: Placer) -> TipPlan | None:
 
 
 def tip_over(expert: Placer, plan: TipPlan) -> Iterator[np.ndarray]:
-    """Close the hand, come down behind the object's upper part and push it over."""
+    """Close the hand, come down behind the object's upper part (``plan.at`` of its height) and
+    push it along ``plan.direction`` (``plan.push`` long, rising ``plan.rise``); the hand keeps its
+    yaw unless ``plan.across`` turns its finger axis across the push."""
     ctx = expert.ctx
     lo, hi = expert.obj_bounds()
     mid = (lo + hi) / 2
@@ -103,8 +107,9 @@ def tip_over(expert: Placer, plan: TipPlan) -> Iterator[np.ndarray]:
     behind = (float(np.abs((hi - lo)[:2]) @ np.abs(d[:2])) / 2 if plan.reach is None else plan.reach) + START_BEHIND
     push_z = lo[2] + plan.at * plan.height
     st = ctx.state()
-    # the closed fingertips push as a 2 cm block at any yaw: the hand keeps its own (a turn of
-    # the wrist on the way threw the hand off its path)
+    # the closed fingertips push as a 2 cm block at any yaw, so by default the hand keeps its own
+    # (a turn of the wrist on the way threw the hand off its path); across a thin object's push
+    # the fingers are turned so that their width spans it
     yaw = current_yaw(st.ee_rot)
     if plan.across:
         yaw = nearest_equivalent_yaw(yaw_of_finger_axis(np.array([-d[1], d[0], 0.0])), yaw)
@@ -117,8 +122,8 @@ def tip_over(expert: Placer, plan: TipPlan) -> Iterator[np.ndarray]:
                        tol=0.012, rot_tol=0.1, max_steps=40)
     yield from move_to(ctx, Pose(start, rot), GRIPPER_CLOSE, tol=0.008, max_steps=30, max_speed=0.5)
     push = (PUSH_LENGTH * plan.height if plan.push is None else plan.push) + START_BEHIND
-    # ~2.5 mm a step at this speed: a push of a given length gets the steps it needs
-    steps = 40 if plan.push is None else max(40, int(push / 0.0025))
+    # a push of a given length gets the steps it needs at this speed
+    steps = 40 if plan.push is None else max(40, int(push / PUSH_STEP_LENGTH))
     end = start + d * push + np.array([0.0, 0.0, plan.rise])
     yield from move_to(ctx, Pose(end, rot), GRIPPER_CLOSE, tol=0.01, max_steps=steps, max_speed=0.4)
     yield from hold(ctx, 6)
