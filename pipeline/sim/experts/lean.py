@@ -18,7 +18,7 @@ from typing import Iterator, Protocol
 
 import numpy as np
 
-from pipeline.sim.experts.geometry import rotation_about_axis, rotz, thinnest_direction, width_along
+from pipeline.sim.experts.geometry import rotation_about_axis, rotz, thinnest_direction
 from pipeline.sim.experts.goals import TargetInfo
 from pipeline.sim.experts.primitives import GRIPPER_CLOSE, ExpertContext, Pose, hold, move_to, set_gripper
 from pipeline.sim.experts.scene import body_pos, collision_geoms, geom_corners, in_contact, site_pos, surface_height
@@ -48,7 +48,6 @@ class LeanPlan:
     direction: np.ndarray  #: (3,) horizontal unit vector from the tall wall toward the low one
     angle: float  #: the wedged tilt (rad) from upright, its top toward ``direction``
     toe: np.ndarray  #: (3,) where the object's bottom edge on the low wall's side rests, wedged
-    floor: float  #: the region's floor height (m)
     low_wall: int  #: the collision geom id of the low wall the object leans on
 
 
@@ -136,7 +135,7 @@ def lean_plan(expert: Leaner) -> LeanPlan | None:
     toe = np.array(centre, dtype=np.float64)
     toe[axis] = walls[low_side][0] - low_side * ledge * math.tan(angle)
     toe[2] = floor
-    return LeanPlan(direction, angle, toe, float(floor), walls[low_side][2])
+    return LeanPlan(direction, angle, toe, walls[low_side][2])
 
 
 def lean_place(expert: Leaner, plan: LeanPlan) -> Iterator[np.ndarray]:
@@ -148,14 +147,14 @@ def lean_place(expert: Leaner, plan: LeanPlan) -> Iterator[np.ndarray]:
     d = plan.direction
     st = ctx.state()
     corners = expert.obj_corners()
-    a, _, _ = thinnest_direction(corners, 90)
+    a, _, thickness = thinnest_direction(corners, 90)
     turn = math.remainder(math.atan2(d[1], d[0]) - a, math.pi)
     rot_turned = rotz(turn) @ st.ee_rot
     lo, hi = expert.obj_bounds()
     mid = (lo + hi) / 2
     # the object's toe edge (its bottom edge on the low wall's side, once turned) relative to the hand
     hand_to_toe_now = np.array([mid[0], mid[1], lo[2]]) - st.ee_pos
-    hand_to_toe = rotz(turn) @ hand_to_toe_now + d * width_along(corners, np.array([math.cos(a), math.sin(a), 0.0])) / 2
+    hand_to_toe = rotz(turn) @ hand_to_toe_now + d * thickness / 2
     tilt = rotation_about_axis(np.cross([0.0, 0.0, 1.0], d), plan.angle - RELEASE_SHALLOWER)
     toe = plan.toe + d * RELEASE_TOWARD + np.array([0.0, 0.0, RELEASE_ABOVE])
     grip = toe + tilt @ (-hand_to_toe)

@@ -244,8 +244,8 @@ def lay_down_for_side_insertion(expert: "SidePlacer", region: RoofedRegion) -> G
     fits it (a book lying flat, wider than the open hand), push it in along that floor
     (``push.PushExpert``, up to the expert's step budget).  Returns whether it pushed."""
     plan = topple_plan(expert.env, expert.obj, expert.obj_corners(), region)
-    if plan is not None and plan.push is not None and plan.reach is not None and plan.reach < plan.height / 4:
-        # laid flat, it must then be pushed from its far end: make room there first
+    if plan is not None and plan.across:
+        # laid flat (pushed across its thickness), it must then be pushed from its far end: make room first
         shift = room_to_lie_flat(expert.env, expert.obj, expert.obj_corners(), plan)
         if shift and (yield from expert.grasp()):  # (no shift makes room: laid down where it is)
             yield from set_down_shifted(expert, -plan.direction * shift)
@@ -361,8 +361,9 @@ def insert_from_side(expert: "SidePlacer", region: RoofedRegion) -> Iterator[np.
     # turn the hand so that the object's origin lies ahead of it (into the region); held near an
     # end (``grip_for_side_insertion``), so that its length, across the fingers, points in
     lead = origin[:2] - st.ee_pos[:2]
+    steady = expert.plan is not None and expert.plan.steady
     turn = 0.0
-    if expert.plan is not None and expert.plan.steady:
+    if steady:
         turn = length_in_turn(lead, finger_axis(st.ee_rot)[:2], -out[:2])
     elif float(np.linalg.norm(lead)) > 0.02:
         turn = math.remainder(math.atan2(-out[1], -out[0]) - math.atan2(lead[1], lead[0]), 2 * math.pi)
@@ -370,7 +371,6 @@ def insert_from_side(expert: "SidePlacer", region: RoofedRegion) -> Iterator[np.
     lo, hi = expert.obj_bounds()
     # its height as it stood before the grasp (held by one end it droops and looks taller)
     height = expert.rest_height if expert.rest_height is not None else float(hi[2] - lo[2])
-    steady = expert.plan is not None and expert.plan.steady
     slide_at = slide_bottom(region, height, high=steady)
     if slide_at is None:
         return  # it does not fit under the board standing as it is
