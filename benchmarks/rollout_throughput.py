@@ -2,7 +2,7 @@
 workers, for each render profile (``EnvConfig.render_profile``) side by side.
 
     MUJOCO_GL=egl .venv/bin/python benchmarks/rollout_throughput.py [--suite libero_object] [--steps 60] \
-        [--render-profiles full lowpoly] [--substep-skips on|off|both]
+        [--render-profiles full lowpoly] [--substep-skips on|off|both] [--render-threads default 0]
 
 Four measurements in one run, all but the first with both 128x128 cameras rendered every step,
 all with the same number of steps per episode (the policy is the paper's architecture with random
@@ -14,8 +14,12 @@ weights, so episodes never end early; reset time is included in every figure):
 2. closed loop, 1 worker in-process: + EfficientNet-Lite0 on both cameras + BC transformer;
 3. closed loop, 2 worker processes (spawn), warm pool (env and models already loaded).
 
-Prints steps/s and the ratios loop/bare, 2-workers/1-worker and each arm (profile, and with
-``--substep-skips both`` ``EnvConfig.skip_redundant_substep_work`` off then on) against the first.
+Prints steps/s and the ratios loop/bare, 2-workers/1-worker and each arm (profile, with
+``--substep-skips both`` ``EnvConfig.skip_redundant_substep_work`` off then on, and each
+``--render-threads`` value of ``EnvConfig.render_threads``) against the first.  Each arm runs in
+a fresh process: the CPU renderer reads its thread count once per process.  With ``--rounds N``
+the arms take turns N times and the table shows each figure's median (this box's speed drifts
+with its neighbours: the sim-only figure, which no render setting touches, shows by how much).
 On a shared machine the numbers move with the load; the script prints the 1-minute load average
 next to them.
 """
@@ -23,10 +27,12 @@ next to them.
 from __future__ import annotations
 
 import argparse
+import multiprocessing as mp
 import os
 import sys
 import tempfile
 import time
+from concurrent.futures import ProcessPoolExecutor
 from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
@@ -50,7 +56,8 @@ def bare_steps_per_s(suite: str, task: int, inits: list[int], steps: int, cfg, c
     rng = np.random.default_rng(0)
     with LiberoEnv(suite, task, cameras=cameras, camera_size=cfg.env.camera_size, msaa_samples=cfg.env.render_msaa_samples,
                    settle_steps=cfg.env.settle_steps, render_profile=cfg.env.render_profile,
-                   skip_redundant_substep_work=cfg.env.skip_redundant_substep_work) as env:  # fmt: skip
+                   skip_redundant_substep_work=cfg.env.skip_redundant_substep_work,
+                   render_threads=cfg.env.render_threads) as env:  # fmt: skip
         env.reset(inits[0])  # warm-up (first reset builds GL buffers)
         start = time.perf_counter()
         for i in inits:
@@ -84,6 +91,18 @@ def measure_profile(source, args, cfg, encoder_id: str) -> dict[str, tuple[float
     return out
 
 
+def _measure_arm(checkpoints: dict[str, str], args, cfg_dict: dict, encoder_id: str) -> dict[str, tuple[float, float]]:
+    """``measure_profile`` in a fresh process: the renderer's thread count is fixed per process."""
+    torch.set_num_threads(1)
+    cfg = RunConfig.from_dict(cfg_dict)
+    source = {sid: PolicySource.from_path(path) for sid, path in checkpoints.items()}
+    return measure_profile(source, args, cfg, encoder_id)
+
+
+def parse_threads(value: str) -> int | None:
+    return None if value == "default" else int(value)
+
+
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--suite", default="libero_object")
@@ -94,6 +113,10 @@ def main(argv: list[str] | None = None) -> int:
                         choices=RenderProfile.values())
     parser.add_argument("--substep-skips", choices=["on", "off", "both"], default="on",
                         help="EnvConfig.skip_redundant_substep_work; 'both' measures each profile without, then with")
+    parser.add_argument("--rounds", type=int, default=1,
+                        help="measure every arm this many times, arms taking turns; the table shows medians")
+    parser.add_argument("--render-threads", nargs="+", type=parse_threads, default=[None], metavar="N|default",
+                        help="EnvConfig.render_threads arms (Mesa's LP_NUM_THREADS; 'default' = Mesa's own)")
     args = parser.parse_args(argv)
     skips = {"on": [True], "off": [False], "both": [False, True]}[args.substep_skips]
 
@@ -103,22 +126,43 @@ def main(argv: list[str] | None = None) -> int:
     encoder = get_image_encoder(cfg.encoder.image_encoder, num_threads=1)
     torch.manual_seed(0)
     policy = BCTransformerPolicy(cfg.policy, agentview_dim=encoder.dim, eye_in_hand_dim=encoder.dim).eval()
-    results: dict[str, dict[str, tuple[float, float]]] = {}
+    ctx = mp.get_context("spawn")
     with tempfile.TemporaryDirectory() as tmp:
         # one checkpoint per profile (same weights): a rollout refuses a checkpoint of another profile
-        source = {}
+        checkpoints = {}
         for profile in args.render_profiles:
             cfg.env.render_profile = profile
             source_id = rollout_image_source_id(encoder.encoder_id, cfg)
-            ckpt = save_checkpoint(Path(tmp) / f"policy-{profile}.pt", policy, image_encoder_id=source_id, algorithm="er")
-            source[source_id] = PolicySource.from_path(ckpt)
+            checkpoints[source_id] = str(save_checkpoint(Path(tmp) / f"policy-{profile}.pt", policy,
+                                                         image_encoder_id=source_id, algorithm="er"))
         print(f"{args.suite} task {args.task}: {args.episodes} episodes x {args.steps} steps, "
               f"{cfg.env.camera_size}px, msaa {cfg.env.render_msaa_samples}, cpu cores {os.cpu_count()}")  # fmt: skip
+        arms = []
         for profile in args.render_profiles:
             for skip in skips:
+                for threads in args.render_threads:
+                    name = profile
+                    if len(skips) > 1:
+                        name += f", skip {'on' if skip else 'off'}"
+                    if len(args.render_threads) > 1:
+                        name += f", render threads {'default' if threads is None else threads}"
+                    arms.append((name, profile, skip, threads))
+        rounds: dict[str, list[dict[str, tuple[float, float]]]] = {name: [] for name, *_ in arms}
+        for round_index in range(args.rounds):  # the arms take turns, so a slow spell of the box hits all
+            for name, profile, skip, threads in arms:
                 cfg.env.render_profile, cfg.env.skip_redundant_substep_work = profile, skip
-                arm = profile if len(skips) == 1 else f"{profile}, skip {'on' if skip else 'off'}"
-                results[arm] = measure_profile(source, args, cfg, encoder.encoder_id)
+                cfg.env.render_threads = threads
+                # a fresh process per arm (not a daemonic Pool worker: the arm starts rollout workers)
+                with ProcessPoolExecutor(1, mp_context=ctx) as pool:
+                    rows = pool.submit(_measure_arm, checkpoints, args, cfg.to_dict(), encoder.encoder_id).result()
+                rounds[name].append(rows)
+                print(f"  round {round_index + 1}/{args.rounds} {name}: "
+                      + ", ".join(f"{1000 / v:.1f}" for v, _ in rows.values()) + " ms/step", flush=True)
+        # the median over rounds of each figure (and the largest load seen)
+        results = {name: {setting: (float(np.median([r[setting][0] for r in per_round])),
+                                    max(r[setting][1] for r in per_round))
+                          for setting in per_round[0]}
+                   for name, per_round in rounds.items()}
     first = next(iter(results))
     width = max(len(arm) for arm in results)
     print(f"{'arm':<{width}} {'setting':<42} {'steps/s':>8} {'ms/step':>8} {'load1':>6}  x {first}")

@@ -7,7 +7,8 @@ One process, the paper's policy (``PolicyConfig()`` with 1280-d image embeddings
 over both).  Printed side by side:
 
 - **FLOPs** of one step's forward + backward (``torch.utils.flop_counter``), per window and per step;
-- **sgemm peak**: a 2048^3 float32 matmul at the same thread count, the box's compute roofline;
+- **sgemm peak**: a 2048^3 float32 matmul at the same thread count, the box's compute roofline,
+  and the same matmul in bfloat16 where the CPU has bfloat16 instructions (AVX512-BF16, AMX);
 - **floor**: forward + backward on one preloaded batch (no data gather, no optimiser);
 - **training loop**: ``train_epochs`` with the registered ER rule over a synthetic stage and a
   synthetic memory (gather, replay draw, AdamW, clipping, logging: everything a real stage does);
@@ -15,7 +16,9 @@ over both).  Printed side by side:
   trainings side by side, as a sweep of seeds or arms can run them), the floor without dropout
   on the attention probabilities (LIBERO's attention has none; this policy's has: a change of the
   model, measured, not adopted; without it SDPA also takes its fused CPU kernel, which refuses
-  dropout, so the figure is both changes), and AdamW's fused step against its for-loop step;
+  dropout, so the figure is both changes), the floor under ``torch.autocast("cpu", bfloat16)``
+  (where the CPU has bfloat16 instructions; another arithmetic, measured, not adopted), and
+  AdamW's fused step against its for-loop step;
 - **projection** for one paper-protocol stage (``--epochs`` over ``--demos`` demos of the mean
   demo length of ``--store``, or ``--demo-length``): minutes at the loop's, the floor's and the
   sgemm peak's rate, and the FLOP rate a ``--target-minutes`` stage needs.
@@ -57,8 +60,8 @@ def per_call_seconds(fn, n: int, warmup: int = 1) -> float:
     return (time.perf_counter() - start) / n
 
 
-def sgemm_gflops(size: int = 2048, reps: int = 5) -> float:
-    a, b = torch.randn(size, size), torch.randn(size, size)
+def sgemm_gflops(size: int = 2048, reps: int = 5, dtype: torch.dtype = torch.float32) -> float:
+    a, b = torch.randn(size, size, dtype=dtype), torch.randn(size, size, dtype=dtype)
     return 2 * size**3 / per_call_seconds(lambda: a @ b, reps) / 1e9
 
 
@@ -152,12 +155,27 @@ def main(argv: list[str] | None = None) -> int:
         policy.loss(batch).backward()
     flops = counter.get_total_flops()
     peak = sgemm_gflops()
+    # bfloat16 matmul rate: CPUs with AVX512-BF16 (or AMX) run it at several times the float32
+    # rate; without them it is emulated and ~1000x slower, so one small matmul decides first.
+    probe = torch.randn(256, 256, dtype=torch.bfloat16)
+    bf16_usable = per_call_seconds(lambda: probe @ probe, 3) < 2e-3
+    bf16_peak = sgemm_gflops(dtype=torch.bfloat16) if bf16_usable else float("nan")
 
     def forward_backward() -> None:
         policy.zero_grad(set_to_none=True)
         policy.loss(batch).backward()
 
     floor_s = per_call_seconds(forward_backward, args.steps)
+
+    def forward_backward_bf16() -> None:
+        policy.zero_grad(set_to_none=True)
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            loss = policy.loss(batch)
+        loss.backward()
+
+    # bfloat16 autocast: matmuls and attention in bfloat16, weights, optimiser and loss in float32
+    # (a change of the arithmetic: measured, not adopted)
+    floor_bf16_s = per_call_seconds(forward_backward_bf16, args.steps) if bf16_usable else float("nan")
     rule = ALGORITHMS.get("er")(policy, train_cfg)
     loop_rng = np.random.default_rng(args.seed + 1)
     train_epochs(policy, current, train_cfg, 1, loop_rng, rule=rule, memory=memory, progress=False)  # warm-up
@@ -190,13 +208,17 @@ def main(argv: list[str] | None = None) -> int:
     stage_flops = stage_steps * flops
     minutes = {"training loop": stage_steps * loop_s / 60, "floor (forward+backward)": stage_steps * floor_s / 60,
                "sgemm peak": stage_flops / (peak * 1e9) / 60}
+    if bf16_usable:
+        minutes["bfloat16 autocast floor"] = stage_steps * floor_bf16_s / 60
+        minutes["bfloat16 matmul peak"] = stage_flops / (bf16_peak * 1e9) / 60
     needed = stage_flops / (args.target_minutes * 60) / 1e9
     load = os.getloadavg()[0]
     print(f"threads={args.threads} windows/step={windows_per_step} ({args.batch_size} + {args.replay_batch_size} replay) "
           f"history={cfg.history} cpus={os.cpu_count()} load_avg_1min={load:.1f}")
     print(f"FLOPs, forward + backward: {flops / windows_per_step / 1e6:.1f} MFLOP per window, "
           f"{flops / 1e9:.2f} GFLOP per step")
-    print(f"sgemm 2048^3 peak: {peak:.1f} GFLOP/s")
+    print(f"sgemm 2048^3 peak: {peak:.1f} GFLOP/s; bfloat16 2048^3: "
+          + (f"{bf16_peak:.1f} GFLOP/s" if bf16_usable else "not run (no bfloat16 instructions: emulated)"))
     for name, seconds in (("floor (forward+backward, preloaded)", floor_s), ("training loop (ER, train_epochs)", loop_s)):
         print(f"{name:38s}: {seconds * 1000:7.1f} ms/step, {windows_per_step / seconds:7.1f} samples/s, "
               f"{flops / seconds / 1e9:6.1f} GFLOP/s ({flops / seconds / 1e9 / peak:.0%} of the sgemm peak)")
@@ -207,6 +229,9 @@ def main(argv: list[str] | None = None) -> int:
           f"{sum(floor_s / t for t in side_by_side_s):.2f}x the samples/s of one {args.threads}-thread training")
     print(f"  no dropout on attention probabilities: {floor_no_attention_dropout_s * 1000:.1f} ms/step, "
           f"{floor_s / floor_no_attention_dropout_s:.2f}x")
+    if bf16_usable:
+        print(f"  bfloat16 autocast (forward and backward; float32 weights and optimiser): "
+              f"{floor_bf16_s * 1000:.1f} ms/step, {floor_s / floor_bf16_s:.2f}x")
     print(f"  AdamW step: for-loop {optimizer_s['for-loop'] * 1000:.1f} ms, fused {optimizer_s['fused'] * 1000:.1f} ms "
           f"({(optimizer_s['for-loop'] - optimizer_s['fused']) / loop_s:.1%} of a training step)")
     print(f"paper-protocol stage: {args.epochs} epochs x {args.demos} demos of {length:.0f} frames ({length_source}) "
@@ -222,6 +247,8 @@ def main(argv: list[str] | None = None) -> int:
             "floor_ms_per_step": floor_s * 1000, "loop_ms_per_step": loop_s * 1000,
             "side_by_side_1thread_ms_per_step": [t * 1000 for t in side_by_side_s],
             "floor_no_attention_dropout_ms_per_step": floor_no_attention_dropout_s * 1000,
+            "bf16_gflops": bf16_peak if bf16_usable else None,
+            "floor_bf16_autocast_ms_per_step": floor_bf16_s * 1000 if bf16_usable else None,
             "adamw_step_ms": {k: v * 1000 for k, v in optimizer_s.items()},
             "stage": {"epochs": args.epochs, "demos": args.demos, "demo_length": length,
                       "demo_length_source": length_source, "steps": stage_steps, "minutes": minutes,

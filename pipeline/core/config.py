@@ -56,6 +56,12 @@ DEFAULT_STEP_CAPS: dict[str, int] = {
 LIBERO_EVAL_MAX_STEPS = 600
 
 
+def check_render_threads(threads: int | None) -> None:
+    """``EnvConfig.render_threads`` is None (Mesa's own default) or an int >= 0 (0: the calling thread)."""
+    if threads is not None and (isinstance(threads, bool) or not isinstance(threads, int) or threads < 0):
+        raise ValidationError(f"env.render_threads must be None or an integer >= 0; got {threads!r}")
+
+
 @dataclass
 class EnvConfig(ModeFields):
     section = "env"
@@ -75,6 +81,12 @@ class EnvConfig(ModeFields):
     #: controller's repeated ``mj_forward``, the loop over disabled observables): the same sim
     #: states bit for bit, faster steps.  Off only to measure what it saves.
     skip_redundant_substep_work: bool = True
+    #: Rasterizer threads of the CPU renderer per process (Mesa llvmpipe's ``LP_NUM_THREADS``,
+    #: ``pipeline.sim.render_threads``); 0 draws on the calling thread.  None (the default) keeps
+    #: the environment's value, else Mesa's own (one thread per CPU).  Pixels are identical under
+    #: any count (tested); on this 2-core box no count was measured faster than Mesa's default
+    #: beyond the box's own drift (docs/experts.md, "Render threads").
+    render_threads: int | None = None
     #: Zero-action steps after ``set_init_state``: LIBERO's init states are off equilibrium and
     #: objects settle within ~4 steps.  Used identically for demos and rollouts.
     settle_steps: int = 10
@@ -82,6 +94,9 @@ class EnvConfig(ModeFields):
     #: Init-state indices (of the package's 50 per task) reserved for deployment scenarios.  Demos
     #: for training never use them; review rollouts and test episodes only use them.
     deploy_init_states: list[int] = field(default_factory=lambda: list(range(30, 50)))
+
+    def __post_init__(self) -> None:
+        check_render_threads(self.render_threads)
 
     def step_cap(self, suite: str) -> int:
         """``step_caps[suite]``, else LIBERO's own cap for every suite (``LIBERO_EVAL_MAX_STEPS``)."""

@@ -194,6 +194,7 @@ class DemoRecorder:
             settle_steps=self.cfg.env.settle_steps,
             render_profile=self.cfg.env.render_profile,
             skip_redundant_substep_work=self.cfg.env.skip_redundant_substep_work,
+            render_threads=self.cfg.env.render_threads,
         )
 
     @property

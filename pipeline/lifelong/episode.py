@@ -219,7 +219,7 @@ class WorkerState:
 
     def get_env(self, suite: str, task: int, cfg: RunConfig):
         key = (suite, task, cfg.env.camera_size, cfg.env.render_msaa_samples, cfg.env.render_profile,
-               cfg.env.settle_steps, cfg.env.skip_redundant_substep_work)
+               cfg.env.settle_steps, cfg.env.skip_redundant_substep_work, cfg.env.render_threads)
         if key != self.env_key:
             if self.env is not None:
                 self.env.close()
@@ -232,6 +232,7 @@ class WorkerState:
                 settle_steps=cfg.env.settle_steps,
                 render_profile=cfg.env.render_profile,
                 skip_redundant_substep_work=cfg.env.skip_redundant_substep_work,
+                render_threads=cfg.env.render_threads,
             )
             self.env_key = key
         return self.env

@@ -9,7 +9,9 @@ with the settings this project uses everywhere:
 - the render profile (``pipeline.sim.render_profile``: the package's meshes, or visual-only meshes
   simplified to a triangle budget, ~2x faster on the CPU; pixels only, physics is the same);
 - MSAA samples of the offscreen renderer (``mujoco`` model ``vis.quality.offsamples``), shadows and
-  reflections are configurable (``benchmarks/render_settings.py`` measures what they cost).
+  reflections are configurable (``benchmarks/render_settings.py`` measures what they cost);
+- the CPU renderer's rasterizer threads (``pipeline.sim.render_threads``: one value per process,
+  None = Mesa's default, 0 = draw on the calling thread; pixels are the same under any count).
 - ``reset(i)`` = LIBERO's own evaluation recipe (``env.reset()`` then ``set_init_state``) followed
   by ``settle_steps`` zero actions (gripper open), because the package's init states are off
   equilibrium (objects float or sink a few cm and settle within ~4 steps).
@@ -40,6 +42,7 @@ import numpy as np
 from pipeline.core.errors import ValidationError
 from pipeline.core.modes import RenderProfile, parse_mode
 from pipeline.sim.render_profile import LOWPOLY_MAX_FACES, upload_lowpoly_meshes
+from pipeline.sim.render_threads import apply_render_threads
 from pipeline.sim.suites import TaskInfo, get_init_state, get_task
 
 #: Camera names of LIBERO's datasets, in the order (agentview, eye-in-hand).
@@ -252,6 +255,7 @@ class LiberoEnv:
         reflections: bool = True,
         render_profile: RenderProfile | str = RenderProfile.FULL,
         skip_redundant_substep_work: bool = True,
+        render_threads: int | None = None,
     ) -> None:
         self.task: TaskInfo = get_task(suite, task)
         self.render_profile = parse_mode(RenderProfile, render_profile, "render_profile")
@@ -276,6 +280,8 @@ class LiberoEnv:
             hard_reset=False,
             ignore_done=True,
         )
+        if cameras:
+            apply_render_threads(render_threads)  # before the process's first GL display
         with contextlib.redirect_stdout(io.StringIO()):
             if cameras:
                 self.raw = OffScreenRenderEnv(**kwargs)

@@ -1,0 +1,116 @@
+"""The CPU renderer's thread count (``EnvConfig.render_threads`` -> Mesa's ``LP_NUM_THREADS``): the
+per-process bookkeeping (milliseconds) and one real-sim check, in fresh processes, that the count
+changes no pixel of an episode."""
+
+from __future__ import annotations
+
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from pipeline.core.config import EnvConfig, RunConfig, check_render_threads
+from pipeline.core.errors import ValidationError
+from pipeline.sim import render_threads
+from pipeline.sim.render_threads import LP_NUM_THREADS, apply_render_threads, render_threads_in_effect
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+@pytest.fixture
+def fresh_process(monkeypatch):
+    """As if this process had not opened a camera env yet, with LP_NUM_THREADS unset."""
+    monkeypatch.setattr(render_threads, "_in_effect", render_threads._NOT_YET)
+    monkeypatch.setenv(LP_NUM_THREADS, "")  # records the variable's state, so the test's writes are undone
+    monkeypatch.delenv(LP_NUM_THREADS)
+
+
+@pytest.mark.parametrize("bad", [-1, 1.5, "2", True])
+def test_render_threads_must_be_none_or_a_non_negative_int(bad):
+    with pytest.raises(ValidationError, match="env.render_threads"):
+        check_render_threads(bad)
+    with pytest.raises(ValidationError, match="env.render_threads"):
+        EnvConfig(render_threads=bad)
+
+
+def test_render_threads_default_keeps_mesa_and_round_trips_through_the_run_config():
+    cfg = RunConfig()
+    assert cfg.env.render_threads is None
+    cfg.env.render_threads = 0
+    assert RunConfig.from_dict(cfg.to_dict()).env.render_threads == 0
+    # a config written before the field existed loads with the default
+    data = RunConfig().to_dict()
+    del data["env"]["render_threads"]
+    assert RunConfig.from_dict(data).env.render_threads is None
+
+
+def test_the_first_camera_env_sets_lp_num_threads_and_later_ones_must_agree(fresh_process):
+    apply_render_threads(0)
+    assert os.environ[LP_NUM_THREADS] == "0"
+    assert render_threads_in_effect() == "0"
+    apply_render_threads(0)  # the same count again: fine
+    apply_render_threads(None)  # "keep what is there": fine
+    os.environ[LP_NUM_THREADS] = "3"  # changing the variable afterwards changes nothing Mesa uses
+    assert render_threads_in_effect() == "0"
+    with pytest.raises(ValidationError, match="new process"):
+        apply_render_threads(2)
+
+
+def test_none_keeps_the_environment_and_is_remembered(fresh_process):
+    os.environ[LP_NUM_THREADS] = "2"
+    apply_render_threads(None)
+    assert os.environ[LP_NUM_THREADS] == "2" and render_threads_in_effect() == "2"
+    apply_render_threads(2)
+    with pytest.raises(ValidationError, match="LP_NUM_THREADS 2"):
+        apply_render_threads(0)
+
+
+def test_unset_mesa_default_is_named_in_the_refusal(fresh_process):
+    apply_render_threads(None)
+    assert render_threads_in_effect() is None
+    with pytest.raises(ValidationError, match="unset"):
+        apply_render_threads(0)
+
+
+_EPISODE_PIXELS = """
+import hashlib, json, os, sys
+import numpy as np
+sys.path.insert(0, sys.argv[1])
+from pipeline.sim.envs import LiberoEnv
+from pipeline.sim.render_threads import render_threads_in_effect
+threads = None if sys.argv[2] == "default" else int(sys.argv[2])
+digests = []
+with LiberoEnv("libero_object", 0, render_profile=sys.argv[3], render_threads=threads) as env:
+    for init in (0, 7):
+        obs = env.reset(init)
+        rng = np.random.default_rng(init)
+        for _ in range(12):
+            h = hashlib.sha1(obs.agentview_rgb.tobytes()); h.update(obs.eye_in_hand_rgb.tobytes())
+            digests.append(h.hexdigest())
+            obs = env.step(np.concatenate([0.3 * rng.standard_normal(6), [1.0 if len(digests) > 6 else -1.0]]))
+print(json.dumps({"in_effect": render_threads_in_effect(), "digests": digests}))
+"""
+
+
+def _episode_pixels(threads: str, profile: str) -> dict:
+    env = {k: v for k, v in os.environ.items() if k != LP_NUM_THREADS}
+    out = subprocess.run([sys.executable, "-c", _EPISODE_PIXELS, str(ROOT), threads, profile], env=env,
+                         capture_output=True, text=True, timeout=600, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+@pytest.mark.slow
+@pytest.mark.sim
+@pytest.mark.parametrize("profile", ["full", "lowpoly"])
+def test_the_renderer_thread_count_changes_no_pixel(profile):
+    """Two fresh processes, one drawing on the calling thread and one with Mesa's default threads:
+    the same 24 frames of both cameras, byte for byte."""
+    on_caller = _episode_pixels("0", profile)
+    mesa_default = _episode_pixels("default", profile)
+    assert on_caller["in_effect"] == "0" and mesa_default["in_effect"] is None
+    assert len(on_caller["digests"]) == 24
+    assert len(set(on_caller["digests"])) > 12  # the frames move
+    assert on_caller["digests"] == mesa_default["digests"]
