@@ -76,7 +76,7 @@ def test_unset_mesa_default_is_named_in_the_refusal(fresh_process):
 
 
 _EPISODE_PIXELS = """
-import hashlib, json, os, sys
+import glob, hashlib, json, os, sys
 import numpy as np
 sys.path.insert(0, sys.argv[1])
 from pipeline.sim.envs import LiberoEnv
@@ -91,7 +91,9 @@ with LiberoEnv("libero_object", 0, render_profile=sys.argv[3], render_threads=th
             h = hashlib.sha1(obs.agentview_rgb.tobytes()); h.update(obs.eye_in_hand_rgb.tobytes())
             digests.append(h.hexdigest())
             obs = env.step(np.concatenate([0.3 * rng.standard_normal(6), [1.0 if len(digests) > 6 else -1.0]]))
-print(json.dumps({"in_effect": render_threads_in_effect(), "digests": digests}))
+    comms = [open(f).read().strip() for f in glob.glob(f"/proc/{os.getpid()}/task/*/comm")]
+llvmpipe = sum(name.startswith("llvmpipe") for name in comms)  # Mesa names its rasterizer threads so
+print(json.dumps({"in_effect": render_threads_in_effect(), "llvmpipe_threads": llvmpipe, "digests": digests}))
 """
 
 
@@ -107,10 +109,12 @@ def _episode_pixels(threads: str, profile: str) -> dict:
 @pytest.mark.parametrize("profile", ["full", "lowpoly"])
 def test_the_renderer_thread_count_changes_no_pixel(profile):
     """Two fresh processes, one drawing on the calling thread and one with Mesa's default threads:
-    the same 24 frames of both cameras, byte for byte."""
+    the same 24 frames of both cameras, byte for byte.  The process asked for 0 really has no
+    rasterizer threads, so setting the variable inside the process reached Mesa."""
     on_caller = _episode_pixels("0", profile)
     mesa_default = _episode_pixels("default", profile)
     assert on_caller["in_effect"] == "0" and mesa_default["in_effect"] is None
+    assert on_caller["llvmpipe_threads"] == 0
     assert len(on_caller["digests"]) == 24
     assert len(set(on_caller["digests"])) > 12  # the frames move
     assert on_caller["digests"] == mesa_default["digests"]
