@@ -54,8 +54,7 @@ def first_frames(suite: str, cfg, init_states: list[int], cache: Path) -> dict[i
         if key not in have:
             encoder = encoder or get_image_encoder(cfg.encoder.image_encoder, checkpoint=cfg.encoder.image_checkpoint)
             start = time.perf_counter()
-            with LiberoEnv(suite, task, camera_size=cfg.env.camera_size, msaa_samples=cfg.env.render_msaa_samples,
-                           settle_steps=cfg.env.settle_steps) as env:  # fmt: skip
+            with LiberoEnv.from_env_config(suite, task, cfg.env) as env:
                 images = np.stack([env.reset(i).agentview_rgb for i in init_states])
             have[key] = encoder.encode(images).astype(np.float32)
             path.parent.mkdir(parents=True, exist_ok=True)

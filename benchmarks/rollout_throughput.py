@@ -44,20 +44,19 @@ import torch  # noqa: E402
 
 from models.encoders import get_image_encoder  # noqa: E402
 from models.policy import BCTransformerPolicy  # noqa: E402
-from pipeline.core.config import RunConfig  # noqa: E402
+from pipeline.core.config import RunConfig, check_render_threads  # noqa: E402
+from pipeline.core.errors import ValidationError  # noqa: E402
 from pipeline.core.modes import RenderProfile  # noqa: E402
 from pipeline.lifelong.checkpoint import save_checkpoint  # noqa: E402
 from pipeline.lifelong.episode import PolicySource, rollout_image_source_id  # noqa: E402
 from pipeline.lifelong.rollout import RolloutPool, run_episodes  # noqa: E402
 from pipeline.sim.envs import LiberoEnv  # noqa: E402
+from pipeline.sim.render_threads import LP_NUM_THREADS  # noqa: E402
 
 
 def bare_steps_per_s(suite: str, task: int, inits: list[int], steps: int, cfg, cameras: bool = True) -> float:
     rng = np.random.default_rng(0)
-    with LiberoEnv(suite, task, cameras=cameras, camera_size=cfg.env.camera_size, msaa_samples=cfg.env.render_msaa_samples,
-                   settle_steps=cfg.env.settle_steps, render_profile=cfg.env.render_profile,
-                   skip_redundant_substep_work=cfg.env.skip_redundant_substep_work,
-                   render_threads=cfg.env.render_threads) as env:  # fmt: skip
+    with LiberoEnv.from_env_config(suite, task, cfg.env, cameras=cameras) as env:
         env.reset(inits[0])  # warm-up (first reset builds GL buffers)
         start = time.perf_counter()
         for i in inits:
@@ -100,7 +99,21 @@ def _measure_arm(checkpoints: dict[str, str], args, cfg_dict: dict, encoder_id: 
 
 
 def parse_threads(value: str) -> int | None:
-    return None if value == "default" else int(value)
+    """A ``--render-threads`` value: "default" (Mesa's own count) or an integer >= 0."""
+    if value == "default":
+        return None
+    try:
+        threads = int(value)
+        check_render_threads(threads)
+    except (ValueError, ValidationError) as exc:
+        raise argparse.ArgumentTypeError(f"expected 'default' or an integer >= 0; got {value!r}") from exc
+    return threads
+
+
+def positive_int(value: str) -> int:
+    if not value.isdigit() or int(value) < 1:
+        raise argparse.ArgumentTypeError(f"expected an integer >= 1; got {value!r}")
+    return int(value)
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -113,11 +126,15 @@ def main(argv: list[str] | None = None) -> int:
                         choices=RenderProfile.values())
     parser.add_argument("--substep-skips", choices=["on", "off", "both"], default="on",
                         help="EnvConfig.skip_redundant_substep_work; 'both' measures each profile without, then with")
-    parser.add_argument("--rounds", type=int, default=1,
+    parser.add_argument("--rounds", type=positive_int, default=1,
                         help="measure every arm this many times, arms taking turns; the table shows medians")
     parser.add_argument("--render-threads", nargs="+", type=parse_threads, default=[None], metavar="N|default",
                         help="EnvConfig.render_threads arms (Mesa's LP_NUM_THREADS; 'default' = Mesa's own)")
     args = parser.parse_args(argv)
+    if len(set(args.render_threads)) != len(args.render_threads):
+        parser.error("--render-threads: each value once")
+    if LP_NUM_THREADS in os.environ:  # so that the "default" arm is Mesa's own count, not the shell's
+        print(f"ignoring {LP_NUM_THREADS}={os.environ.pop(LP_NUM_THREADS)} from the environment")
     skips = {"on": [True], "off": [False], "both": [False, True]}[args.substep_skips]
 
     torch.set_num_threads(1)

@@ -155,10 +155,9 @@ def main(argv: list[str] | None = None) -> int:
         policy.loss(batch).backward()
     flops = counter.get_total_flops()
     peak = sgemm_gflops()
-    # bfloat16 matmul rate: CPUs with AVX512-BF16 (or AMX) run it at several times the float32
-    # rate; without them it is emulated and ~1000x slower, so one small matmul decides first.
-    probe = torch.randn(256, 256, dtype=torch.bfloat16)
-    bf16_usable = per_call_seconds(lambda: probe @ probe, 3) < 2e-3
+    # bfloat16 arithmetic: with AVX512-BF16 or AMX it ran at 4.5x the float32 matmul rate here;
+    # the AVX2 box of docs/policy.md had neither, and a 2048^3 matmul ran at 0.3 GFLOP/s.
+    bf16_usable = torch.cpu._is_avx512_bf16_supported() or torch.cpu._is_amx_tile_supported()
     bf16_peak = sgemm_gflops(dtype=torch.bfloat16) if bf16_usable else float("nan")
 
     def forward_backward() -> None:
@@ -218,7 +217,7 @@ def main(argv: list[str] | None = None) -> int:
     print(f"FLOPs, forward + backward: {flops / windows_per_step / 1e6:.1f} MFLOP per window, "
           f"{flops / 1e9:.2f} GFLOP per step")
     print(f"sgemm 2048^3 peak: {peak:.1f} GFLOP/s; bfloat16 2048^3: "
-          + (f"{bf16_peak:.1f} GFLOP/s" if bf16_usable else "not run (no bfloat16 instructions: emulated)"))
+          + (f"{bf16_peak:.1f} GFLOP/s" if bf16_usable else "not timed (this CPU has neither AVX512-BF16 nor AMX)"))
     for name, seconds in (("floor (forward+backward, preloaded)", floor_s), ("training loop (ER, train_epochs)", loop_s)):
         print(f"{name:38s}: {seconds * 1000:7.1f} ms/step, {windows_per_step / seconds:7.1f} samples/s, "
               f"{flops / seconds / 1e9:6.1f} GFLOP/s ({flops / seconds / 1e9 / peak:.0%} of the sgemm peak)")

@@ -383,6 +383,7 @@ class ReviewConfig(ModeFields):
 #: (``without_fields_at_their_earlier_value``), so nothing recorded before is re-keyed.
 FIELDS_ADDED_LATER: dict[tuple[str, str], Any] = {
     ("env", "render_profile"): "full",
+    ("env", "render_threads"): None,
 }
 
 

@@ -185,17 +185,7 @@ class DemoRecorder:
         self._render_env = None
 
     def _env(self, cameras: bool) -> LiberoEnv:
-        return LiberoEnv(
-            self.task.suite,
-            self.task.index,
-            cameras=cameras,
-            camera_size=self.cfg.env.camera_size,
-            msaa_samples=self.cfg.env.render_msaa_samples,
-            settle_steps=self.cfg.env.settle_steps,
-            render_profile=self.cfg.env.render_profile,
-            skip_redundant_substep_work=self.cfg.env.skip_redundant_substep_work,
-            render_threads=self.cfg.env.render_threads,
-        )
+        return LiberoEnv.from_env_config(self.task.suite, self.task.index, self.cfg.env, cameras=cameras)
 
     @property
     def sim_env(self):

@@ -223,17 +223,8 @@ class WorkerState:
         if key != self.env_key:
             if self.env is not None:
                 self.env.close()
-            self.env = LiberoEnv(
-                suite,
-                task,
-                cameras=True,
-                camera_size=cfg.env.camera_size,
-                msaa_samples=cfg.env.render_msaa_samples,
-                settle_steps=cfg.env.settle_steps,
-                render_profile=cfg.env.render_profile,
-                skip_redundant_substep_work=cfg.env.skip_redundant_substep_work,
-                render_threads=cfg.env.render_threads,
-            )
+            self.env, self.env_key = None, None  # a refused env must not leave the closed one cached
+            self.env = LiberoEnv.from_env_config(suite, task, cfg.env)
             self.env_key = key
         return self.env
 

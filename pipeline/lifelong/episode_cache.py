@@ -34,6 +34,10 @@ _EPISODE_CFG_FIELDS: tuple[tuple[str, ...], ...] = (
     ("policy", "inference"),
 )
 
+#: Fields of those sections that cannot change an episode, left out of its key: the CPU
+#: renderer's thread count draws the same pixels under any value (tests/sim/test_render_threads.py).
+_OUTCOME_NEUTRAL_FIELDS: frozenset[tuple[str, str]] = frozenset({("env", "render_threads")})
+
 
 class EpisodeCache:
     """Finished episodes on disk, one ``.npz`` per episode, keyed by everything that decides it.
@@ -72,7 +76,8 @@ class EpisodeCache:
             for name in path:
                 node = node[name]
             if len(path) == 1:  # a whole section: episodes cached before a field was added keep their keys
-                node = without_fields_at_their_earlier_value(path[0], node)
+                node = {name: value for name, value in without_fields_at_their_earlier_value(path[0], node).items()
+                        if (path[0], name) not in _OUTCOME_NEUTRAL_FIELDS}
             parts.append([".".join(path), node])
         if cfg["policy"]["inference"] != "mode":
             parts += [cfg["seed"], job.episode_index]

@@ -108,6 +108,7 @@ EXECUTION_FIELDS: tuple[tuple[str, str], ...] = (
     ("demos", "n_workers"),
     ("review", "n_workers"),
     ("store", "retrieval_ram_mb"),
+    ("env", "render_threads"),  # the renderer's threads: the same pixels under any count
 )
 
 #: Sections a lifelong run records but does not read: they configure the reviews that start

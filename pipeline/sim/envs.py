@@ -39,6 +39,7 @@ from typing import Any
 import mujoco
 import numpy as np
 
+from pipeline.core.config import EnvConfig
 from pipeline.core.errors import ValidationError
 from pipeline.core.modes import RenderProfile, parse_mode
 from pipeline.sim.render_profile import LOWPOLY_MAX_FACES, upload_lowpoly_meshes
@@ -298,6 +299,16 @@ class LiberoEnv:
             _register_atexit_close()
         self._set_observables_enabled(False)
         _OPEN_ENVS.add(self)
+
+    @classmethod
+    def from_env_config(cls, suite: str, task: int | str, env_cfg: EnvConfig, *, cameras: bool = True) -> "LiberoEnv":
+        """The env of ``suite``/``task`` with every setting of ``env_cfg`` that an env takes (the
+        step caps and init-state lists are the caller's)."""
+        return cls(suite, task, cameras=cameras, camera_size=env_cfg.camera_size,
+                   msaa_samples=env_cfg.render_msaa_samples, settle_steps=env_cfg.settle_steps,
+                   render_profile=env_cfg.render_profile,
+                   skip_redundant_substep_work=env_cfg.skip_redundant_substep_work,
+                   render_threads=env_cfg.render_threads)
 
     # ---------------------------------------------------------------------------------------
     # Rendering set-up

@@ -4,6 +4,7 @@ changes no pixel of an episode."""
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import os
 import subprocess
@@ -12,10 +13,18 @@ from pathlib import Path
 
 import pytest
 
-from pipeline.core.config import EnvConfig, RunConfig, check_render_threads
+import numpy as np
+
+from pipeline.core.config import EnvConfig, RunConfig, check_render_threads, fill_fields_added_later
 from pipeline.core.errors import ValidationError
+from pipeline.lifelong.checkpoint import save_checkpoint
+from pipeline.lifelong.episode import PolicySource
+from pipeline.lifelong.episode_cache import EpisodeCache
+from pipeline.lifelong.loop import EXECUTION_FIELDS
+from pipeline.lifelong.rollout import episode_jobs
 from pipeline.sim import render_threads
 from pipeline.sim.render_threads import LP_NUM_THREADS, apply_render_threads, render_threads_in_effect
+from tests.factories import SUITE, tiny_cfg, tiny_policy
 
 ROOT = Path(__file__).resolve().parents[2]
 
@@ -45,6 +54,35 @@ def test_render_threads_default_keeps_mesa_and_round_trips_through_the_run_confi
     data = RunConfig().to_dict()
     del data["env"]["render_threads"]
     assert RunConfig.from_dict(data).env.render_threads is None
+
+
+def test_a_config_written_before_the_field_resumes_as_one_with_it():
+    """A resume compares the saved config with the run's: the old one lacks the field, and the
+    thread count is how a run executes, not what it computes."""
+    old = RunConfig().to_dict()
+    del old["env"]["render_threads"]
+    assert fill_fields_added_later(old) == RunConfig().to_dict()
+    assert ("env", "render_threads") in EXECUTION_FIELDS
+
+
+def test_the_thread_count_is_not_part_of_an_episodes_cache_key(tmp_path):
+    """The same pixels under any count, so the same episode: keys with 0, None and without the
+    field (episodes cached before it existed) are one key."""
+    cfg = tiny_cfg()
+    path = save_checkpoint(tmp_path / "p.pt", tiny_policy(cfg, dim=5), image_encoder_id="enc", algorithm="er")
+    source, lang = PolicySource.from_path(path), np.zeros(384, np.float32)
+    cache = EpisodeCache(tmp_path / "cache")
+    keys = set()
+    for threads in (None, 0, 3):
+        cfg.env.render_threads = threads
+        keys.add(cache.key(episode_jobs(source, SUITE, 0, [30], lang, cfg)[0]))
+    job = episode_jobs(source, SUITE, 0, [30], lang, cfg)[0]
+    legacy = dataclasses.replace(job, cfg={**job.cfg, "env": {k: v for k, v in job.cfg["env"].items()
+                                                             if k != "render_threads"}})
+    keys.add(cache.key(legacy))
+    assert len(keys) == 1
+    cfg.env.settle_steps += 1  # a field that does decide the episode still changes the key
+    assert cache.key(episode_jobs(source, SUITE, 0, [30], lang, cfg)[0]) not in keys
 
 
 def test_the_first_camera_env_sets_lp_num_threads_and_later_ones_must_agree(fresh_process):
@@ -113,6 +151,8 @@ def test_the_renderer_thread_count_changes_no_pixel(profile):
     rasterizer threads, so setting the variable inside the process reached Mesa."""
     on_caller = _episode_pixels("0", profile)
     mesa_default = _episode_pixels("default", profile)
+    if mesa_default["llvmpipe_threads"] == 0:
+        pytest.skip("the GL renderer here is not Mesa llvmpipe (no rasterizer threads to compare)")
     assert on_caller["in_effect"] == "0" and mesa_default["in_effect"] is None
     assert on_caller["llvmpipe_threads"] == 0
     assert len(on_caller["digests"]) == 24
