@@ -218,8 +218,7 @@ class WorkerState:
         return self.policy, self.meta
 
     def get_env(self, suite: str, task: int, cfg: RunConfig):
-        key = (suite, task, cfg.env.camera_size, cfg.env.render_msaa_samples, cfg.env.render_profile,
-               cfg.env.settle_steps, cfg.env.skip_redundant_substep_work, cfg.env.render_threads)
+        key = (suite, task, *LiberoEnv.settings(cfg.env).values())
         if key != self.env_key:
             if self.env is not None:
                 self.env.close()

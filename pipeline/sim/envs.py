@@ -300,15 +300,19 @@ class LiberoEnv:
         self._set_observables_enabled(False)
         _OPEN_ENVS.add(self)
 
+    @staticmethod
+    def settings(env_cfg: EnvConfig) -> dict[str, Any]:
+        """The keyword arguments of every setting of ``env_cfg`` that an env takes (the step caps
+        and init-state lists are the caller's); also what tells two envs apart in a cache."""
+        return dict(camera_size=env_cfg.camera_size, msaa_samples=env_cfg.render_msaa_samples,
+                    settle_steps=env_cfg.settle_steps, render_profile=env_cfg.render_profile,
+                    skip_redundant_substep_work=env_cfg.skip_redundant_substep_work,
+                    render_threads=env_cfg.render_threads)
+
     @classmethod
     def from_env_config(cls, suite: str, task: int | str, env_cfg: EnvConfig, *, cameras: bool = True) -> "LiberoEnv":
-        """The env of ``suite``/``task`` with every setting of ``env_cfg`` that an env takes (the
-        step caps and init-state lists are the caller's)."""
-        return cls(suite, task, cameras=cameras, camera_size=env_cfg.camera_size,
-                   msaa_samples=env_cfg.render_msaa_samples, settle_steps=env_cfg.settle_steps,
-                   render_profile=env_cfg.render_profile,
-                   skip_redundant_substep_work=env_cfg.skip_redundant_substep_work,
-                   render_threads=env_cfg.render_threads)
+        """The env of ``suite``/``task`` with ``LiberoEnv.settings(env_cfg)``."""
+        return cls(suite, task, cameras=cameras, **cls.settings(env_cfg))
 
     # ---------------------------------------------------------------------------------------
     # Rendering set-up
